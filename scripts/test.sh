@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Every test of ppgeo-rt, from a bare machine: Python env, export, Rust build, Rust + Python tests.
+source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
+cd "$REPO"
+setup_python
+export PPGEO_TEST_MODELS="${PPGEO_TEST_MODELS:-$REPO/target-models/untrained}"
+export_untrained_if_missing "$PPGEO_TEST_MODELS"
+build_rust
+log "Rust tests"
+cargo test --release --workspace --locked
+log "Python tests"
+"$PY" -m pytest -q export/tests
