@@ -1,1 +1,29 @@
-pub fn _x() {}
+//! ppgeo-runtime: the core of ppgeo-rt. It turns a camera frame and the exported PPGeo models into
+//! typed driving outputs, deterministically and without heap allocation in our code per tick.
+//!
+//! Modules, one concept each:
+//! - [`manifest`]: `models/manifest.json` and hash-checked model files
+//! - [`model`]: one tract network with a reusable run state
+//! - [`preprocess`]: borrowed camera frame -> network input tensor
+//! - [`resize`]: PIL-exact antialiased bilinear resize with precomputed weights
+//! - [`geometry`]: PPGeo's pose conventions, intrinsics, depth, projection (nalgebra)
+//! - [`outputs`]: decoding raw outputs into checked plain data
+//! - [`pipeline`]: one tick, encoder + heads, and the PoseNet/DepthNet lane
+//! - [`golden`]: the export step's golden fixtures, for parity tests and the bench
+
+pub mod error;
+pub mod geometry;
+pub mod golden;
+pub mod manifest;
+pub mod model;
+pub mod outputs;
+pub mod pipeline;
+pub mod preprocess;
+pub mod resize;
+
+pub use error::{Error, FrameError, Result};
+pub use manifest::Manifest;
+pub use model::{Network, Threads};
+pub use outputs::{Command, Control, DecodeError, EgoMotion, Trajectory};
+pub use pipeline::{GeometryLane, Pipeline, PipelineOptions, Policy, PolicyOutput, TickOutput};
+pub use preprocess::{FrameView, PixelFormat, Preprocessor};

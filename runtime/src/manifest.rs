@@ -1,0 +1,180 @@
+//! `models/manifest.json`, written by the export step: which files exist, their sha256, tensor
+//! names and shapes, the preprocessing, and where the weights came from.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+use crate::error::{Error, Result};
+
+pub const SUPPORTED_SCHEMA: u32 = 1;
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Manifest {
+    pub schema: u32,
+    pub untrained: bool,
+    pub input: InputSpec,
+    pub preprocessing: Preprocessing,
+    pub files: BTreeMap<String, FileEntry>,
+    #[serde(default)]
+    pub commands: Vec<String>,
+    #[serde(skip)]
+    pub dir: PathBuf,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct InputSpec {
+    pub height: u32,
+    pub width: u32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Preprocessing {
+    pub resize: Resize,
+    pub crop: Crop,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Resize {
+    pub width: u32,
+    pub height: u32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Crop {
+    pub top: u32,
+    pub left: u32,
+    pub height: u32,
+    pub width: u32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct FileEntry {
+    pub sha256: String,
+    pub inputs: Vec<TensorSpec>,
+    pub outputs: Vec<TensorSpec>,
+    #[serde(default = "fp32")]
+    pub precision: String,
+    pub weights: Weights,
+}
+
+fn fp32() -> String {
+    "fp32".into()
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub dtype: String,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Weights {
+    pub trained: bool,
+    #[serde(default)]
+    pub untrained_seed: Option<i64>,
+    #[serde(default)]
+    pub checkpoint_sha256: Option<String>,
+}
+
+impl Manifest {
+    /// Parse `dir/manifest.json` and check it is internally consistent.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
+        let mut m = Self::parse(&text).map_err(|msg| Error::Manifest { path: path.clone(), msg })?;
+        m.dir = dir.to_path_buf();
+        Ok(m)
+    }
+
+    /// Parse and validate manifest text (no file access): the fuzzable half of `load`.
+    pub fn parse(text: &str) -> std::result::Result<Self, String> {
+        let m: Manifest = serde_json::from_str(text).map_err(|e| e.to_string())?;
+        if m.schema != SUPPORTED_SCHEMA {
+            return Err(format!("schema {} is not supported (this runtime reads schema {SUPPORTED_SCHEMA})", m.schema));
+        }
+        let (r, c) = (&m.preprocessing.resize, &m.preprocessing.crop);
+        if r.width == 0 || r.height == 0 || c.left + c.width > r.width || c.top + c.height > r.height {
+            return Err(format!("preprocessing: crop {}x{}+{}+{} does not fit the resize {}x{}",
+                c.width, c.height, c.left, c.top, r.width, r.height));
+        }
+        if (c.width, c.height) != (m.input.width, m.input.height) {
+            return Err(format!("preprocessing: crop {}x{} is not the network input {}x{}",
+                c.width, c.height, m.input.width, m.input.height));
+        }
+        for (file, e) in &m.files {
+            if e.sha256.len() != 64 || !e.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
+                return Err(format!("files.{file}.sha256: not a sha256 hex digest"));
+            }
+            for t in e.inputs.iter().chain(&e.outputs) {
+                if t.dtype != "f32" {
+                    return Err(format!("files.{file}: tensor {} has dtype {}, only f32 is supported", t.name, t.dtype));
+                }
+                if t.shape.is_empty() || t.shape.iter().any(|&d| d == 0) || t.shape.iter().product::<usize>() > 1 << 26 {
+                    return Err(format!("files.{file}: tensor {} has an unusable shape {:?}", t.name, t.shape));
+                }
+            }
+        }
+        Ok(m)
+    }
+
+    pub fn entry(&self, file: &str) -> Result<&FileEntry> {
+        self.files.get(file).ok_or_else(|| Error::NotInManifest { file: file.to_string() })
+    }
+
+    /// Read a model file named by the manifest and check its sha256 before anything parses it.
+    pub fn read_verified(&self, file: &str) -> Result<Vec<u8>> {
+        let entry = self.entry(file)?;
+        let path = self.dir.join(file);
+        if !path.is_file() {
+            return Err(Error::MissingModelFile { file: file.to_string(), path });
+        }
+        let bytes = std::fs::read(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
+        let actual = sha256_hex(&bytes);
+        if !actual.eq_ignore_ascii_case(&entry.sha256) {
+            return Err(Error::HashMismatch { file: file.to_string(), expected: entry.sha256.clone(), actual });
+        }
+        Ok(bytes)
+    }
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    let digest = Sha256::digest(bytes);
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"{"schema":1,"untrained":true,"input":{"height":160,"width":320},
+      "preprocessing":{"resize":{"width":320,"height":180},"crop":{"top":10,"left":0,"height":160,"width":320}},
+      "files":{}}"#;
+
+    #[test]
+    fn minimal_manifest_parses() {
+        let m = Manifest::parse(MINIMAL).unwrap();
+        assert_eq!(m.preprocessing.crop.top, 10);
+    }
+
+    #[test]
+    fn crop_outside_resize_is_rejected() {
+        let bad = MINIMAL.replace(r#""top":10"#, r#""top":30"#);
+        assert!(Manifest::parse(&bad).unwrap_err().contains("does not fit"));
+    }
+
+    #[test]
+    fn unknown_schema_is_rejected() {
+        let bad = MINIMAL.replace(r#""schema":1"#, r#""schema":7"#);
+        assert!(Manifest::parse(&bad).unwrap_err().contains("schema 7"));
+    }
+
+    #[test]
+    fn sha256_of_known_text() {
+        // Independent value: `printf abc | sha256sum`.
+        assert_eq!(sha256_hex(b"abc"), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+    }
+}

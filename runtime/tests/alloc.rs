@@ -1,0 +1,115 @@
+//! Heap allocations per tick, with a counting global allocator. Our code (preprocessing, input
+//! filling, decoding) must allocate nothing after warm-up; tract allocates its op outputs, and
+//! that figure is printed for the record.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use ppgeo_runtime::golden::Index;
+use ppgeo_runtime::outputs::{decode_control, decode_motion, decode_trajectory, MotionSource};
+use ppgeo_runtime::{Command, FrameView, Manifest, Pipeline, PipelineOptions, PixelFormat, Preprocessor, Threads};
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.alloc(l)
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        System.dealloc(p, l)
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.realloc(p, l, n)
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+fn count<R>(f: impl FnOnce() -> R) -> (usize, R) {
+    let before = ALLOCS.load(Ordering::SeqCst);
+    let r = f();
+    (ALLOCS.load(Ordering::SeqCst) - before, r)
+}
+
+#[test]
+fn our_code_allocates_nothing_per_tick() {
+    let dir = common::models_dir();
+    let index = Index::load(&dir).unwrap();
+    let m = Manifest::load(&dir).unwrap();
+    let fx = &index.fixtures[0];
+    let rgb = index.read_frame(&fx.frame).unwrap();
+    let frame = FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8).unwrap();
+
+    // Preprocessing, after one warm-up call.
+    let mut pre = Preprocessor::new(&m.preprocessing);
+    let mut out = vec![0f32; pre.output_len()];
+    pre.run(&frame, &mut out).unwrap();
+    let (n, _) = count(|| pre.run(&frame, &mut out).unwrap());
+    assert_eq!(n, 0, "preprocessing allocated {n} times");
+
+    // Decoding.
+    let (n, _) = count(|| {
+        decode_control(&[0.5, 0.5, 0.1], &[1.0], Command::Left).unwrap();
+        decode_trajectory(&[0.0; 12]).unwrap();
+        decode_motion(&[0.0; 6], &[0.0; 6], MotionSource::MotionHead).unwrap();
+    });
+    assert_eq!(n, 0, "decoding allocated {n} times");
+
+    // Whole tick vs tract's own runs: the difference is ours and must be zero.
+    let mut p = Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(1)), geometry_lane: true }).unwrap();
+    for _ in 0..3 {
+        p.tick(&frame, 5.0, Command::LaneFollow).unwrap();
+    }
+    let (tick, _) = count(|| p.tick(&frame, 5.0, Command::LaneFollow).unwrap());
+    let (tick2, _) = count(|| p.tick(&frame, 5.0, Command::LaneFollow).unwrap());
+    assert_eq!(tick, tick2, "allocation count per tick is not steady");
+    let tract = tract_allocations(&dir, &frame);
+    eprintln!("allocations per tick (policy + geometry lane): {tick}, of which tract: {tract}, ours: {}", tick - tract);
+    assert_eq!(tick, tract, "our code allocated {} times in a tick", tick as isize - tract as isize);
+}
+
+/// tract's allocations for the same runs a tick makes, measured on bare networks.
+fn tract_allocations(dir: &std::path::Path, frame: &FrameView) -> usize {
+    use ppgeo_runtime::model::InputTensor;
+    use ppgeo_runtime::Network;
+    use tract_onnx::prelude::tvec;
+    let m = Manifest::load(dir).unwrap();
+    let t = Threads(1);
+    let mut nets: Vec<Network> = ["encoder.onnx", "motion.onnx", "cilrs.onnx", "planner.onnx", "pose.onnx", "depth.onnx"]
+        .iter().map(|f| Network::load(&m, f, t).unwrap()).collect();
+    let mut pre = Preprocessor::new(&m.preprocessing);
+    let mut image = InputTensor::zeros(&[1, 3, 160, 320]);
+    pre.run(frame, image.as_mut_slice()).unwrap();
+    let pair = InputTensor::zeros(&[1, 6, 160, 320]);
+    let speed = InputTensor::zeros(&[1, 1]);
+    let command = InputTensor::zeros(&[1, 4]);
+    let mut total = 0;
+    for round in 0..4 {
+        let (n, _) = count(|| {
+            let enc = nets[0].run(tvec![image.value()]).unwrap();
+            let fi = nets[0].output_index("feature").unwrap();
+            let fm = nets[0].output_index("feature_map").unwrap();
+            let f = enc[fi].clone();
+            let mut a = [None, None, None];
+            a[nets[2].input_index("feature").unwrap()] = Some(f.clone());
+            a[nets[2].input_index("speed").unwrap()] = Some(speed.value());
+            a[nets[2].input_index("command").unwrap()] = Some(command.value());
+            let [x, y, z] = a;
+            drop(nets[2].run(tvec![x.unwrap(), y.unwrap(), z.unwrap()]).unwrap());
+            drop(nets[3].run(tvec![f]).unwrap());
+            drop(nets[1].run(tvec![enc[fm].clone()]).unwrap());
+            drop(nets[4].run(tvec![pair.value()]).unwrap());
+            drop(nets[5].run(tvec![image.value()]).unwrap());
+        });
+        if round == 3 {
+            total = n;
+        }
+    }
+    total
+}

@@ -1,0 +1,30 @@
+//! The same frame sequence through two fresh pipelines gives bit-identical outputs.
+
+mod common;
+
+use ppgeo_runtime::golden::Index;
+use ppgeo_runtime::{Command, FrameView, Pipeline, PipelineOptions, PixelFormat, Threads, TickOutput};
+
+fn run(threads: usize) -> Vec<String> {
+    let dir = common::models_dir();
+    let index = Index::load(&dir).unwrap();
+    let mut p = Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(threads)), geometry_lane: true }).unwrap();
+    let mut out = vec![];
+    for (i, fx) in index.fixtures.iter().enumerate() {
+        let rgb = index.read_frame(&fx.frame).unwrap();
+        let f = FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8).unwrap();
+        let t: TickOutput = p.tick(&f, i as f32, Command::ALL[i % 4]).unwrap();
+        // Debug formatting of f32 is exact (shortest round-trip), so string equality is bit equality.
+        out.push(format!("{t:?}"));
+    }
+    out
+}
+
+#[test]
+fn two_runs_are_bit_identical_and_thread_count_does_not_matter() {
+    let a = run(1);
+    let b = run(1);
+    assert_eq!(a, b);
+    assert_eq!(a, run(2));
+    assert!(a[1].contains("lane: Some"), "the geometry lane ran from the second frame on");
+}
