@@ -9,16 +9,34 @@
 //! - [`geometry`]: PPGeo's pose conventions, intrinsics, depth, projection (nalgebra)
 //! - [`outputs`]: decoding raw outputs into checked plain data
 //! - [`pipeline`]: one tick, encoder + heads, and the PoseNet/DepthNet lane
+//!
+//! The daemon around it:
+//! - [`config`]: TOML config, embedded default, validation naming the field
+//! - [`camera`]: the iceoryx2 frame layout, zero-copy subscriber, publisher
+//! - [`bus`]: zenoh session, output publishers (congestion control Drop), vehicle state in
+//! - [`messages`]: output JSON messages, serialised into fixed buffers
+//! - [`engine`]: the per-tick decision (policy or failsafe), shared by live and replay
+//! - [`daemon`]: the fixed-rate loop with the PoseNet/DepthNet lane thread
+//! - [`replay`]: recordings and deterministic replay on logical time
+//! - [`clock`]: CLOCK_MONOTONIC, absolute-deadline sleep, real-time set-up
 //! - [`golden`]: the export step's golden fixtures, for parity tests and the bench
 
+pub mod bus;
+pub mod camera;
+pub mod clock;
+pub mod config;
+pub mod daemon;
+pub mod engine;
 pub mod error;
 pub mod geometry;
 pub mod golden;
+pub mod messages;
 pub mod manifest;
 pub mod model;
 pub mod outputs;
 pub mod pipeline;
 pub mod preprocess;
+pub mod replay;
 pub mod resize;
 
 pub use error::{Error, FrameError, Result};

@@ -1,0 +1,194 @@
+//! `ppgeo`: the ppgeo-rt command line. One subcommand per job; logs go to stderr, data to stdout.
+//! Exit status: 0 success, 1 runtime failure, 2 invalid arguments or config.
+
+mod bench;
+mod camera_source;
+mod listen;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use ppgeo_runtime::config::Config;
+use ppgeo_runtime::Command as NavCommand;
+
+#[derive(Parser)]
+#[command(name = "ppgeo", version, about = "PPGeo driving-policy runtime: camera frames in (iceoryx2), controls out (zenoh)")]
+struct Cli {
+    /// TOML config (default: the embedded config/default.toml).
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// Override models.dir from the config.
+    #[arg(long, global = true)]
+    models: Option<PathBuf>,
+    /// Log level on stderr: error, warn, info, debug.
+    #[arg(long, global = true, default_value = "info")]
+    log: log::LevelFilter,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the daemon: fixed-rate policy on the newest camera frame, outputs over zenoh.
+    Run {
+        /// Stop after this many ticks (default: until SIGINT/SIGTERM).
+        #[arg(long)]
+        ticks: Option<u64>,
+    },
+    /// Publish camera frames into iceoryx2 (and optionally a vehicle state over zenoh).
+    Camera(camera_source::Args),
+    /// Subscribe to the daemon's outputs and print them as JSON lines.
+    Listen(listen::Args),
+    /// Record camera samples from iceoryx2 into a file for replay.
+    Record {
+        #[arg(long)]
+        out: PathBuf,
+        /// Stop after this many frames.
+        #[arg(long, default_value_t = 100)]
+        count: u64,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 60.0)]
+        timeout: f64,
+    },
+    /// Run a recording or an image folder on logical time; write every message as a JSON line.
+    Replay {
+        #[arg(long, conflicts_with = "recording")]
+        frames: Option<PathBuf>,
+        #[arg(long)]
+        recording: Option<PathBuf>,
+        /// Output file (default: stdout).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long, default_value_t = 5.0)]
+        speed: f32,
+        #[arg(long, default_value = "LANE_FOLLOW", value_parser = parse_command)]
+        command: NavCommand,
+    },
+    /// Validate the config and the models (hashes, shapes, a warm-up run); non-zero exit on failure.
+    Check,
+    /// Per-network latency: tract (1 and 2 threads) against onnxruntime on the same files.
+    Bench(bench::Args),
+}
+
+pub fn parse_command(s: &str) -> Result<NavCommand, String> {
+    NavCommand::from_name(s).ok_or_else(|| format!("{s:?} is not one of LEFT, RIGHT, STRAIGHT, LANE_FOLLOW"))
+}
+
+struct StderrLogger;
+
+impl log::Log for StderrLogger {
+    fn enabled(&self, m: &log::Metadata) -> bool {
+        m.target().starts_with("ppgeo")
+    }
+    fn log(&self, r: &log::Record) {
+        if self.enabled(r.metadata()) {
+            eprintln!("[ppgeo {}] {}", r.level().as_str().to_lowercase(), r.args());
+        }
+    }
+    fn flush(&self) {}
+}
+
+static LOGGER: StderrLogger = StderrLogger;
+
+fn load_config(cli: &Cli) -> Result<Config, String> {
+    let mut c = match &cli.config {
+        Some(p) => Config::load(p).map_err(|e| e.to_string())?,
+        None => Config::embedded_default(),
+    };
+    if let Some(m) = &cli.models {
+        c.models.dir = m.display().to_string();
+    }
+    Ok(c)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let _ = log::set_logger(&LOGGER);
+    log::set_max_level(cli.log);
+    let config = match load_config(&cli) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("ppgeo: invalid config: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    ppgeo_runtime::daemon::install_signal_handlers();
+    let result = match cli.command {
+        Cmd::Run { ticks } => ppgeo_runtime::daemon::run(&config, ticks),
+        Cmd::Camera(args) => camera_source::run(&config, args),
+        Cmd::Listen(args) => listen::run(&config, args),
+        Cmd::Record { out, count, timeout } => record(&config, &out, count, timeout),
+        Cmd::Replay { frames, recording, out, speed, command } => replay(&config, frames, recording, out, speed, command),
+        Cmd::Check => check(&config),
+        Cmd::Bench(args) => bench::run(&config, args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("ppgeo: error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn record(config: &Config, out: &std::path::Path, count: u64, timeout: f64) -> Result<(), String> {
+    use ppgeo_runtime::camera::CameraSubscriber;
+    use ppgeo_runtime::replay::RecordingWriter;
+    let sub = CameraSubscriber::open(&config.camera.iceoryx_prefix, &config.camera.service)?;
+    let file = std::fs::File::create(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let mut w = RecordingWriter::new(std::io::BufWriter::new(file)).map_err(|e| e.to_string())?;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout);
+    let mut n = 0;
+    let mut last = None;
+    while n < count && std::time::Instant::now() < deadline && !ppgeo_runtime::daemon::stop_requested() {
+        let mut held = None;
+        sub.drain(&mut held)?;
+        if let Some(s) = held {
+            if last != Some(s.user_header().sequence) {
+                last = Some(s.user_header().sequence);
+                w.write(s.user_header(), s.payload()).map_err(|e| e.to_string())?;
+                n += 1;
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    w.finish().map_err(|e| e.to_string())?;
+    log::info!("recorded {n} frames to {}", out.display());
+    if n == 0 {
+        return Err("no camera frames arrived".into());
+    }
+    Ok(())
+}
+
+fn replay(config: &Config, frames: Option<PathBuf>, recording: Option<PathBuf>, out: Option<PathBuf>,
+          speed: f32, command: NavCommand) -> Result<(), String> {
+    use ppgeo_runtime::replay;
+    let data = match (frames, recording) {
+        (Some(d), None) => replay::frames_from_dir(&d, config.period_ns())?,
+        (None, Some(r)) => replay::read_recording(&r)?,
+        _ => return Err("give --frames DIR or --recording FILE".into()),
+    };
+    let mut sink: Box<dyn std::io::Write> = match &out {
+        Some(p) => Box::new(std::io::BufWriter::new(std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?)),
+        None => Box::new(std::io::stdout().lock()),
+    };
+    let n = replay::replay(config, &data, speed, command, &mut *sink)?;
+    sink.flush().map_err(|e| e.to_string())?;
+    log::info!("replayed {n} frames");
+    Ok(())
+}
+
+fn check(config: &Config) -> Result<(), String> {
+    use ppgeo_runtime::{GeometryLane, Manifest, Policy, Threads};
+    let dir = std::path::Path::new(&config.models.dir);
+    let m = Manifest::load(dir).map_err(|e| e.to_string())?;
+    let mut policy = Policy::load(&m, Threads(config.models.threads)).map_err(|e| e.to_string())?;
+    let out = policy.run(0.0, NavCommand::LaneFollow).map_err(|e| e.to_string())?;
+    GeometryLane::load(&m, Threads(1)).map_err(|e| e.to_string())?;
+    println!("config: ok (rate {} Hz, camera {:?}, outputs {}/*)", config.rate.rate_hz, config.camera.service, config.zenoh.prefix);
+    println!("models: ok ({} files in {}, hashes verified{})", m.files.len(), dir.display(),
+             if m.untrained { ", UNTRAINED weights" } else { "" });
+    println!("warm-up: control {:?}", out.control.map(|c| (c.steer, c.throttle, c.brake)));
+    Ok(())
+}

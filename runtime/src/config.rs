@@ -1,0 +1,202 @@
+//! Daemon configuration: TOML with every field known (`deny_unknown_fields`), the embedded default
+//! from config/default.toml, and validation whose errors name the field.
+
+use serde::{Deserialize, Serialize};
+
+pub const DEFAULT_TOML: &str = include_str!("../../config/default.toml");
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub models: ModelsConfig,
+    pub camera: CameraConfig,
+    pub vehicle: VehicleConfig,
+    #[serde(rename = "loop")]
+    pub rate: LoopConfig,
+    pub zenoh: ZenohConfig,
+    pub failsafe: FailsafeConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelsConfig {
+    pub dir: String,
+    pub threads: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub service: String,
+    pub iceoryx_prefix: String,
+    pub max_frame_age_ms: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleConfig {
+    pub max_state_age_ms: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoopConfig {
+    pub rate_hz: f64,
+    pub lane_every: u32,
+    pub policy_cpu: i32,
+    pub lane_cpu: i32,
+    pub realtime_priority: i32,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohConfig {
+    pub prefix: String,
+    pub mode: String,
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+    pub config_file: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct FailsafeConfig {
+    pub steer: f32,
+    pub throttle: f32,
+    pub brake: f32,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{source_name}: {msg}")]
+    Parse { source_name: String, msg: String },
+    #[error("{source_name}: {field}: {msg}")]
+    Invalid { source_name: String, field: &'static str, msg: String },
+}
+
+impl Config {
+    pub fn embedded_default() -> Self {
+        Self::parse(DEFAULT_TOML, "embedded default config").expect("config/default.toml is valid")
+    }
+
+    pub fn load(path: &std::path::Path) -> Result<Self, ConfigError> {
+        let name = path.display().to_string();
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError::Parse { source_name: name.clone(), msg: format!("cannot read: {e}") })?;
+        Self::parse(&text, &name)
+    }
+
+    /// Parse and validate; `source_name` names the file in errors.
+    pub fn parse(text: &str, source_name: &str) -> Result<Self, ConfigError> {
+        let c: Config = toml::from_str(text)
+            .map_err(|e| ConfigError::Parse { source_name: source_name.into(), msg: e.to_string().trim_end().replace('\n', " ") })?;
+        c.validate().map_err(|(field, msg)| ConfigError::Invalid { source_name: source_name.into(), field, msg })?;
+        Ok(c)
+    }
+
+    fn validate(&self) -> Result<(), (&'static str, String)> {
+        let r = &self.rate;
+        if !(r.rate_hz.is_finite() && r.rate_hz > 0.0 && r.rate_hz <= 1000.0) {
+            return Err(("loop.rate_hz", format!("{} is not in (0, 1000]", r.rate_hz)));
+        }
+        if !(1..=64).contains(&self.models.threads) {
+            return Err(("models.threads", format!("{} is not in 1..=64", self.models.threads)));
+        }
+        if self.models.dir.is_empty() {
+            return Err(("models.dir", "must not be empty".into()));
+        }
+        if self.camera.max_frame_age_ms == 0 || self.camera.max_frame_age_ms > 60_000 {
+            return Err(("camera.max_frame_age_ms", format!("{} is not in 1..=60000", self.camera.max_frame_age_ms)));
+        }
+        if self.vehicle.max_state_age_ms == 0 || self.vehicle.max_state_age_ms > 60_000 {
+            return Err(("vehicle.max_state_age_ms", format!("{} is not in 1..=60000", self.vehicle.max_state_age_ms)));
+        }
+        if self.camera.service.is_empty() || self.camera.service.len() > 200 {
+            return Err(("camera.service", "must be 1..=200 characters".into()));
+        }
+        if self.camera.iceoryx_prefix.is_empty() || !self.camera.iceoryx_prefix.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-') {
+            return Err(("camera.iceoryx_prefix", "must be non-empty [A-Za-z0-9_-]".into()));
+        }
+        if self.zenoh.prefix.is_empty() || self.zenoh.prefix.contains(['*', '$', '?', '#']) || self.zenoh.prefix.ends_with('/') {
+            return Err(("zenoh.prefix", format!("{:?} is not a plain key expression prefix", self.zenoh.prefix)));
+        }
+        if !matches!(self.zenoh.mode.as_str(), "peer" | "client" | "router") {
+            return Err(("zenoh.mode", format!("{:?} is not one of peer, client, router", self.zenoh.mode)));
+        }
+        for e in self.zenoh.listen.iter().chain(&self.zenoh.connect) {
+            if !e.contains('/') {
+                return Err(("zenoh.listen/connect", format!("{e:?} is not a zenoh endpoint like tcp/127.0.0.1:7447")));
+            }
+        }
+        if !(-1..=1023).contains(&r.policy_cpu) || !(-1..=1023).contains(&r.lane_cpu) {
+            return Err(("loop.policy_cpu/lane_cpu", "must be -1 or a CPU index".into()));
+        }
+        if !(0..=99).contains(&r.realtime_priority) {
+            return Err(("loop.realtime_priority", format!("{} is not in 0..=99", r.realtime_priority)));
+        }
+        let f = &self.failsafe;
+        if !(f.steer.is_finite() && (-1.0..=1.0).contains(&f.steer)) {
+            return Err(("failsafe.steer", format!("{} is not in [-1, 1]", f.steer)));
+        }
+        if !(f.throttle.is_finite() && (0.0..=1.0).contains(&f.throttle)) {
+            return Err(("failsafe.throttle", format!("{} is not in [0, 1]", f.throttle)));
+        }
+        if !(f.brake.is_finite() && (0.0..=1.0).contains(&f.brake)) {
+            return Err(("failsafe.brake", format!("{} is not in [0, 1]", f.brake)));
+        }
+        if f.throttle > 0.0 && f.brake > 0.0 {
+            return Err(("failsafe", "throttle and brake cannot both be positive".into()));
+        }
+        Ok(())
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate.rate_hz).round() as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_default_is_valid() {
+        let c = Config::embedded_default();
+        assert_eq!(c.camera.service, "ppgeo/camera/front");
+        assert_eq!(c.zenoh.prefix, "ppgeo/ego");
+        assert_eq!(c.failsafe.brake, 1.0);
+    }
+
+    fn with(key: &str, value: &str) -> String {
+        // Replace one `key = ...` line of the default.
+        DEFAULT_TOML.lines().map(|l| if l.starts_with(&format!("{key} =")) { format!("{key} = {value}") } else { l.to_string() })
+            .collect::<Vec<_>>().join("\n")
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        for (key, value, field) in [
+            ("rate_hz", "0.0", "loop.rate_hz"),
+            ("rate_hz", "nan", "loop.rate_hz"),
+            ("threads", "0", "models.threads"),
+            ("max_frame_age_ms", "0", "camera.max_frame_age_ms"),
+            ("prefix", "\"a/*\"", "zenoh.prefix"),
+            ("brake", "2.0", "failsafe.brake"),
+            ("mode", "\"bogus\"", "zenoh.mode"),
+            ("realtime_priority", "120", "loop.realtime_priority"),
+        ] {
+            let err = Config::parse(&with(key, value), "test.toml").unwrap_err().to_string();
+            assert!(err.contains(field), "{key}={value}: {err}");
+        }
+    }
+
+    #[test]
+    fn unknown_and_mistyped_keys_are_errors() {
+        let err = Config::parse(&format!("{DEFAULT_TOML}\n[extra]\nx = 1\n"), "t.toml").unwrap_err().to_string();
+        assert!(err.contains("extra"), "{err}");
+        let err = Config::parse(&with("rate_hz", "\"fast\""), "t.toml").unwrap_err().to_string();
+        assert!(err.contains("rate_hz"), "{err}");
+        let err = Config::parse(&DEFAULT_TOML.replace("threads = 1\n", ""), "t.toml").unwrap_err().to_string();
+        assert!(err.contains("threads"), "{err}");
+    }
+}

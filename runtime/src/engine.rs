@@ -1,0 +1,193 @@
+//! The per-tick decision shared by the live daemon and replay: given the newest frame (or why
+//! there is none) and the vehicle state, run the policy or choose the failsafe, and produce the
+//! messages. No transport, no clock: time comes in as numbers, so replay is deterministic.
+
+use crate::camera::HeaderError;
+use crate::config::{Config, FailsafeConfig};
+use crate::messages::*;
+use crate::outputs::{Command, EgoMotion};
+use crate::pipeline::{LaneOutput, Policy};
+use crate::preprocess::{FrameView, Preprocessor};
+
+/// The newest camera input of a tick.
+pub enum FrameInput<'a> {
+    /// No frame has ever arrived (or the camera publisher is gone and nothing is held).
+    Absent,
+    /// A frame whose header or payload failed validation.
+    Malformed(HeaderError),
+    Frame { view: FrameView<'a>, sequence: u64, capture_ns: u64 },
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct VehicleInput {
+    pub speed_mps: f32,
+    pub command: Command,
+    pub received_ns: u64,
+}
+
+/// Everything one tick publishes.
+pub struct TickMessages {
+    pub control: ControlMsg,
+    pub trajectory: Option<TrajectoryMsg>,
+    pub ego_motion: Option<EgoMotionMsg>,
+    pub health: HealthMsg,
+    /// The policy ran on this tick's frame (its input tensor is valid for the lane).
+    pub policy_ran: bool,
+    pub preprocess_ns: u64,
+    pub inference_ns: u64,
+}
+
+pub struct Engine {
+    pub preprocessor: Preprocessor,
+    pub policy: Policy,
+    failsafe: FailsafeConfig,
+    max_frame_age_ns: u64,
+    max_state_age_ns: u64,
+    untrained: bool,
+    pub counters: Counters,
+}
+
+impl Engine {
+    pub fn new(config: &Config, preprocessor: Preprocessor, policy: Policy, untrained: bool) -> Self {
+        Engine {
+            preprocessor, policy, untrained,
+            failsafe: config.failsafe,
+            max_frame_age_ns: config.camera.max_frame_age_ms * 1_000_000,
+            max_state_age_ns: config.vehicle.max_state_age_ms * 1_000_000,
+            counters: Counters::default(),
+        }
+    }
+
+    fn failsafe_control(&self, stamp: Stamp, command: Command, reason: Reason) -> ControlMsg {
+        ControlMsg {
+            kind: "control", schema: SCHEMA, stamp,
+            steer: self.failsafe.steer, throttle: self.failsafe.throttle, brake: self.failsafe.brake,
+            pred_speed: None, command, failsafe: true, reason, untrained: self.untrained,
+        }
+    }
+
+    /// One tick at time `now_ns`. `clock` measures the compute stages (live: CLOCK_MONOTONIC;
+    /// replay: a constant, so that outputs do not depend on the machine's speed).
+    pub fn tick(&mut self, tick: u64, now_ns: u64, frame: FrameInput, vehicle: Option<VehicleInput>,
+                clock: &dyn Fn() -> u64) -> TickMessages {
+        let (frame_seq, capture_ns) = match &frame {
+            FrameInput::Frame { sequence, capture_ns, .. } => (Some(*sequence), Some(*capture_ns)),
+            _ => (None, None),
+        };
+        let stamp = Stamp { tick, frame_seq, capture_ns, publish_ns: now_ns };
+        let frame_age_ns = capture_ns.map(|c| now_ns.saturating_sub(c));
+        let vehicle_age_ns = vehicle.map(|v| now_ns.saturating_sub(v.received_ns));
+        let command = vehicle.map(|v| v.command).unwrap_or_default();
+
+        let mut state = HealthState::Ok;
+        let mut reason = Reason::None;
+        let mut text = heapless::String::new();
+        let mut trajectory = None;
+        let mut ego_motion = None;
+        let mut policy_ran = false;
+        let (mut preprocess_ns, mut inference_ns) = (0, 0);
+
+        let blocked = match (&frame, vehicle) {
+            (FrameInput::Absent, _) => Some((Reason::CameraAbsent, detail("no camera frame received"))),
+            (FrameInput::Malformed(e), _) => Some((Reason::FrameMalformed, detail(e))),
+            (FrameInput::Frame { .. }, _) if frame_age_ns.unwrap() > self.max_frame_age_ns => Some((Reason::CameraStale,
+                detail(format_args!("newest frame is {} ms old", frame_age_ns.unwrap() / 1_000_000)))),
+            (_, None) => Some((Reason::VehicleStateAbsent, detail("no vehicle_state received"))),
+            (_, Some(_)) if vehicle_age_ns.unwrap() > self.max_state_age_ns => Some((Reason::VehicleStateStale,
+                detail(format_args!("vehicle_state is {} ms old", vehicle_age_ns.unwrap() / 1_000_000)))),
+            _ => None,
+        };
+
+        let control = if let Some((r, d)) = blocked {
+            state = HealthState::Failsafe;
+            reason = r;
+            text = d;
+            self.failsafe_control(stamp, command, r)
+        } else {
+            let FrameInput::Frame { view, .. } = frame else { unreachable!("checked above") };
+            let v = vehicle.expect("checked above");
+            let t0 = clock();
+            // Validated already; only the size floor can still refuse it.
+            let pre = self.preprocessor.run(&view, self.policy.image_mut());
+            let t1 = clock();
+            preprocess_ns = t1 - t0;
+            match pre {
+                Err(e) => {
+                    state = HealthState::Failsafe;
+                    reason = Reason::FrameMalformed;
+                    text = detail(e);
+                    self.failsafe_control(stamp, command, reason)
+                }
+                Ok(()) => match self.policy.run(v.speed_mps, v.command) {
+                    Err(e) => {
+                        inference_ns = clock() - t1;
+                        state = HealthState::Failsafe;
+                        reason = Reason::InferenceError;
+                        text = detail(e);
+                        self.failsafe_control(stamp, command, reason)
+                    }
+                    Ok(out) => {
+                        inference_ns = clock() - t1;
+                        policy_ran = true;
+                        match out.trajectory {
+                            Ok(t) => trajectory = Some(TrajectoryMsg { kind: "trajectory", schema: SCHEMA, stamp, dt_s: 0.5,
+                                waypoints: t.waypoints, untrained: self.untrained }),
+                            Err(e) => { state = HealthState::Degraded; reason = Reason::TrajectoryInvalid; text = detail(e); }
+                        }
+                        match out.motion {
+                            Ok(m) => ego_motion = Some(self.ego_msg(stamp, &m, None)),
+                            Err(e) => { state = HealthState::Degraded; reason = Reason::MotionInvalid; text = detail(e); }
+                        }
+                        match out.control {
+                            Ok(c) => ControlMsg {
+                                kind: "control", schema: SCHEMA, stamp, steer: c.steer, throttle: c.throttle, brake: c.brake,
+                                pred_speed: Some(c.pred_speed), command: c.command, failsafe: false, reason: Reason::None,
+                                untrained: self.untrained,
+                            },
+                            Err(e) => {
+                                state = HealthState::Failsafe;
+                                reason = Reason::PolicyOutputInvalid;
+                                text = detail(e);
+                                trajectory = None;
+                                self.failsafe_control(stamp, command, reason)
+                            }
+                        }
+                    }
+                },
+            }
+        };
+        if control.failsafe {
+            self.counters.failsafe_ticks += 1;
+        }
+        let health = HealthMsg {
+            kind: "health", schema: SCHEMA, stamp, state, reason, detail: text,
+            frame_age_ms: frame_age_ns.map(|a| a as f32 / 1e6),
+            vehicle_state_age_ms: vehicle_age_ns.map(|a| a as f32 / 1e6),
+            counters: self.counters, latency: None, untrained: self.untrained,
+        };
+        TickMessages { control, trajectory, ego_motion, health, policy_ran, preprocess_ns, inference_ns }
+    }
+
+    pub fn ego_msg(&self, stamp: Stamp, m: &EgoMotion, lane: Option<&LaneOutput>) -> EgoMotionMsg {
+        EgoMotionMsg {
+            kind: "ego_motion", schema: SCHEMA, stamp, source: m.source, axisangle: m.axisangle,
+            translation: m.translation, matrix: m.matrix,
+            intrinsics: lane.and_then(|l| l.intrinsics.ok()),
+            depth: lane.and_then(|l| l.depth.ok()),
+            untrained: self.untrained,
+        }
+    }
+
+    /// Turn a deadline overrun into the failsafe for this tick: a late control is not trusted.
+    pub fn overrun(&mut self, msgs: &mut TickMessages, lateness_ms: f32) {
+        self.counters.overruns += 1;
+        if !msgs.control.failsafe {
+            self.counters.failsafe_ticks += 1;
+        }
+        msgs.control = self.failsafe_control(msgs.control.stamp, msgs.control.command, Reason::DeadlineOverrun);
+        msgs.health.state = HealthState::Failsafe;
+        msgs.health.reason = Reason::DeadlineOverrun;
+        msgs.health.detail = detail(format_args!("tick finished {lateness_ms:.1} ms after its deadline"));
+        msgs.health.counters = self.counters;
+    }
+}

@@ -1,0 +1,209 @@
+//! End-to-end over the real transports: `ppgeo camera` -> iceoryx2 -> `ppgeo run` -> zenoh ->
+//! subscriber, with real processes, plus the fault cases of the daemon issue.
+
+use std::time::Duration;
+
+use ppgeo_runtime::{Command, FrameView, Pipeline, PipelineOptions, PixelFormat, Threads};
+use ppgeo_tests::*;
+use zenoh::Wait;
+
+const SEC: Duration = Duration::from_secs(1);
+
+#[test]
+fn controls_arrive_at_the_rate_and_equal_the_runtime_core() {
+    let _g = serial();
+    let env = TestEnv::new("equal", 17461, &[("rate_hz", "2.0"), ("lane_every", "0"), ("max_frame_age_ms", "1000")]);
+    let frames = env.frame_dir();
+    let listener = env.listener();
+    let _daemon = env.spawn("daemon", &["run"]);
+    let _camera = env.spawn("camera", &["camera", "--frames", frames.to_str().unwrap(), "--rate", "10", "--speed", "5", "--command", "LEFT"]);
+    listener.wait_for("8 policy controls", 40 * SEC, |m| m.iter().filter(|(_, v)| is_policy_control(v)).count() >= 8);
+    let controls: Vec<_> = listener.of_type("control").into_iter().filter(is_policy_control).collect();
+
+    // Rate: consecutive policy ticks are consecutive tick numbers, 500 ms apart in publish time.
+    let ticks: Vec<u64> = controls.iter().map(|c| c["tick"].as_u64().unwrap()).collect();
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "ticks increase: {ticks:?}");
+    let pubs: Vec<u64> = controls.iter().map(|c| c["publish_ns"].as_u64().unwrap()).collect();
+    let span_ticks = (ticks[ticks.len() - 1] - ticks[0]) as f64;
+    let period_s = (pubs[pubs.len() - 1] - pubs[0]) as f64 / 1e9 / span_ticks;
+    assert!((period_s - 0.5).abs() < 0.1, "tick period {period_s} s, configured 0.5 s");
+
+    // Equality with the runtime core on the same frame, speed and command.
+    let img = image::open(frames.join("frame_000.png")).unwrap().to_rgb8();
+    let mut p = Pipeline::load(&models_dir(), PipelineOptions { threads: Some(Threads(1)), geometry_lane: false }).unwrap();
+    let f = FrameView::new(img.as_raw(), 640, 360, 640 * 3, PixelFormat::Rgb8).unwrap();
+    let want = p.tick(&f, 5.0, Command::Left).unwrap().policy.control.unwrap();
+    for c in &controls {
+        // JSON floats are shortest round-trip representations: parsing back gives the same f32.
+        assert_eq!(c["steer"].as_f64().unwrap() as f32, want.steer, "{c}");
+        assert_eq!(c["throttle"].as_f64().unwrap() as f32, want.throttle);
+        assert_eq!(c["brake"].as_f64().unwrap() as f32, want.brake);
+        assert_eq!(c["pred_speed"].as_f64().unwrap() as f32, want.pred_speed);
+        assert_eq!(c["command"], "LEFT");
+        assert_eq!(c["untrained"], true);
+    }
+    // Every topic arrives, each stamped with tick and frame sequence.
+    for t in ["trajectory", "ego_motion", "health"] {
+        let m = listener.of_type(t);
+        assert!(!m.is_empty(), "no {t}");
+        assert!(m[m.len() - 1]["tick"].is_u64() && m[m.len() - 1]["schema"] == 1);
+    }
+}
+
+#[test]
+fn camera_killed_gives_failsafe_then_recovers_after_restart() {
+    let _g = serial();
+    let env = TestEnv::new("kill", 17462, &[("rate_hz", "2.0"), ("lane_every", "0"), ("max_frame_age_ms", "400")]);
+    let listener = env.listener();
+    let _daemon = env.spawn("daemon", &["run"]);
+    let mut camera = env.spawn("camera", &["camera", "--rate", "10", "--speed", "5"]);
+    listener.wait_for("policy controls", 40 * SEC, |m| m.iter().any(|(_, v)| is_policy_control(v)));
+    camera.kill();
+    let killed_at = listener.count();
+    listener.wait_for("camera_stale failsafe", 10 * SEC, |m| m[killed_at..].iter().any(|(_, v)| v["type"] == "control" && v["reason"] == "camera_stale"));
+    let _camera2 = env.spawn("camera2", &["camera", "--rate", "10", "--speed", "5", "--start-seq", "1000"]);
+    let stale_at = listener.count();
+    listener.wait_for("recovery", 20 * SEC, |m| m[stale_at..].iter().any(|(_, v)| is_policy_control(v)));
+    // No policy control was ever computed from a frame older than max_frame_age (plus one tick).
+    for c in listener.of_type("control").iter().filter(|c| is_policy_control(c)) {
+        let age_ms = (c["publish_ns"].as_u64().unwrap() - c["capture_ns"].as_u64().unwrap()) as f64 / 1e6;
+        assert!(age_ms < 400.0 + 500.0, "policy control from a {age_ms} ms old frame");
+    }
+    // Failsafe within one tick: between the last policy control on the old camera and the first
+    // camera_stale failsafe there is no gap of more than max_frame_age + 2 ticks.
+    let controls = listener.of_type("control");
+    let first_stale = controls.iter().position(|c| c["reason"] == "camera_stale").unwrap();
+    let last_ok = controls[..first_stale].iter().rposition(|c| is_policy_control(c)).unwrap();
+    let gap_ms = (controls[first_stale]["publish_ns"].as_u64().unwrap() - controls[last_ok]["capture_ns"].as_u64().unwrap()) as f64 / 1e6;
+    assert!(gap_ms <= 400.0 + 2.0 * 500.0 + 50.0, "failsafe came {gap_ms} ms after the last frame");
+}
+
+#[test]
+fn malformed_frames_are_counted_and_rejected_without_a_crash() {
+    let _g = serial();
+    let env = TestEnv::new("malformed", 17463, &[("rate_hz", "2.0"), ("lane_every", "0"), ("max_frame_age_ms", "1000")]);
+    let listener = env.listener();
+    let mut daemon = env.spawn("daemon", &["run"]);
+    listener.wait_for("daemon up", 40 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "health"));
+    for (i, fault) in ["bad-magic", "short-payload", "huge-dims", "bad-format"].iter().enumerate() {
+        let seq = (i * 100).to_string();
+        let mut cam = env.spawn(fault, &["camera", "--rate", "10", "--speed", "5", "--count", "40", "--start-seq", &seq,
+                                          "--fault", fault, "--fault-after", "10", "--fault-count", "8"]);
+        let start = listener.count();
+        listener.wait_for(&format!("{fault}: frame_malformed"), 30 * SEC,
+            |m| m[start..].iter().any(|(_, v)| v["type"] == "control" && v["reason"] == "frame_malformed"));
+        listener.wait_for(&format!("{fault}: recovery"), 30 * SEC, |m| {
+            let bad = m[start..].iter().rposition(|(_, v)| v["reason"] == "frame_malformed");
+            bad.is_some_and(|b| m[start + b..].iter().any(|(_, v)| is_policy_control(v)))
+        });
+        assert!(wait_exit(&mut cam, 20 * SEC).is_some());
+        assert!(daemon.alive(), "daemon died on {fault}: {}", daemon.log_text());
+    }
+    let h = listener.of_type("health");
+    assert!(h[h.len() - 1]["counters"]["malformed_frames"].as_u64().unwrap() >= 4);
+}
+
+#[test]
+fn stale_vehicle_state_gives_failsafe() {
+    let _g = serial();
+    let env = TestEnv::new("vehicle", 17464, &[("rate_hz", "2.0"), ("lane_every", "0"), ("max_state_age_ms", "500")]);
+    let listener = env.listener();
+    let _daemon = env.spawn("daemon", &["run"]);
+    let _camera = env.spawn("camera", &["camera", "--rate", "10"]); // frames only
+    listener.wait_for("vehicle_state_absent", 40 * SEC, |m| m.iter().any(|(_, v)| v["reason"] == "vehicle_state_absent"));
+    let key = format!("{}/vehicle_state", env.prefix);
+    for _ in 0..30 {
+        listener.session.put(&key, r#"{"speed_mps": 3.0, "command": "RIGHT"}"#).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(listener.of_type("control").iter().any(|c| is_policy_control(c) && c["command"] == "RIGHT"), "policy ran with the state");
+    let stopped = listener.count();
+    listener.wait_for("vehicle_state_stale", 10 * SEC, |m| m[stopped..].iter().any(|(_, v)| v["type"] == "control" && v["reason"] == "vehicle_state_stale"));
+}
+
+#[test]
+fn a_subscriber_that_never_reads_does_not_stall_the_loop() {
+    let _g = serial();
+    let env = TestEnv::new("slow", 17465, &[("rate_hz", "2.0"), ("lane_every", "0")]);
+    let listener = env.listener();
+    let _daemon = env.spawn("daemon", &["run"]);
+    // A subscriber (own process) whose callback blocks forever from the first message on.
+    let stuck_bin = ppgeo_bin().with_file_name("stuck-subscriber");
+    let log = std::fs::File::create(env.dir.join("stuck.log")).unwrap();
+    let _stuck = Proc {
+        child: std::process::Command::new(stuck_bin).arg(&env.endpoint).arg(format!("{}/*", env.prefix))
+            .stderr(log).spawn().unwrap(),
+        log: env.dir.join("stuck.log"),
+    };
+    let _camera = env.spawn("camera", &["camera", "--rate", "10", "--speed", "5"]);
+    listener.wait_for("first tick", 40 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "health"));
+    let t0 = listener.of_type("health").last().unwrap()["tick"].as_u64().unwrap();
+    std::thread::sleep(4 * SEC);
+    let t1 = listener.of_type("health").last().unwrap()["tick"].as_u64().unwrap();
+    assert!(t1 - t0 >= 6, "only {} ticks in 4 s at 2 Hz with a stuck subscriber", t1 - t0);
+}
+
+#[test]
+fn replay_twice_gives_identical_bytes() {
+    let _g = serial();
+    let env = TestEnv::new("replay", 17466, &[("lane_every", "2")]);
+    let frames = env.frame_dir();
+    let img = image::RgbImage::from_fn(1280, 720, |x, y| image::Rgb([(x / 5 % 256) as u8, (y / 3 % 256) as u8, 90]));
+    img.save(frames.join("frame_001.png")).unwrap();
+    std::fs::copy(frames.join("frame_000.png"), frames.join("frame_002.png")).unwrap();
+    let run = |out: &str| {
+        let o = env.dir.join(out);
+        let s = env.ppgeo(&["replay", "--frames", frames.to_str().unwrap(), "--out", o.to_str().unwrap()]).status().unwrap();
+        assert!(s.success());
+        read(&o)
+    };
+    let a = run("a.jsonl");
+    let b = run("b.jsonl");
+    assert_eq!(a, b, "replay is not byte-identical");
+    let text = String::from_utf8(a).unwrap();
+    assert_eq!(text.lines().filter(|l| l.contains(r#""type":"control""#)).count(), 3);
+    assert!(text.contains(r#""source":"PoseNet""#), "the lane ran in replay");
+}
+
+#[test]
+fn check_refuses_bad_config_and_corrupted_models() {
+    let _g = serial();
+    let env = TestEnv::new("check", 17467, &[]);
+    let out = env.ppgeo(&["check"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let bad = TestEnv::new("check-bad", 17468, &[("rate_hz", "-3.0")]);
+    let out = bad.ppgeo(&["check"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("loop.rate_hz"));
+    // A models folder whose encoder was altered after export: refused with the hash mismatch.
+    let m = env.dir.join("models");
+    std::fs::create_dir_all(&m).unwrap();
+    for e in std::fs::read_dir(models_dir()).unwrap() {
+        let e = e.unwrap();
+        if e.file_name() == "encoder.onnx" {
+            let mut bytes = std::fs::read(e.path()).unwrap();
+            let n = bytes.len();
+            bytes[n - 10] ^= 1;
+            std::fs::write(m.join("encoder.onnx"), bytes).unwrap();
+        } else {
+            std::os::unix::fs::symlink(e.path(), m.join(e.file_name())).unwrap();
+        }
+    }
+    let out = env.ppgeo(&["--models", m.to_str().unwrap(), "run", "--ticks", "1"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("encoder.onnx") && err.contains("sha256 mismatch"), "{err}");
+}
+
+#[test]
+fn sigterm_stops_cleanly_with_a_failsafe_control() {
+    let _g = serial();
+    let env = TestEnv::new("sigterm", 17469, &[("lane_every", "0")]);
+    let listener = env.listener();
+    let mut daemon = env.spawn("daemon", &["run"]);
+    listener.wait_for("a tick", 40 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "health"));
+    daemon.signal(libc::SIGTERM);
+    let status = wait_exit(&mut daemon, 10 * SEC).expect("daemon exits on SIGTERM");
+    assert!(status.success(), "{}", daemon.log_text());
+    listener.wait_for("shutdown control", 5 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "control" && v["reason"] == "shutdown"));
+}
