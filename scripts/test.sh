@@ -6,7 +6,7 @@ setup_python
 export PPGEO_TEST_MODELS="${PPGEO_TEST_MODELS:-$REPO/target-models/untrained}"
 export_untrained_if_missing "$PPGEO_TEST_MODELS"
 build_rust
-log "Rust tests"
+log "Rust tests (unit, parity, determinism, allocation, end-to-end over iceoryx2 + zenoh)"
 cargo test --release --workspace --locked
 log "Python tests"
 "$PY" -m pytest -q export/tests
