@@ -8,5 +8,6 @@ export_untrained_if_missing "$PPGEO_TEST_MODELS"
 build_rust
 log "Rust tests (unit, parity, determinism, allocation, end-to-end over iceoryx2 + zenoh)"
 cargo test --release --workspace --locked
-log "Python tests"
-"$PY" -m pytest -q export/tests
+log "Python tests (export; Python iceoryx2 camera + eclipse-zenoh subscriber against the daemon)"
+export PPGEO_BIN="$PPGEO"
+"$PY" -m pytest -q export/tests tests/python
