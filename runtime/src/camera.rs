@@ -101,6 +101,9 @@ pub struct CameraSubscriber {
 pub struct Drained {
     /// Samples received and released at once because a newer one followed in the same drain.
     pub superseded: u64,
+    /// Sequence numbers skipped between consecutive received samples: frames lost before they
+    /// reached this subscriber (a restarted camera starting lower is not a loss).
+    pub drops: u64,
 }
 
 impl CameraSubscriber {
@@ -113,11 +116,18 @@ impl CameraSubscriber {
     }
 
     /// Take every waiting sample, keep only the newest (replacing `held`), release the rest.
-    pub fn drain(&self, held: &mut Option<CameraSample>) -> Result<Drained, String> {
+    pub fn drain(&self, held: &mut Option<CameraSample>, last_seq: &mut Option<u64>) -> Result<Drained, String> {
         let mut d = Drained::default();
         loop {
             match self.subscriber.receive() {
                 Ok(Some(s)) => {
+                    let seq = s.user_header().sequence;
+                    if let Some(l) = *last_seq {
+                        if seq > l + 1 {
+                            d.drops += seq - l - 1;
+                        }
+                    }
+                    *last_seq = Some(seq);
                     if held.is_some() {
                         d.superseded += 1;
                     }

@@ -120,20 +120,17 @@ pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
 
         // Newest camera frame; older ones are released inside drain.
         let before = held.as_ref().map(|s| s.user_header().sequence);
-        match camera.drain(&mut held) {
-            Ok(d) => engine.counters.frames_superseded += d.superseded,
+        match camera.drain(&mut held, &mut last_seq) {
+            Ok(d) => {
+                engine.counters.frames_superseded += d.superseded;
+                engine.counters.frame_drops += d.drops;
+            }
             Err(e) => log::error!("{e}"),
         }
         if let Some(s) = &held {
             let h = *s.user_header();
             if Some(h.sequence) != before {
                 engine.counters.frames_received += 1;
-                if let Some(l) = last_seq {
-                    if h.sequence > l + 1 {
-                        engine.counters.frame_drops += h.sequence - l - 1;
-                    }
-                }
-                last_seq = Some(h.sequence);
                 held_valid = frame_from(&h, s.payload()).map(|_| ());
                 if held_valid.is_err() {
                     engine.counters.malformed_frames += 1;

@@ -141,9 +141,10 @@ fn record(config: &Config, out: &std::path::Path, count: u64, timeout: f64) -> R
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout);
     let mut n = 0;
     let mut last = None;
+    let mut last_seq = None;
     while n < count && std::time::Instant::now() < deadline && !ppgeo_runtime::daemon::stop_requested() {
         let mut held = None;
-        sub.drain(&mut held)?;
+        sub.drain(&mut held, &mut last_seq)?;
         if let Some(s) = held {
             if last != Some(s.user_header().sequence) {
                 last = Some(s.user_header().sequence);
