@@ -7,7 +7,6 @@ then write `manifest.json` and `golden/`.
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import os
 import platform
@@ -23,7 +22,7 @@ import torch
 from torch import nn
 
 from . import INPUT_HEIGHT, INPUT_WIDTH, preprocess
-from .checkpoints import Checkpoint, CheckpointError, load_strict
+from .checkpoints import Checkpoint, CheckpointError, load_strict, sha256_file
 from .depth import DepthNet
 from .encoders import ResnetEncoder
 from .policy import COMMANDS, CILRSHead, WaypointPlanner
@@ -369,14 +368,6 @@ def write_golden(out_dir: str, nets: list[Network], sessions: dict, frames: list
 
 
 # ---------------------------------------------------------------------------------------------
-
-def sha256_file(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
 
 def _io_spec(values) -> list[dict]:
     return [{"name": v.name, "shape": [int(d) for d in v.shape], "dtype": "f32"} for v in values]

@@ -99,7 +99,6 @@ pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
     let mut prev_input = vec![0.0f32; input_len];
     let mut have_prev = false;
     let mut held: Option<CameraSample> = None;
-    let mut held_valid: Result<(), crate::camera::HeaderError> = Ok(());
     let mut last_seq: Option<u64> = None;
     let mut buf: Buffer = [0; MAX_MESSAGE_BYTES];
     let start = monotonic_ns() + period;
@@ -127,24 +126,21 @@ pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
             }
             Err(e) => log::error!("{e}"),
         }
-        if let Some(s) = &held {
-            let h = *s.user_header();
-            if Some(h.sequence) != before {
-                engine.counters.frames_received += 1;
-                held_valid = frame_from(&h, s.payload()).map(|_| ());
-                if held_valid.is_err() {
-                    engine.counters.malformed_frames += 1;
-                }
-            }
+        if held.as_ref().map(|s| s.user_header().sequence) != before && held.is_some() {
+            engine.counters.frames_received += 1;
         }
         let frame = match &held {
             None => FrameInput::Absent,
-            Some(s) => match (&held_valid, frame_from(s.user_header(), s.payload())) {
-                (Err(e), _) => FrameInput::Malformed(*e),
-                (Ok(()), Err(e)) => FrameInput::Malformed(e),
-                (Ok(()), Ok(view)) => FrameInput::Frame { view, sequence: s.user_header().sequence, capture_ns: s.user_header().timestamp_ns },
+            Some(s) => match frame_from(s.user_header(), s.payload()) {
+                Err(e) => FrameInput::Malformed(e),
+                Ok(view) => FrameInput::Frame { view, sequence: s.user_header().sequence, capture_ns: s.user_header().timestamp_ns },
             },
         };
+        // A malformed sample is released right after its tick (below), so each one is seen once.
+        let malformed = matches!(frame, FrameInput::Malformed(_));
+        if malformed {
+            engine.counters.malformed_frames += 1;
+        }
         let vehicle_now = vehicle.lock().unwrap_or_else(|p| p.into_inner()).latest;
         if config.rate.lane_every > 0 {
             prev_input.copy_from_slice(engine.policy.image()); // last tick's input, for PoseNet
@@ -152,9 +148,8 @@ pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
         let mut msgs: TickMessages = engine.tick(tick, t_start, frame, vehicle_now, &clock);
         // A malformed frame is dropped at once: it is reported once, then the camera is absent
         // until a valid frame arrives.
-        if held_valid.is_err() {
+        if malformed {
             held = None;
-            held_valid = Ok(());
         }
 
         // Lane: hand over (prev, cur) without waiting; collect results of earlier hand-overs.
