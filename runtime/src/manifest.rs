@@ -97,7 +97,9 @@ impl Manifest {
             return Err(format!("schema {} is not supported (this runtime reads schema {SUPPORTED_SCHEMA})", m.schema));
         }
         let (r, c) = (&m.preprocessing.resize, &m.preprocessing.crop);
-        if r.width == 0 || r.height == 0 || c.left + c.width > r.width || c.top + c.height > r.height {
+        // u64: a hostile manifest must not wrap the sum past the check.
+        if r.width == 0 || r.height == 0 || c.left as u64 + c.width as u64 > r.width as u64
+            || c.top as u64 + c.height as u64 > r.height as u64 {
             return Err(format!("preprocessing: crop {}x{}+{}+{} does not fit the resize {}x{}",
                 c.width, c.height, c.left, c.top, r.width, r.height));
         }
@@ -113,7 +115,8 @@ impl Manifest {
                 if t.dtype != "f32" {
                     return Err(format!("files.{file}: tensor {} has dtype {}, only f32 is supported", t.name, t.dtype));
                 }
-                if t.shape.is_empty() || t.shape.iter().any(|&d| d == 0) || t.shape.iter().product::<usize>() > 1 << 26 {
+                if t.shape.is_empty() || t.shape.iter().any(|&d| d == 0)
+                    || t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).is_none_or(|n| n > 1 << 26) {
                     return Err(format!("files.{file}: tensor {} has an unusable shape {:?}", t.name, t.shape));
                 }
             }
