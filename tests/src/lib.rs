@@ -195,3 +195,68 @@ pub fn wait_exit(p: &mut Proc, timeout: Duration) -> Option<std::process::ExitSt
 pub fn read(path: &Path) -> Vec<u8> {
     std::fs::read(path).unwrap()
 }
+
+/// The per-tick safety contract, checked over every health message of a run: the reason the
+/// daemon gives follows from the ages it reports *in the same tick*, and the control of that tick
+/// is the failsafe exactly when health says FAILSAFE. So "failsafe within one tick" is asserted
+/// for every camera and vehicle-state fault, not sampled. Returns the number of ticks checked.
+pub fn assert_health_contract(listener: &Listener, max_frame_age_ms: f64, max_state_age_ms: f64) -> usize {
+    let controls: std::collections::HashMap<u64, serde_json::Value> = listener.of_type("control").into_iter()
+        .filter(|c| c["reason"] != "shutdown").map(|c| (c["tick"].as_u64().unwrap(), c)).collect();
+    let health = listener.of_type("health");
+    let near = |a: f64, b: f64| (a - b).abs() < 0.01; // ms; the daemon compares in ns
+    let mut checked = 0;
+    for h in health.iter().filter(|h| !matches!(h["reason"].as_str(), Some("shutdown" | "deadline_overrun"))) {
+        let reason = h["reason"].as_str().unwrap();
+        let frame_age = h["frame_age_ms"].as_f64();
+        let state_age = h["vehicle_state_age_ms"].as_f64();
+        let expected: Option<&[&str]> = match (frame_age, state_age) {
+            (None, _) => Some(&["camera_absent", "frame_malformed"]),
+            (Some(a), _) if near(a, max_frame_age_ms) => continue,
+            (Some(a), _) if a > max_frame_age_ms => Some(&["camera_stale"]),
+            (_, None) => Some(&["vehicle_state_absent"]),
+            (_, Some(a)) if near(a, max_state_age_ms) => continue,
+            (_, Some(a)) if a > max_state_age_ms => Some(&["vehicle_state_stale"]),
+            _ => None,
+        };
+        match expected {
+            Some(reasons) => {
+                assert!(reasons.contains(&reason) && h["state"] == "FAILSAFE", "tick contract broken: expected {reasons:?}, got {h}");
+            }
+            None => assert!(!reason.starts_with("camera_") && !reason.starts_with("vehicle_state"), "fresh inputs but {h}"),
+        }
+        if let Some(c) = controls.get(&h["tick"].as_u64().unwrap()) {
+            assert_eq!(c["failsafe"] == true, h["state"] == "FAILSAFE", "control and health disagree at tick: {c} / {h}");
+            if h["state"] == "FAILSAFE" {
+                assert_eq!(c["reason"], h["reason"], "control and health give different reasons: {c} / {h}");
+            }
+        }
+        checked += 1;
+    }
+    assert!(checked > 0, "no ticks to check");
+    checked
+}
+
+/// A models folder with the exported files, where `file` is a copy and the others are symlinks
+/// (so a test can corrupt that one file without touching the shared export).
+pub fn models_copy(dir: &Path, file: &str) -> PathBuf {
+    let m = dir.join("models");
+    std::fs::create_dir_all(&m).unwrap();
+    for e in std::fs::read_dir(models_dir()).unwrap() {
+        let e = e.unwrap();
+        if e.file_name() == file {
+            std::fs::copy(e.path(), m.join(file)).unwrap();
+        } else {
+            std::os::unix::fs::symlink(e.path(), m.join(e.file_name())).unwrap();
+        }
+    }
+    m
+}
+
+/// Flip one bit of a file near its end (inside the weights of an ONNX file).
+pub fn corrupt(path: &Path) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let n = bytes.len();
+    bytes[n - 10] ^= 1;
+    std::fs::write(path, bytes).unwrap();
+}

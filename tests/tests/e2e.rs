@@ -48,6 +48,7 @@ fn controls_arrive_at_the_rate_and_equal_the_runtime_core() {
         assert!(!m.is_empty(), "no {t}");
         assert!(m[m.len() - 1]["tick"].is_u64() && m[m.len() - 1]["schema"] == 1);
     }
+    assert_health_contract(&listener, 1000.0, 500.0);
 }
 
 #[test]
@@ -76,6 +77,69 @@ fn camera_killed_gives_failsafe_then_recovers_after_restart() {
     let last_ok = controls[..first_stale].iter().rposition(|c| is_policy_control(c)).unwrap();
     let gap_ms = (controls[first_stale]["publish_ns"].as_u64().unwrap() - controls[last_ok]["capture_ns"].as_u64().unwrap()) as f64 / 1e6;
     assert!(gap_ms <= 400.0 + 2.0 * 500.0 + 50.0, "failsafe came {gap_ms} ms after the last frame");
+    assert_health_contract(&listener, 400.0, 500.0);
+}
+
+#[test]
+fn stalled_camera_gives_camera_stale_within_one_tick() {
+    let _g = serial();
+    let env = TestEnv::new("stall", 17470, &[("rate_hz", "2.0"), ("lane_every", "0"), ("max_frame_age_ms", "400")]);
+    let listener = env.listener();
+    let _daemon = env.spawn("daemon", &["run"]);
+    listener.wait_for("daemon up", 40 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "health"));
+    // The camera process stays alive and keeps sending vehicle state, but stops sending frames.
+    let mut camera = env.spawn("camera", &["camera", "--rate", "10", "--speed", "5", "--stall-after", "30"]);
+    listener.wait_for("policy controls", 20 * SEC, |m| m.iter().any(|(_, v)| is_policy_control(v)));
+    listener.wait_for("camera_stale", 20 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "control" && v["reason"] == "camera_stale"));
+    assert!(camera.alive(), "the stalled camera must still be running");
+    assert_health_contract(&listener, 400.0, 500.0);
+}
+
+#[test]
+fn a_network_producing_nan_gives_failsafe_every_tick() {
+    let _g = serial();
+    let nan = std::env::var("PPGEO_TEST_NAN_MODELS")
+        .expect("PPGEO_TEST_NAN_MODELS: run bash scripts/test.sh (it makes the NaN models with tests/fixtures/nan_models.py)");
+    let env = TestEnv::new("nan", 17471, &[("rate_hz", "2.0"), ("lane_every", "0"), ("max_frame_age_ms", "1000"),
+                                           ("dir", &format!("{nan:?}"))]);
+    let listener = env.listener();
+    let mut daemon = env.spawn("daemon", &["run"]);
+    let _camera = env.spawn("camera", &["camera", "--rate", "10", "--speed", "5"]);
+    listener.wait_for("6 invalid-output ticks", 40 * SEC,
+        |m| m.iter().filter(|(_, v)| v["type"] == "control" && v["reason"] == "policy_output_invalid").count() >= 6);
+    // From the first tick with fresh inputs on, every tick is the failsafe with this reason.
+    let health = listener.of_type("health");
+    let first = health.iter().position(|h| h["reason"] == "policy_output_invalid").unwrap();
+    for h in &health[first..] {
+        assert_eq!(h["state"], "FAILSAFE", "{h}");
+        assert!(h["reason"] == "policy_output_invalid" || h["reason"] == "deadline_overrun", "{h}");
+        assert!(h["detail"].as_str().unwrap().contains("control"), "detail names the output: {h}");
+    }
+    assert!(listener.of_type("control").iter().all(|c| c["failsafe"] == true && c["brake"] == 1.0));
+    assert!(listener.of_type("trajectory").is_empty(), "no trajectory from a tick whose control is invalid");
+    assert!(daemon.alive());
+    assert_health_contract(&listener, 1000.0, 500.0);
+}
+
+#[test]
+fn a_model_corrupted_after_start_up_is_refused_on_restart() {
+    let _g = serial();
+    let env = TestEnv::new("corrupt-live", 17472, &[("rate_hz", "2.0"), ("lane_every", "0")]);
+    let models = models_copy(&env.dir, "encoder.onnx");
+    let m = models.to_str().unwrap();
+    let listener = env.listener();
+    let mut daemon = env.spawn("daemon", &["--models", m, "run"]);
+    listener.wait_for("a tick", 40 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "health"));
+    corrupt(&models.join("encoder.onnx"));
+    // The running daemon holds the verified model in memory and keeps its rate.
+    std::thread::sleep(2 * SEC);
+    assert!(daemon.alive());
+    daemon.signal(libc::SIGTERM);
+    assert!(wait_exit(&mut daemon, 10 * SEC).is_some_and(|s| s.success()));
+    let out = env.ppgeo(&["--models", m, "run"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("encoder.onnx") && err.contains("sha256 mismatch"), "{err}");
 }
 
 #[test]
@@ -85,7 +149,7 @@ fn malformed_frames_are_counted_and_rejected_without_a_crash() {
     let listener = env.listener();
     let mut daemon = env.spawn("daemon", &["run"]);
     listener.wait_for("daemon up", 40 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "health"));
-    for (i, fault) in ["bad-magic", "short-payload", "huge-dims", "bad-format"].iter().enumerate() {
+    for (i, fault) in ["bad-magic", "bad-version", "short-payload", "huge-dims", "bad-format"].iter().enumerate() {
         let seq = (i * 100).to_string();
         let mut cam = env.spawn(fault, &["camera", "--rate", "10", "--speed", "5", "--count", "40", "--start-seq", &seq,
                                           "--fault", fault, "--fault-after", "10", "--fault-count", "8"]);
@@ -100,7 +164,15 @@ fn malformed_frames_are_counted_and_rejected_without_a_crash() {
         assert!(daemon.alive(), "daemon died on {fault}: {}", daemon.log_text());
     }
     let h = listener.of_type("health");
-    assert!(h[h.len() - 1]["counters"]["malformed_frames"].as_u64().unwrap() >= 4);
+    assert!(h[h.len() - 1]["counters"]["malformed_frames"].as_u64().unwrap() >= 5, "one per fault kind at least (frames in between are superseded)");
+    // Each malformed frame is reported by the tick that received it: wherever the counter rises,
+    // that tick's health and control say frame_malformed.
+    for w in h.windows(2) {
+        if w[1]["counters"]["malformed_frames"].as_u64() > w[0]["counters"]["malformed_frames"].as_u64() {
+            assert_eq!(w[1]["reason"], "frame_malformed", "{}", w[1]);
+        }
+    }
+    assert_health_contract(&listener, 1000.0, 500.0);
 }
 
 #[test]
@@ -119,6 +191,7 @@ fn stale_vehicle_state_gives_failsafe() {
     assert!(listener.of_type("control").iter().any(|c| is_policy_control(c) && c["command"] == "RIGHT"), "policy ran with the state");
     let stopped = listener.count();
     listener.wait_for("vehicle_state_stale", 10 * SEC, |m| m[stopped..].iter().any(|(_, v)| v["type"] == "control" && v["reason"] == "vehicle_state_stale"));
+    assert_health_contract(&listener, 250.0, 500.0);
 }
 
 #[test]
@@ -141,6 +214,7 @@ fn a_subscriber_that_never_reads_does_not_stall_the_loop() {
     std::thread::sleep(4 * SEC);
     let t1 = listener.of_type("health").last().unwrap()["tick"].as_u64().unwrap();
     assert!(t1 - t0 >= 6, "only {} ticks in 4 s at 2 Hz with a stuck subscriber", t1 - t0);
+    assert_health_contract(&listener, 250.0, 500.0);
 }
 
 #[test]
@@ -171,24 +245,20 @@ fn check_refuses_bad_config_and_corrupted_models() {
     let env = TestEnv::new("check", 17467, &[]);
     let out = env.ppgeo(&["check"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let bad = TestEnv::new("check-bad", 17468, &[("rate_hz", "-3.0")]);
-    let out = bad.ppgeo(&["check"]).output().unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("loop.rate_hz"));
-    // A models folder whose encoder was altered after export: refused with the hash mismatch.
-    let m = env.dir.join("models");
-    std::fs::create_dir_all(&m).unwrap();
-    for e in std::fs::read_dir(models_dir()).unwrap() {
-        let e = e.unwrap();
-        if e.file_name() == "encoder.onnx" {
-            let mut bytes = std::fs::read(e.path()).unwrap();
-            let n = bytes.len();
-            bytes[n - 10] ^= 1;
-            std::fs::write(m.join("encoder.onnx"), bytes).unwrap();
-        } else {
-            std::os::unix::fs::symlink(e.path(), m.join(e.file_name())).unwrap();
-        }
+    // Invalid values: exit 2, and the error names the field.
+    for (key, value, field) in [("rate_hz", "-3.0", "loop.rate_hz"), ("threads", "0", "models.threads"),
+                                ("max_state_age_ms", "0", "vehicle.max_state_age_ms"), ("throttle", "0.5", "failsafe"),
+                                ("iceoryx_prefix", "\"a b\"", "camera.iceoryx_prefix"), ("listen", "[\"nowhere\"]", "zenoh.listen"),
+                                ("rate_hz", "\"fast\"", "rate_hz")] {
+        let bad = TestEnv::new("check-bad", 17468, &[(key, value)]);
+        let out = bad.ppgeo(&["check"]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{key} = {value}: {err}");
+        assert!(err.contains(field), "{key} = {value}: error does not name {field}: {err}");
     }
+    // A models folder whose encoder was altered after export: refused with the hash mismatch.
+    let m = models_copy(&env.dir, "encoder.onnx");
+    corrupt(&m.join("encoder.onnx"));
     let out = env.ppgeo(&["--models", m.to_str().unwrap(), "run", "--ticks", "1"]).output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
