@@ -9,6 +9,9 @@ Modules, one concept each:
   untrained    seeded random init with calibrated BatchNorm statistics
   preprocess   the camera-frame preprocessing the runtime must reproduce
   exporter     ONNX export, onnxruntime verification, manifest and golden fixtures
+  synthetic    a ray-cast textured box sequence with known K, depth and motion (issue 6)
+  photometric  monodepth2/PPGeo warp, SSIM, reprojection loss and auto-masking in torch
+  photometric_fixtures  reference/ fixtures for the Rust photometric check
   cli          `python -m ppgeo_export`
 """
 
