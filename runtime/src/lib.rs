@@ -9,6 +9,8 @@
 //! - [`geometry`]: PPGeo's pose conventions, intrinsics, depth, projection (nalgebra)
 //! - [`outputs`]: decoding raw outputs into checked plain data
 //! - [`pipeline`]: one tick, encoder + heads, and the PoseNet/DepthNet lane
+//! - [`photometric`]: PPGeo's warp and photometric error (SSIM + L1, auto-masking)
+//! - [`calibration`]: calib.toml, a camera's intrinsics, and their mapping to the network input
 //!
 //! The daemon around it:
 //! - [`config`]: TOML config, embedded default, validation naming the field
@@ -22,6 +24,7 @@
 //! - [`golden`]: the export step's golden fixtures, for parity tests and the bench
 
 pub mod bus;
+pub mod calibration;
 pub mod camera;
 pub mod clock;
 pub mod config;
@@ -34,6 +37,7 @@ pub mod messages;
 pub mod manifest;
 pub mod model;
 pub mod outputs;
+pub mod photometric;
 pub mod pipeline;
 pub mod preprocess;
 pub mod replay;

@@ -10,7 +10,8 @@ use crate::manifest::Manifest;
 use crate::model::{as_f32, InputTensor, Network, Threads};
 use crate::outputs::*;
 use crate::preprocess::{FrameView, Preprocessor};
-use crate::geometry::Intrinsics;
+use crate::geometry::{transformation_from_parameters, Intrinsics};
+use crate::photometric::{PhotometricCheck, PhotometricReport, Source};
 
 /// The encoder and the policy heads, run every tick.
 pub struct Policy {
@@ -102,7 +103,8 @@ impl Policy {
     }
 }
 
-/// PoseNet over [previous, current] and DepthNet over the current frame: the slower lane.
+/// PoseNet over [previous, current] and DepthNet over the current frame: the slower lane, with
+/// PPGeo's photometric check of their geometry every few runs.
 pub struct GeometryLane {
     pose: Network,
     depth: Network,
@@ -111,6 +113,16 @@ pub struct GeometryLane {
     width: u32,
     height: u32,
     ix: [usize; 5], // axisangle, translation, focal, offset, depth
+    depth_map: Vec<f32>,
+    check: Option<LaneCheck>,
+}
+
+/// The lane's photometric check: which K, how often, and its buffers.
+struct LaneCheck {
+    photometric: PhotometricCheck,
+    known_k: Option<Intrinsics>,
+    every: u32,
+    runs: u64,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -118,6 +130,9 @@ pub struct LaneOutput {
     pub motion: Result<EgoMotion, DecodeError>,
     pub intrinsics: Result<Intrinsics, DecodeError>,
     pub depth: Result<DepthSummary, DecodeError>,
+    /// The previous frame warped into the current one with this run's depth and motion (and the
+    /// known K, or PoseNet's): present on the runs the check is due and the outputs are valid.
+    pub photometric: Option<PhotometricReport>,
 }
 
 impl GeometryLane {
@@ -133,26 +148,62 @@ impl GeometryLane {
             image: InputTensor::zeros(&[1, 3, h, w]),
             width: m.input.width,
             height: m.input.height,
+            depth_map: vec![0.0; h * w],
+            check: None,
         })
+    }
+
+    /// Run the photometric check every `every` lane runs (0: never), with `known_k` (network
+    /// input pixels, e.g. from calib.toml) or else PoseNet's per-pair intrinsics.
+    pub fn with_photometric_check(mut self, every: u32, known_k: Option<Intrinsics>) -> Self {
+        self.check = (every > 0).then(|| LaneCheck {
+            photometric: PhotometricCheck::new(self.width as usize, self.height as usize), known_k, every, runs: 0,
+        });
+        self
+    }
+
+    /// PoseNet over [a, b] (preprocessed [1,3,H,W] inputs): motion and intrinsics.
+    pub fn pose(&mut self, a: &[f32], b: &[f32]) -> Result<(std::result::Result<EgoMotion, DecodeError>,
+                                                             std::result::Result<Intrinsics, DecodeError>)> {
+        let n = a.len();
+        {
+            let pair = self.pair.as_mut_slice();
+            pair[..n].copy_from_slice(a);
+            pair[n..].copy_from_slice(b);
+        }
+        let out = self.pose.run(tvec![self.pair.value()])?;
+        let f = |i: usize| as_f32("pose.onnx", &out[self.ix[i]]);
+        Ok((decode_motion(f(0)?, f(1)?, MotionSource::PoseNet), decode_intrinsics(f(2)?, f(3)?, self.width, self.height)))
+    }
+
+    /// DepthNet over `image`; the map (metres, H x W) stays readable in `depth_map`.
+    pub fn depth(&mut self, image: &[f32]) -> Result<std::result::Result<DepthSummary, DecodeError>> {
+        self.image.as_mut_slice().copy_from_slice(image);
+        let out = self.depth.run(tvec![self.image.value()])?;
+        let d = as_f32("depth.onnx", &out[self.ix[4]])?;
+        self.depth_map.copy_from_slice(d);
+        Ok(summarise_depth(d, self.width as usize, self.height as usize))
+    }
+
+    pub fn depth_map(&self) -> &[f32] {
+        &self.depth_map
     }
 
     /// `prev` and `cur` are preprocessed [1,3,H,W] inputs.
     pub fn run(&mut self, prev: &[f32], cur: &[f32]) -> Result<LaneOutput> {
-        let n = cur.len();
-        {
-            let pair = self.pair.as_mut_slice();
-            pair[..n].copy_from_slice(prev);
-            pair[n..].copy_from_slice(cur);
+        let (motion, intrinsics) = self.pose(prev, cur)?;
+        let depth = self.depth(cur)?;
+        let mut photometric = None;
+        if let (Some(c), Ok(m), Ok(_)) = (self.check.as_mut(), &motion, &depth) {
+            let k = c.known_k.or(intrinsics.ok());
+            if let (true, Some(k)) = (c.runs % c.every as u64 == 0, k) {
+                // PoseNet over [t-1, t] gives t-1 -> t; the warp needs t -> t-1 (monodepth2's invert).
+                let t = transformation_from_parameters(m.axisangle.into(), m.translation.into(), true);
+                photometric = Some(c.photometric.run(cur, &self.depth_map, &k, &[Source { image: prev, t_target_to_source: t }]));
+            }
+            c.runs += 1;
         }
-        self.image.as_mut_slice().copy_from_slice(cur);
-        let out = self.pose.run(tvec![self.pair.value()])?;
-        let f = |i: usize| as_f32("pose.onnx", &out[self.ix[i]]);
-        let motion = decode_motion(f(0)?, f(1)?, MotionSource::PoseNet);
-        let intrinsics = decode_intrinsics(f(2)?, f(3)?, self.width, self.height);
-        drop(out);
-        let out = self.depth.run(tvec![self.image.value()])?;
-        let depth = summarise_depth(as_f32("depth.onnx", &out[self.ix[4]])?, self.width as usize, self.height as usize);
-        Ok(LaneOutput { motion, intrinsics, depth })
+        Ok(LaneOutput { motion, intrinsics, depth, photometric })
     }
 }
 
