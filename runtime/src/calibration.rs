@@ -89,6 +89,13 @@ impl CameraIntrinsics {
         }
     }
 
+    /// The same camera at another image size (pixel centres scale, as in `to_network`).
+    pub fn at_resolution(&self, width: u32, height: u32) -> Self {
+        let (sx, sy) = (width as f32 / self.width as f32, height as f32 / self.height as f32);
+        CameraIntrinsics { width, height, fx: self.fx * sx, fy: self.fy * sy,
+                           cx: (self.cx + 0.5) * sx - 0.5, cy: (self.cy + 0.5) * sy - 0.5 }
+    }
+
     /// Network-input intrinsics back at a source resolution (the inverse of `to_network`).
     pub fn from_network(k: &Intrinsics, p: &Preprocessing, width: u32, height: u32) -> Self {
         let sx = p.resize.width as f32 / width as f32;
@@ -123,6 +130,9 @@ mod tests {
         assert_eq!((k.fx, k.fy, k.cx, k.cy), (250.0, 250.0, 159.5, 79.5));
         let back = CameraIntrinsics::from_network(&k, &ppgeo(), 1280, 720);
         assert_eq!(back, cam);
+        let half = cam.at_resolution(640, 360);
+        assert_eq!((half.fx, half.cx, half.cy), (500.0, 319.5, 179.5));
+        assert_eq!(half.to_network(&ppgeo()), k);
     }
 
     #[test]
