@@ -8,9 +8,14 @@ export_untrained_if_missing "$PPGEO_TEST_MODELS"
 # A copy of the models whose CILRS head outputs NaN, for the daemon's fault tests.
 export PPGEO_TEST_NAN_MODELS="$REPO/target-models/nan"
 "$PY" tests/fixtures/nan_models.py --models "$PPGEO_TEST_MODELS" --out "$PPGEO_TEST_NAN_MODELS" >/dev/null
+# The synthetic sequence with known K, depth and motion, and its torch photometric reference.
+export PPGEO_TEST_SYNTHETIC="$REPO/target-models/synthetic"
+"$PY" -m ppgeo_export.photometric_fixtures --out "$PPGEO_TEST_SYNTHETIC" >/dev/null
+# Fuzz targets (runtime/tests/fuzz.rs) run this long each.
+export PPGEO_FUZZ_SECS="${PPGEO_FUZZ_SECS:-60}"
 build_rust
 log "Rust tests (unit, parity, determinism, allocation, end-to-end over iceoryx2 + zenoh)"
 cargo test --release --workspace --locked
-log "Python tests (export; Python iceoryx2 camera + eclipse-zenoh subscriber against the daemon)"
+log "Python tests (export; Python peers, security and calibration against the daemon)"
 export PPGEO_BIN="$PPGEO"
 "$PY" -m pytest -q export/tests tests/python

@@ -2,6 +2,7 @@
 //! Exit status: 0 success, 1 runtime failure, 2 invalid arguments or config.
 
 mod bench;
+mod calib;
 mod camera_source;
 mod listen;
 
@@ -65,6 +66,9 @@ enum Cmd {
         #[arg(long, default_value = "LANE_FOLLOW", value_parser = parse_command)]
         command: NavCommand,
     },
+    /// Camera intrinsics from a recording (PoseNet's heads), and PPGeo's photometric check of them.
+    #[command(subcommand)]
+    Calib(calib::Cmd),
     /// Validate the config and the models (hashes, shapes, a warm-up run); non-zero exit on failure.
     Check,
     /// Per-network latency: tract (1 and 2 threads) against onnxruntime on the same files.
@@ -120,6 +124,7 @@ fn main() -> ExitCode {
         Cmd::Listen(args) => listen::run(&config, args),
         Cmd::Record { out, count, timeout } => record(&config, &out, count, timeout),
         Cmd::Replay { frames, recording, out, speed, command } => replay(&config, frames, recording, out, speed, command),
+        Cmd::Calib(cmd) => calib::run(&config, cmd),
         Cmd::Check => check(&config),
         Cmd::Bench(args) => bench::run(&config, args),
     };

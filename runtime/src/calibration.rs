@@ -76,6 +76,19 @@ impl CalibrationFile {
     }
 }
 
+/// The K the daemon's lane uses from `perception.calibration_file`, at the network input; None
+/// when the file is "" (PoseNet's per-pair estimate is used).
+pub fn known_k(calibration_file: &str, p: &Preprocessing) -> Result<Option<Intrinsics>, String> {
+    if calibration_file.is_empty() {
+        return Ok(None);
+    }
+    let c = CalibrationFile::load(Path::new(calibration_file)).map_err(|e| format!("perception.calibration_file: {e}"))?;
+    if c.estimate.as_ref().is_some_and(|e| e.untrained) {
+        log::warn!("{calibration_file} was estimated with UNTRAINED weights: its K is meaningless");
+    }
+    Ok(Some(c.camera.to_network(p)))
+}
+
 impl CameraIntrinsics {
     /// The same camera at the network input (after resize and crop).
     pub fn to_network(&self, p: &Preprocessing) -> Intrinsics {

@@ -14,6 +14,7 @@ pub struct Config {
     #[serde(rename = "loop")]
     pub rate: LoopConfig,
     pub zenoh: ZenohConfig,
+    pub perception: PerceptionConfig,
     pub failsafe: FailsafeConfig,
 }
 
@@ -56,6 +57,14 @@ pub struct ZenohConfig {
     pub listen: Vec<String>,
     pub connect: Vec<String>,
     pub config_file: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerceptionConfig {
+    pub calibration_file: String,
+    pub photometric_every: u32,
+    pub max_photometric_error: f32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
@@ -134,6 +143,13 @@ impl Config {
         if !(0..=99).contains(&r.realtime_priority) {
             return Err(("loop.realtime_priority", format!("{} is not in 0..=99", r.realtime_priority)));
         }
+        let p = &self.perception;
+        if !(p.max_photometric_error.is_finite() && p.max_photometric_error > 0.0 && p.max_photometric_error <= 1.0) {
+            return Err(("perception.max_photometric_error", format!("{} is not in (0, 1]", p.max_photometric_error)));
+        }
+        if p.photometric_every > 10_000 {
+            return Err(("perception.photometric_every", format!("{} is not in 0..=10000", p.photometric_every)));
+        }
         let f = &self.failsafe;
         if !(f.steer.is_finite() && (-1.0..=1.0).contains(&f.steer)) {
             return Err(("failsafe.steer", format!("{} is not in [-1, 1]", f.steer)));
@@ -184,6 +200,7 @@ mod tests {
             ("brake", "2.0", "failsafe.brake"),
             ("mode", "\"bogus\"", "zenoh.mode"),
             ("realtime_priority", "120", "loop.realtime_priority"),
+            ("max_photometric_error", "0.0", "perception.max_photometric_error"),
         ] {
             let err = Config::parse(&with(key, value), "test.toml").unwrap_err().to_string();
             assert!(err.contains(field), "{key}={value}: {err}");

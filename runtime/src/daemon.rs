@@ -52,7 +52,9 @@ pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
     let threads = Threads(config.models.threads);
     let policy = Policy::load(&manifest, threads).map_err(|e| e.to_string())?;
     let lane = if config.rate.lane_every > 0 {
-        Some(GeometryLane::load(&manifest, Threads(1)).map_err(|e| e.to_string())?)
+        let k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)?;
+        Some(GeometryLane::load(&manifest, Threads(1)).map_err(|e| e.to_string())?
+            .with_photometric_check(config.perception.photometric_every, k))
     } else {
         None
     };
@@ -155,6 +157,9 @@ pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
         // Lane: hand over (prev, cur) without waiting; collect results of earlier hand-overs.
         if let Ok(done) = done_rx.try_recv() {
             engine.counters.lane_runs += 1;
+            if let Ok(l) = &done.out {
+                engine.lane_result(l);
+            }
             match &done.out {
                 Ok(l) => match l.motion {
                     Ok(m) => {
@@ -227,7 +232,7 @@ pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
     bus::put(&outputs.control, encode(&control, &mut buf));
     let health = HealthMsg { kind: "health", schema: SCHEMA, stamp, state: HealthState::Failsafe, reason: Reason::Shutdown,
         detail: detail("daemon stopping"), frame_age_ms: None, vehicle_state_age_ms: None, counters: engine.counters,
-        latency: None, untrained: manifest.untrained };
+        latency: None, photometric: None, untrained: manifest.untrained };
     bus::put(&outputs.health, encode(&health, &mut buf));
     drop(lane_tx);
     if let Some(t) = lane_thread {

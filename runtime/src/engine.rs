@@ -6,6 +6,7 @@ use crate::camera::HeaderError;
 use crate::config::{Config, FailsafeConfig};
 use crate::messages::*;
 use crate::outputs::{Command, EgoMotion};
+use crate::photometric::PhotometricReport;
 use crate::pipeline::{LaneOutput, Policy};
 use crate::preprocess::{FrameView, Preprocessor};
 
@@ -44,6 +45,9 @@ pub struct Engine {
     max_frame_age_ns: u64,
     max_state_age_ns: u64,
     untrained: bool,
+    max_photometric_error: f32,
+    /// The lane's last photometric check: perception health until the next one.
+    photometric: Option<PhotometricReport>,
     pub counters: Counters,
 }
 
@@ -54,6 +58,8 @@ impl Engine {
             failsafe: config.failsafe,
             max_frame_age_ns: config.camera.max_frame_age_ms * 1_000_000,
             max_state_age_ns: config.vehicle.max_state_age_ms * 1_000_000,
+            max_photometric_error: config.perception.max_photometric_error,
+            photometric: None,
             counters: Counters::default(),
         }
     }
@@ -159,11 +165,19 @@ impl Engine {
         if control.failsafe {
             self.counters.failsafe_ticks += 1;
         }
+        if let (Some(p), HealthState::Ok) = (self.photometric, state) {
+            if p.reprojection > self.max_photometric_error {
+                state = HealthState::Degraded;
+                reason = Reason::PhotometricErrorHigh;
+                text = detail(format_args!("photometric error {:.3} > {:.3} (static-camera baseline {:.3})",
+                                           p.reprojection, self.max_photometric_error, p.identity));
+            }
+        }
         let health = HealthMsg {
             kind: "health", schema: SCHEMA, stamp, state, reason, detail: text,
             frame_age_ms: frame_age_ns.map(|a| a as f32 / 1e6),
             vehicle_state_age_ms: vehicle_age_ns.map(|a| a as f32 / 1e6),
-            counters: self.counters, latency: None, untrained: self.untrained,
+            counters: self.counters, latency: None, photometric: self.photometric, untrained: self.untrained,
         };
         TickMessages { control, trajectory, ego_motion, health, policy_ran, preprocess_ns, inference_ns }
     }
@@ -175,6 +189,14 @@ impl Engine {
             intrinsics: lane.and_then(|l| l.intrinsics.ok()),
             depth: lane.and_then(|l| l.depth.ok()),
             untrained: self.untrained,
+        }
+    }
+
+    /// Take in a lane result: its photometric check, when it ran, is the perception health from
+    /// the next tick on.
+    pub fn lane_result(&mut self, lane: &LaneOutput) {
+        if lane.photometric.is_some() {
+            self.photometric = lane.photometric;
         }
     }
 

@@ -37,6 +37,7 @@ pub enum Reason {
     TrajectoryInvalid,
     MotionInvalid,
     LaneOutputInvalid,
+    PhotometricErrorHigh,
     Shutdown,
 }
 
@@ -130,6 +131,8 @@ pub struct HealthMsg {
     pub counters: Counters,
     /// null in replay (logical time).
     pub latency: Option<Latency>,
+    /// The last photometric check of the lane's geometry (null before the first).
+    pub photometric: Option<crate::photometric::PhotometricReport>,
     pub untrained: bool,
 }
 

@@ -116,7 +116,12 @@ pub fn replay(config: &Config, frames: &[(CameraHeader, Vec<u8>)], speed_mps: f3
     let manifest = Manifest::load(models).map_err(|e| e.to_string())?;
     let threads = Threads(config.models.threads);
     let policy = Policy::load(&manifest, threads).map_err(|e| e.to_string())?;
-    let mut lane = if config.rate.lane_every > 0 { Some(GeometryLane::load(&manifest, threads).map_err(|e| e.to_string())?) } else { None };
+    let mut lane = if config.rate.lane_every > 0 {
+        let k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)?;
+        Some(GeometryLane::load(&manifest, threads).map_err(|e| e.to_string())?.with_photometric_check(config.perception.photometric_every, k))
+    } else {
+        None
+    };
     let pre = Preprocessor::new(&manifest.preprocessing);
     let mut prev = vec![0.0f32; pre.output_len()];
     let mut have_prev = false;
@@ -159,6 +164,7 @@ pub fn replay(config: &Config, frames: &[(CameraHeader, Vec<u8>)], speed_mps: f3
             if msgs.policy_ran && have_prev && tick as u64 % config.rate.lane_every as u64 == 0 {
                 engine.counters.lane_runs += 1;
                 let l = lane.run(&prev, engine.policy.image()).map_err(|e| e.to_string())?;
+                engine.lane_result(&l);
                 if let Ok(m) = l.motion {
                     line(encode(&engine.ego_msg(msgs.control.stamp, &m, Some(&l)), &mut buf), out)?;
                 }

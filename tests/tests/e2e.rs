@@ -277,3 +277,31 @@ fn sigterm_stops_cleanly_with_a_failsafe_control() {
     assert!(status.success(), "{}", daemon.log_text());
     listener.wait_for("shutdown control", 5 * SEC, |m| m.iter().any(|(_, v)| v["type"] == "control" && v["reason"] == "shutdown"));
 }
+
+#[test]
+fn photometric_check_with_a_known_k_becomes_perception_health() {
+    let _g = serial();
+    // A hand-written calib.toml for the synthetic camera (640x360), and a threshold any real
+    // error exceeds: health must turn DEGRADED with the reason, while controls stay the policy's.
+    let calib = std::env::temp_dir().join(format!("ppgeo-e2e-calib-{}.toml", std::process::id()));
+    std::fs::write(&calib, "[camera]\nwidth = 640\nheight = 360\nfx = 500.0\nfy = 500.0\ncx = 319.5\ncy = 179.5\n").unwrap();
+    let env = TestEnv::new("photometric", 17473, &[("rate_hz", "2.0"), ("lane_every", "1"), ("photometric_every", "1"),
+        ("max_photometric_error", "0.000001"), ("max_frame_age_ms", "1000"),
+        ("calibration_file", &format!("{:?}", calib.display().to_string()))]);
+    let listener = env.listener();
+    let _daemon = env.spawn("daemon", &["run"]);
+    let _camera = env.spawn("camera", &["camera", "--rate", "10", "--speed", "5"]);
+    listener.wait_for("photometric_error_high", 40 * SEC,
+        |m| m.iter().any(|(_, v)| v["type"] == "health" && v["reason"] == "photometric_error_high"));
+    let h = listener.of_type("health").into_iter().find(|h| h["reason"] == "photometric_error_high").unwrap();
+    assert_eq!(h["state"], "DEGRADED");
+    let p = &h["photometric"];
+    let (re, id) = (p["reprojection"].as_f64().unwrap(), p["identity"].as_f64().unwrap());
+    assert!(re > 0.0 && re <= 1.0 && id > 0.0 && id <= 1.0, "{p}");
+    assert!(h["detail"].as_str().unwrap().contains("photometric error"), "{h}");
+    // DEGRADED is not the failsafe: the policy still drives.
+    let c = listener.of_type("control").into_iter().find(|c| c["tick"] == h["tick"]).unwrap();
+    assert_eq!(c["failsafe"], false, "{c}");
+    assert_health_contract(&listener, 1000.0, 500.0);
+    let _ = std::fs::remove_file(&calib);
+}
