@@ -31,6 +31,13 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static A: Counting = Counting;
 
+/// The counter is process-wide: tests in this file run one at a time.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 fn count<R>(f: impl FnOnce() -> R) -> (usize, R) {
     let before = ALLOCS.load(Ordering::SeqCst);
     let r = f();
@@ -39,6 +46,7 @@ fn count<R>(f: impl FnOnce() -> R) -> (usize, R) {
 
 #[test]
 fn our_code_allocates_nothing_per_tick() {
+    let _one = serial();
     let dir = common::models_dir();
     let index = Index::load(&dir).unwrap();
     let m = Manifest::load(&dir).unwrap();
@@ -69,13 +77,72 @@ fn our_code_allocates_nothing_per_tick() {
     let (tick, _) = count(|| p.tick(&frame, 5.0, Command::LaneFollow).unwrap());
     let (tick2, _) = count(|| p.tick(&frame, 5.0, Command::LaneFollow).unwrap());
     assert_eq!(tick, tick2, "allocation count per tick is not steady");
-    let tract = tract_allocations(&dir, &frame);
+    let tract = tract_allocations(&dir, &frame, true);
     eprintln!("allocations per tick (policy + geometry lane): {tick}, of which tract: {tract}, ours: {}", tick - tract);
     assert_eq!(tick, tract, "our code allocated {} times in a tick", tick as isize - tract as isize);
 }
 
+/// The daemon's tick path: the engine's decision, and the encoding of every message it publishes
+/// into the fixed buffer. Only tract's own run allocations remain.
+#[test]
+fn the_daemons_tick_path_allocates_only_inside_tract() {
+    let _one = serial();
+    use ppgeo_runtime::config::Config;
+    use ppgeo_runtime::engine::{Engine, FrameInput, VehicleInput};
+    use ppgeo_runtime::messages::{encode, MAX_MESSAGE_BYTES};
+    use ppgeo_runtime::Policy;
+    let dir = common::models_dir();
+    let index = Index::load(&dir).unwrap();
+    let m = Manifest::load(&dir).unwrap();
+    let fx = &index.fixtures[0];
+    let rgb = index.read_frame(&fx.frame).unwrap();
+    let frame = || FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8).unwrap();
+    let config = Config::embedded_default();
+    let mut engine = Engine::new(&config, Preprocessor::new(&m.preprocessing), Policy::load(&m, Threads(1)).unwrap(), true);
+    let mut buf = [0u8; MAX_MESSAGE_BYTES];
+    let clock = || 0u64;
+    let mut tick = |engine: &mut Engine, i: u64| {
+        let input = FrameInput::Frame { view: frame(), sequence: i, capture_ns: 1_000 * i };
+        let vehicle = Some(VehicleInput { speed_mps: 5.0, command: Command::LaneFollow, received_ns: 1_000 * i });
+        let msgs = engine.tick(i, 1_000 * i, input, vehicle, &clock);
+        assert!(msgs.policy_ran && !msgs.control.failsafe);
+        let mut n = encode(&msgs.control, &mut buf).len();
+        n += msgs.trajectory.as_ref().map_or(0, |t| encode(t, &mut buf).len());
+        n += msgs.ego_motion.as_ref().map_or(0, |e| encode(e, &mut buf).len());
+        n + encode(&msgs.health, &mut buf).len()
+    };
+    for i in 0..3 {
+        tick(&mut engine, i);
+    }
+    let (total, bytes) = count(|| tick(&mut engine, 3));
+    assert!(bytes > 200);
+    let tract = tract_allocations(&dir, &frame(), false);
+    eprintln!("allocations per daemon tick (engine + encoding): {total}, of which tract: {tract}, ours: {}", total - tract);
+    assert_eq!(total, tract, "our tick path allocated {} times", total as isize - tract as isize);
+}
+
+/// The lane's photometric check: buffers made once, nothing allocated per run.
+#[test]
+fn the_photometric_check_allocates_nothing() {
+    let _one = serial();
+    use ppgeo_runtime::geometry::Intrinsics;
+    use ppgeo_runtime::photometric::{PhotometricCheck, Source};
+    let (w, h) = (320, 160);
+    let a: Vec<f32> = (0..3 * w * h).map(|i| (i % 251) as f32 / 251.0).collect();
+    let b: Vec<f32> = (0..3 * w * h).map(|i| (i % 241) as f32 / 241.0).collect();
+    let depth = vec![10.0f32; w * h];
+    let k = Intrinsics { fx: 200.0, fy: 200.0, cx: 160.0, cy: 80.0 };
+    let mut check = PhotometricCheck::new(w, h);
+    let t = nalgebra::Matrix4::new_translation(&nalgebra::Vector3::new(0.0, 0.0, -1.0));
+    let sources = [Source { image: &a, t_target_to_source: t }];
+    check.run(&b, &depth, &k, &sources);
+    let (n, r) = count(|| check.run(&b, &depth, &k, &sources));
+    assert!(r.identity > 0.0);
+    assert_eq!(n, 0, "the photometric check allocated {n} times");
+}
+
 /// tract's allocations for the same runs a tick makes, measured on bare networks.
-fn tract_allocations(dir: &std::path::Path, frame: &FrameView) -> usize {
+fn tract_allocations(dir: &std::path::Path, frame: &FrameView, lane: bool) -> usize {
     use ppgeo_runtime::model::InputTensor;
     use ppgeo_runtime::Network;
     use tract_onnx::prelude::tvec;
@@ -104,8 +171,10 @@ fn tract_allocations(dir: &std::path::Path, frame: &FrameView) -> usize {
             drop(nets[2].run(tvec![x.unwrap(), y.unwrap(), z.unwrap()]).unwrap());
             drop(nets[3].run(tvec![f]).unwrap());
             drop(nets[1].run(tvec![enc[fm].clone()]).unwrap());
-            drop(nets[4].run(tvec![pair.value()]).unwrap());
-            drop(nets[5].run(tvec![image.value()]).unwrap());
+            if lane {
+                drop(nets[4].run(tvec![pair.value()]).unwrap());
+                drop(nets[5].run(tvec![image.value()]).unwrap());
+            }
         });
         if round == 3 {
             total = n;

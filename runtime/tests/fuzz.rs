@@ -4,9 +4,10 @@
 //! Why proptest and not cargo-fuzz: cargo-fuzz needs a nightly toolchain, and the build machines
 //! (and CI) have only stable Rust. Each target draws inputs by mutating the seed corpus in
 //! runtime/fuzz/corpus/<target>/ (bit flips, byte overwrites, inserts, deletes, truncation,
-//! splices) plus structured values, and runs in batches until its time budget is spent:
-//! `PPGEO_FUZZ_SECS` seconds per target (default 3; CI sets 60). Batch k uses seed k, so a run is
-//! reproducible; a failure is shrunk by proptest and printed.
+//! splices, edge-case numbers) plus structured values, and runs in batches until its time budget
+//! is spent: `PPGEO_FUZZ_SECS` seconds per target (default 3; CI sets 60). Batch k uses seed k, so
+//! a run is reproducible; a failure is shrunk by proptest and printed. The embedded default config
+//! is always a seed too, so that corpus cannot fall behind the config format.
 //!
 //! Every target asserts "no panic" and, for accepted inputs, the invariants the rest of the
 //! runtime relies on.
@@ -205,7 +206,10 @@ fn fuzz_frame_header_and_payload() {
 
 #[test]
 fn fuzz_config_parser() {
-    fuzz("config", mutated(corpus("config")), |bytes| {
+    // The embedded default is always a seed, so the corpus cannot fall behind the config format.
+    let mut seeds = corpus("config");
+    seeds.push(ppgeo_runtime::config::DEFAULT_TOML.as_bytes().to_vec());
+    fuzz("config", mutated(seeds), |bytes| {
         let text = String::from_utf8_lossy(&bytes);
         match Config::parse(&text, "fuzz.toml") {
             Err(e) => prop_assert!(e.to_string().starts_with("fuzz.toml: "), "error does not name the source: {e}"),
