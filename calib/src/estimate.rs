@@ -3,7 +3,7 @@
 
 use ppgeo_runtime::calibration::{CalibrationFile, CameraIntrinsics, EstimateInfo, Spread};
 use ppgeo_runtime::camera::CameraHeader;
-use ppgeo_runtime::{GeometryLane, Manifest, Threads};
+use ppgeo_runtime::{Compute, GeometryLane, Manifest};
 
 use crate::progress::Progress;
 use crate::robust::robust_intrinsics;
@@ -11,7 +11,7 @@ use crate::robust::robust_intrinsics;
 pub struct EstimateOptions {
     /// Pair frame i with frame i + stride.
     pub stride: usize,
-    pub threads: Threads,
+    pub threads: Compute,
 }
 
 /// What the estimate found, with the per-pair values (source camera pixels) for reporting.

@@ -9,14 +9,14 @@ use ppgeo_runtime::calibration::CalibrationFile;
 use ppgeo_runtime::camera::CameraHeader;
 use ppgeo_runtime::geometry::{transformation_from_parameters, Intrinsics};
 use ppgeo_runtime::photometric::{PhotometricCheck, PhotometricReport, Source};
-use ppgeo_runtime::{GeometryLane, Manifest, Threads};
+use ppgeo_runtime::{Compute, GeometryLane, Manifest};
 
 use crate::progress::Progress;
 
 pub struct VerifyOptions<'a> {
     /// Check every n-th target frame.
     pub every: usize,
-    pub threads: Threads,
+    pub threads: Compute,
     /// Write verify_<t>.png (target | t-1 warped into t | error map) for the first target here.
     pub png_dir: Option<&'a Path>,
 }

@@ -8,7 +8,7 @@ use ppgeo_calib::verify::{verify, VerifyOptions};
 use ppgeo_runtime::calibration::CalibrationFile;
 use ppgeo_runtime::camera::CameraHeader;
 use ppgeo_runtime::config::Config;
-use ppgeo_runtime::{Manifest, Threads};
+use ppgeo_runtime::Manifest;
 
 #[derive(clap::Subcommand)]
 pub enum Cmd {
@@ -64,7 +64,7 @@ const UNTRAINED: &str = "UNTRAINED PoseNet/DepthNet weights (seeded random): the
 
 pub fn run(config: &Config, cmd: Cmd) -> Result<(), String> {
     let m = Manifest::load(Path::new(&config.models.dir)).map_err(|e| e.to_string())?;
-    let threads = Threads(config.models.threads);
+    let threads = config.compute(config.models.threads);
     match cmd {
         Cmd::Estimate { input, out, stride } => {
             let frames = load(&input)?;

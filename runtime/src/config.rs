@@ -3,6 +3,9 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::fastconv::ConvPath;
+use crate::model::{Compute, Threads};
+
 pub const DEFAULT_TOML: &str = include_str!("../../config/default.toml");
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -23,6 +26,7 @@ pub struct Config {
 pub struct ModelsConfig {
     pub dir: String,
     pub threads: usize,
+    pub conv: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -111,6 +115,9 @@ impl Config {
         if !(1..=64).contains(&self.models.threads) {
             return Err(("models.threads", format!("{} is not in 1..=64", self.models.threads)));
         }
+        if self.models.conv != "auto" && ConvPath::from_name(&self.models.conv).is_none() {
+            return Err(("models.conv", format!("{:?} is not one of auto, bf16, fp32, tract", self.models.conv)));
+        }
         if self.models.dir.is_empty() {
             return Err(("models.dir", "must not be empty".into()));
         }
@@ -166,6 +173,20 @@ impl Config {
         Ok(())
     }
 
+    /// The compute path for the networks: `models.conv` resolved for this CPU ("auto": the
+    /// fastest available path within the accuracy bound; a named path this CPU lacks falls back
+    /// to the next slower one, with a warning).
+    pub fn compute(&self, threads: usize) -> Compute {
+        let order = [ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract];
+        let want = ConvPath::from_name(&self.models.conv).unwrap_or(ConvPath::Bf16);
+        let start = order.iter().position(|&p| p == want).unwrap_or(0);
+        let conv = order[start..].iter().copied().find(|p| p.available()).unwrap_or(ConvPath::Tract);
+        if conv != want && self.models.conv != "auto" {
+            log::warn!("models.conv = {:?} is not available on this CPU: using {conv:?}", self.models.conv);
+        }
+        Compute { threads: Threads(threads), conv }
+    }
+
     pub fn period_ns(&self) -> u64 {
         (1e9 / self.rate.rate_hz).round() as u64
     }
@@ -201,6 +222,7 @@ mod tests {
             ("mode", "\"bogus\"", "zenoh.mode"),
             ("realtime_priority", "120", "loop.realtime_priority"),
             ("max_photometric_error", "0.0", "perception.max_photometric_error"),
+            ("conv", "\"int4\"", "models.conv"),
         ] {
             let err = Config::parse(&with(key, value), "test.toml").unwrap_err().to_string();
             assert!(err.contains(field), "{key}={value}: {err}");

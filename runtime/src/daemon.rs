@@ -13,7 +13,7 @@ use crate::engine::{Engine, FrameInput, TickMessages};
 use crate::messages::*;
 use crate::pipeline::{GeometryLane, LaneOutput, Policy};
 use crate::preprocess::Preprocessor;
-use crate::{Manifest, Threads};
+use crate::Manifest;
 
 static STOP: AtomicBool = AtomicBool::new(false);
 
@@ -49,11 +49,11 @@ struct LaneDone {
 pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
     let models = std::path::Path::new(&config.models.dir);
     let manifest = Manifest::load(models).map_err(|e| e.to_string())?;
-    let threads = Threads(config.models.threads);
+    let threads = config.compute(config.models.threads);
     let policy = Policy::load(&manifest, threads).map_err(|e| e.to_string())?;
     let lane = if config.rate.lane_every > 0 {
         let k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)?;
-        Some(GeometryLane::load(&manifest, Threads(1)).map_err(|e| e.to_string())?
+        Some(GeometryLane::load(&manifest, config.compute(1)).map_err(|e| e.to_string())?
             .with_photometric_check(config.perception.photometric_every, k))
     } else {
         None
@@ -94,8 +94,8 @@ pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
     for w in realtime_setup("policy", config.rate.policy_cpu, config.rate.realtime_priority) {
         log::warn!("{w}");
     }
-    log::info!("running at {} Hz: camera {:?} (prefix {}), outputs {}/*, lane every {} ticks",
-        config.rate.rate_hz, config.camera.service, config.camera.iceoryx_prefix, config.zenoh.prefix, config.rate.lane_every);
+    log::info!("running at {} Hz ({} thread(s), convolutions {:?}): camera {:?} (prefix {}), outputs {}/*, lane every {} ticks",
+        config.rate.rate_hz, threads.threads.0, threads.conv, config.camera.service, config.camera.iceoryx_prefix, config.zenoh.prefix, config.rate.lane_every);
 
     let period = config.period_ns();
     let mut prev_input = vec![0.0f32; input_len];

@@ -4,6 +4,7 @@
 //! Modules, one concept each:
 //! - [`manifest`]: `models/manifest.json` and hash-checked model files
 //! - [`model`]: one tract network with a reusable run state
+//! - [`fastconv`]: our lowering of convolutions onto tract-linalg's kernels (f32, AMX bf16)
 //! - [`preprocess`]: borrowed camera frame -> network input tensor
 //! - [`resize`]: PIL-exact antialiased bilinear resize with precomputed weights
 //! - [`geometry`]: PPGeo's pose conventions, intrinsics, depth, projection (nalgebra)
@@ -31,6 +32,7 @@ pub mod config;
 pub mod daemon;
 pub mod engine;
 pub mod error;
+pub mod fastconv;
 pub mod geometry;
 pub mod golden;
 pub mod messages;
@@ -45,7 +47,8 @@ pub mod resize;
 
 pub use error::{Error, FrameError, Result};
 pub use manifest::Manifest;
-pub use model::{Network, Threads};
+pub use fastconv::ConvPath;
+pub use model::{Compute, Network, Threads};
 pub use outputs::{Command, Control, DecodeError, EgoMotion, Trajectory};
 pub use pipeline::{GeometryLane, Pipeline, PipelineOptions, Policy, PolicyOutput, TickOutput};
 pub use preprocess::{FrameView, PixelFormat, Preprocessor};

@@ -6,6 +6,7 @@ use std::sync::Arc;
 use tract_onnx::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::fastconv::{lower_convolutions, ConvPath};
 use crate::manifest::Manifest;
 
 /// How many threads tract's matrix kernels may use. Results are bit-identical for any count:
@@ -24,6 +25,20 @@ impl Threads {
     }
 }
 
+/// How a network is computed: tract's threads, and how its convolutions are lowered.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Compute {
+    pub threads: Threads,
+    pub conv: ConvPath,
+}
+
+impl From<Threads> for Compute {
+    /// tract's own convolutions: the reference path.
+    fn from(threads: Threads) -> Self {
+        Compute { threads, conv: ConvPath::Tract }
+    }
+}
+
 pub struct Network {
     pub file: String,
     plan: Arc<TypedRunnableModel>,
@@ -35,7 +50,8 @@ pub struct Network {
 impl Network {
     /// Load `file` from the manifest's folder: verify its sha256, check its tensor names and
     /// shapes against the manifest, optimise, and make the run state.
-    pub fn load(manifest: &Manifest, file: &str, threads: Threads) -> Result<Self> {
+    pub fn load(manifest: &Manifest, file: &str, compute: impl Into<Compute>) -> Result<Self> {
+        let Compute { threads, conv } = compute.into();
         let entry = manifest.entry(file)?;
         let bytes = manifest.read_verified(file)?;
         let mut model = tract_onnx::onnx()
@@ -61,7 +77,12 @@ impl Network {
             model = model.with_input_fact(i, f32::fact(&spec.shape).into()).map_err(|e| Error::tract(file, e))?;
             input_names.push(name);
         }
-        let typed = model.into_optimized().map_err(|e| Error::tract(file, e))?;
+        let mut typed = model.into_typed().and_then(|m| m.into_decluttered()).map_err(|e| Error::tract(file, e))?;
+        let lowered = lower_convolutions(&mut typed, conv, threads.0).map_err(|e| Error::tract(file, e))?;
+        if conv != ConvPath::Tract && lowered == 0 {
+            log::debug!("{file}: no convolution lowered for {conv:?} (CPU without the kernels, or none eligible)");
+        }
+        let typed = typed.into_optimized().map_err(|e| Error::tract(file, e))?;
         let mut output_names = Vec::new();
         for (i, o) in typed.output_outlets().map_err(|e| Error::tract(file, e))?.iter().enumerate() {
             let name = typed.outlet_label(*o).map(str::to_owned).unwrap_or_else(|| typed.node(o.node).name.clone());

@@ -7,7 +7,8 @@ use tract_onnx::prelude::{tvec, TValue};
 
 use crate::error::Result;
 use crate::manifest::Manifest;
-use crate::model::{as_f32, InputTensor, Network, Threads};
+use crate::fastconv::ConvPath;
+use crate::model::{as_f32, Compute, InputTensor, Network, Threads};
 use crate::outputs::*;
 use crate::preprocess::{FrameView, Preprocessor};
 use crate::geometry::{transformation_from_parameters, Intrinsics};
@@ -44,7 +45,8 @@ pub struct PolicyOutput {
 }
 
 impl Policy {
-    pub fn load(m: &Manifest, threads: Threads) -> Result<Self> {
+    pub fn load(m: &Manifest, compute: impl Into<Compute>) -> Result<Self> {
+        let threads = compute.into();
         let encoder = Network::load(m, "encoder.onnx", threads)?;
         let motion = Network::load(m, "motion.onnx", threads)?;
         let cilrs = Network::load(m, "cilrs.onnx", threads)?;
@@ -136,7 +138,8 @@ pub struct LaneOutput {
 }
 
 impl GeometryLane {
-    pub fn load(m: &Manifest, threads: Threads) -> Result<Self> {
+    pub fn load(m: &Manifest, compute: impl Into<Compute>) -> Result<Self> {
+        let threads = compute.into();
         let pose = Network::load(m, "pose.onnx", threads)?;
         let depth = Network::load(m, "depth.onnx", threads)?;
         let (h, w) = (m.input.height as usize, m.input.width as usize);
@@ -210,6 +213,8 @@ impl GeometryLane {
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct PipelineOptions {
     pub threads: Option<Threads>,
+    /// How convolutions are computed (default: tract's own).
+    pub conv: ConvPath,
     /// Load PoseNet/DepthNet and run them on every tick that has a previous frame.
     pub geometry_lane: bool,
 }
@@ -233,7 +238,7 @@ pub struct Pipeline {
 impl Pipeline {
     pub fn load(models: &Path, opts: PipelineOptions) -> Result<Self> {
         let manifest = Manifest::load(models)?;
-        let threads = opts.threads.unwrap_or(Threads(1));
+        let threads = Compute { threads: opts.threads.unwrap_or(Threads(1)), conv: opts.conv };
         let policy = Policy::load(&manifest, threads)?;
         let lane = if opts.geometry_lane { Some(GeometryLane::load(&manifest, threads)?) } else { None };
         let preprocessor = Preprocessor::new(&manifest.preprocessing);

@@ -15,7 +15,7 @@ use crate::messages::*;
 use crate::outputs::Command;
 use crate::pipeline::{GeometryLane, Policy};
 use crate::preprocess::Preprocessor;
-use crate::{Manifest, Threads};
+use crate::Manifest;
 
 pub const REC_MAGIC: &[u8; 8] = b"PPGEOREC";
 
@@ -114,7 +114,7 @@ pub fn replay(config: &Config, frames: &[(CameraHeader, Vec<u8>)], speed_mps: f3
               out: &mut dyn Write) -> Result<u64, String> {
     let models = Path::new(&config.models.dir);
     let manifest = Manifest::load(models).map_err(|e| e.to_string())?;
-    let threads = Threads(config.models.threads);
+    let threads = config.compute(config.models.threads);
     let policy = Policy::load(&manifest, threads).map_err(|e| e.to_string())?;
     let mut lane = if config.rate.lane_every > 0 {
         let k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)?;

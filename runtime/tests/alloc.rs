@@ -5,25 +5,34 @@
 mod common;
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::cell::Cell;
 
 use ppgeo_runtime::golden::Index;
 use ppgeo_runtime::outputs::{decode_control, decode_motion, decode_trajectory, MotionSource};
 use ppgeo_runtime::{Command, FrameView, Manifest, Pipeline, PipelineOptions, PixelFormat, Preprocessor, Threads};
 
 struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    /// Per thread, so that the test harness (and other tests) allocating on their own threads
+    /// never show up in a measurement. Const-initialised: no allocation, no destructor.
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn bump() {
+    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        bump();
         System.alloc(l)
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         System.dealloc(p, l)
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        bump();
         System.realloc(p, l, n)
     }
 }
@@ -31,22 +40,15 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static A: Counting = Counting;
 
-/// The counter is process-wide: tests in this file run one at a time.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
-}
-
+/// Allocations made by this thread while `f` runs (every measured path runs single-threaded).
 fn count<R>(f: impl FnOnce() -> R) -> (usize, R) {
-    let before = ALLOCS.load(Ordering::SeqCst);
+    let before = ALLOCS.with(Cell::get);
     let r = f();
-    (ALLOCS.load(Ordering::SeqCst) - before, r)
+    (ALLOCS.with(Cell::get) - before, r)
 }
 
 #[test]
 fn our_code_allocates_nothing_per_tick() {
-    let _one = serial();
     let dir = common::models_dir();
     let index = Index::load(&dir).unwrap();
     let m = Manifest::load(&dir).unwrap();
@@ -70,7 +72,7 @@ fn our_code_allocates_nothing_per_tick() {
     assert_eq!(n, 0, "decoding allocated {n} times");
 
     // Whole tick vs tract's own runs: the difference is ours and must be zero.
-    let mut p = Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(1)), geometry_lane: true }).unwrap();
+    let mut p = Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(1)), geometry_lane: true, ..Default::default() }).unwrap();
     for _ in 0..3 {
         p.tick(&frame, 5.0, Command::LaneFollow).unwrap();
     }
@@ -86,7 +88,6 @@ fn our_code_allocates_nothing_per_tick() {
 /// into the fixed buffer. Only tract's own run allocations remain.
 #[test]
 fn the_daemons_tick_path_allocates_only_inside_tract() {
-    let _one = serial();
     use ppgeo_runtime::config::Config;
     use ppgeo_runtime::engine::{Engine, FrameInput, VehicleInput};
     use ppgeo_runtime::messages::{encode, MAX_MESSAGE_BYTES};
@@ -124,7 +125,6 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
 /// The lane's photometric check: buffers made once, nothing allocated per run.
 #[test]
 fn the_photometric_check_allocates_nothing() {
-    let _one = serial();
     use ppgeo_runtime::geometry::Intrinsics;
     use ppgeo_runtime::photometric::{PhotometricCheck, Source};
     let (w, h) = (320, 160);

@@ -1,14 +1,15 @@
-//! The same frame sequence through two fresh pipelines gives bit-identical outputs.
+//! The same frame sequence through two fresh pipelines gives bit-identical outputs, on every
+//! convolution path this CPU has, for 1 and 2 threads.
 
 mod common;
 
 use ppgeo_runtime::golden::Index;
-use ppgeo_runtime::{Command, FrameView, Pipeline, PipelineOptions, PixelFormat, Threads, TickOutput};
+use ppgeo_runtime::{Command, ConvPath, FrameView, Pipeline, PipelineOptions, PixelFormat, Threads, TickOutput};
 
-fn run(threads: usize) -> Vec<String> {
+fn run(threads: usize, conv: ConvPath) -> Vec<String> {
     let dir = common::models_dir();
     let index = Index::load(&dir).unwrap();
-    let mut p = Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(threads)), geometry_lane: true }).unwrap();
+    let mut p = Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(threads)), geometry_lane: true, conv }).unwrap();
     let mut out = vec![];
     for (i, fx) in index.fixtures.iter().enumerate() {
         let rgb = index.read_frame(&fx.frame).unwrap();
@@ -22,9 +23,14 @@ fn run(threads: usize) -> Vec<String> {
 
 #[test]
 fn two_runs_are_bit_identical_and_thread_count_does_not_matter() {
-    let a = run(1);
-    let b = run(1);
-    assert_eq!(a, b);
-    assert_eq!(a, run(2));
-    assert!(a[1].contains("lane: Some"), "the geometry lane ran from the second frame on");
+    for conv in [ConvPath::Tract, ConvPath::Fp32, ConvPath::Bf16] {
+        if !conv.available() {
+            eprintln!("{conv:?}: not available on this CPU, not tested here");
+            continue;
+        }
+        let a = run(1, conv);
+        assert_eq!(a, run(1, conv), "{conv:?}: two runs differ");
+        assert_eq!(a, run(2, conv), "{conv:?}: 1 and 2 threads differ");
+        assert!(a[1].contains("lane: Some"), "the geometry lane ran from the second frame on");
+    }
 }

@@ -5,7 +5,7 @@ mod common;
 
 use ppgeo_runtime::golden::{Index, TensorFile};
 use ppgeo_runtime::model::{as_f32, InputTensor};
-use ppgeo_runtime::{Command, FrameView, Manifest, Network, PixelFormat, Preprocessor, Threads};
+use ppgeo_runtime::{Command, Compute, ConvPath, FrameView, Manifest, Network, PixelFormat, Preprocessor, Threads};
 use std::collections::BTreeMap;
 use tract_onnx::prelude::{TVec, TValue};
 
@@ -20,7 +20,7 @@ fn from_file<'a>(index: &Index, name: &'a str, t: &TensorFile) -> In<'a> {
 }
 
 /// Runs `file` on named inputs and checks every output against the golden file.
-fn check_network(m: &Manifest, index: &Index, file: &str, threads: Threads, inputs: Vec<In>,
+fn check_network(m: &Manifest, index: &Index, file: &str, threads: Compute, inputs: Vec<In>,
                  outputs: &BTreeMap<String, TensorFile>) -> Vec<Vec<f32>> {
     let mut net = Network::load(m, file, threads).unwrap();
     let mut args: Vec<Option<TValue>> = vec![None; inputs.len()];
@@ -42,7 +42,7 @@ fn check_network(m: &Manifest, index: &Index, file: &str, threads: Threads, inpu
     all
 }
 
-fn run_all(threads: Threads) -> Vec<Vec<f32>> {
+fn run_all(threads: Compute) -> Vec<Vec<f32>> {
     let dir = common::models_dir();
     let m = Manifest::load(&dir).unwrap();
     let index = Index::load(&dir).unwrap();
@@ -75,9 +75,20 @@ fn run_all(threads: Threads) -> Vec<Vec<f32>> {
 
 #[test]
 fn tract_matches_onnxruntime_and_threads_agree_bitwise() {
-    let one = run_all(Threads(1));
-    let two = run_all(Threads(2));
+    let one = run_all(Threads(1).into());
+    let two = run_all(Threads(2).into());
     assert_eq!(one.len(), two.len());
+    for (a, b) in one.iter().zip(&two) {
+        assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "1 and 2 threads differ");
+    }
+}
+
+/// Our f32 convolutions are held to the same bound as tract's, and agree bitwise across threads.
+#[test]
+fn our_fp32_convolutions_match_onnxruntime_and_threads_agree_bitwise() {
+    assert!(ConvPath::Fp32.available(), "this test machine is expected to have AVX-512");
+    let one = run_all(Compute { threads: Threads(1), conv: ConvPath::Fp32 });
+    let two = run_all(Compute { threads: Threads(2), conv: ConvPath::Fp32 });
     for (a, b) in one.iter().zip(&two) {
         assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "1 and 2 threads differ");
     }

@@ -1,0 +1,523 @@
+//! Our lowering of the networks' 2-D convolutions onto tract-linalg's matrix kernels.
+//!
+//! Why: tract's own lowering leaves its fast kernels idle (single-threaded im2col into a generic
+//! packing; its AMX kernels cannot be fed by its im2col). Here, per convolution:
+//! - weights [O, I*KH*KW] are packed once at load with the chosen kernel's own A packer;
+//! - per run, the input is zero-padded once, and im2col is written *directly* into the kernel's
+//!   packed-B panel layout, in L2-sized chunks that the kernel consumes at once;
+//! - the kernel runs with bias and ReLU fused, storing straight into the NCHW output;
+//! - work is split over the configured threads by output columns (or rows, when there are few
+//!   columns). Each output element is one kernel dot product over the full K in a fixed order,
+//!   whatever the split, so results are bit-identical for any thread count.
+//!
+//! Precision: `Fp32` uses the AVX-512 f32 kernel (`avx512_mmm_f32_16x12`, the same arithmetic as
+//! tract's); `Bf16` rounds weights and im2col values to bf16 (round to nearest even) and
+//! accumulates in f32 on AMX (`avx512amx_mmm_f32_16x16`). tract stays the graph engine and
+//! loader: [`lower_convolutions`] is a model transform on its typed graph, and every
+//! convolution it cannot take (groups, dilation, asymmetric padding, another CPU) stays tract's.
+
+use std::fmt;
+use std::sync::{Arc, Barrier, Mutex};
+
+use tract_linalg::mmm::{AsInputValue, EagerPackedInput, FusedSpec, MMMInputFormat, MMMInputValue, MatMatMul, MmmDispatch,
+                        PackedExoticFact, ScratchSpace};
+use tract_linalg::pack::PackedFormat;
+use tract_linalg::BinOp;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
+use tract_onnx::tract_core::ops::math::Max;
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+/// Which arithmetic the lowered convolutions use.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConvPath {
+    /// tract's own lowering (the reference).
+    #[default]
+    Tract,
+    /// Ours, f32 AVX-512.
+    Fp32,
+    /// Ours, bf16 inputs and weights with f32 accumulation on AMX.
+    Bf16,
+}
+
+impl ConvPath {
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "tract" => Some(ConvPath::Tract),
+            "fp32" => Some(ConvPath::Fp32),
+            "bf16" => Some(ConvPath::Bf16),
+            _ => None,
+        }
+    }
+
+    /// Whether this CPU can run the path (tract's is always available).
+    pub fn available(self) -> bool {
+        match self {
+            ConvPath::Tract => true,
+            ConvPath::Fp32 => cpu_has_avx512() && kernel(F32_KERNEL).is_some(),
+            ConvPath::Bf16 => cpu_has_avx512() && std::arch::is_x86_feature_detected!("avx512bf16")
+                && tract_linalg::x86_64::amx_bf16::has_amx_bf16() && kernel(BF16_KERNEL).is_some(),
+        }
+    }
+}
+
+const F32_KERNEL: &str = "avx512_mmm_f32_16x12";
+const BF16_KERNEL: &str = "avx512amx_mmm_f32_16x16";
+/// Packed B per chunk and thread: stays in L2 (2 MB per core on the target Xeon) with the weights.
+const CHUNK_BYTES: usize = 256 * 1024;
+
+fn cpu_has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw")
+}
+
+fn kernel(name: &str) -> Option<Box<dyn MatMatMul>> {
+    MmmDispatch::native().runnable().iter().find(|k| k.name() == name).cloned()
+}
+
+/// Replace every convolution of `model` we can lower (NCHW, OIHW constant weights, one group, no
+/// dilation, square stride and symmetric padding) with [`FastConv`], fusing a following ReLU.
+/// Returns how many were replaced. `Tract`, or a CPU without the kernels, replaces none.
+pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize) -> TractResult<usize> {
+    if path == ConvPath::Tract || !path.available() {
+        return Ok(0);
+    }
+    let convs: Vec<usize> = model.nodes().iter().filter(|n| n.op_is::<Conv>()).map(|n| n.id).collect();
+    let mut replaced = 0;
+    for id in convs {
+        let node = model.node(id);
+        let conv = node.op_as::<Conv>().unwrap();
+        let Some(geometry) = geometry(model, node, conv)? else { continue };
+        let (Some(w), Some(b)) = (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
+        else { continue };
+        let (cout, cin) = (conv.output_channels(), conv.input_channels());
+        let b = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+        let bias = match b.len() {
+            n if n == cout => b,
+            1 => vec![b[0]; cout],
+            _ => continue,
+        };
+        // A following ReLU (tract: max with a constant 0) is fused when nothing else reads the conv.
+        let relu = relu_after(model, id)?;
+        let kernel = ConvKernel::new(w.try_as_plain_ram()?.as_slice::<f32>()?, &bias, cin, cout, geometry, relu.is_some(), path, threads)?;
+        let out_node = relu.unwrap_or(id);
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, node.inputs[0])?;
+        let name = format!("{}.ppgeo_conv", model.node(out_node).name);
+        let y = patch.wire_node(name, FastConv { kernel: Arc::new(kernel) }, &[x])?[0];
+        patch.shunt_outside(model, OutletId::new(out_node, 0), y)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    if replaced > 0 {
+        *model = std::mem::take(model).into_compact()?;
+    }
+    Ok(replaced)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct Geometry {
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    pad: usize,
+}
+
+impl Geometry {
+    fn out_hw(&self) -> (usize, usize) {
+        ((self.h + 2 * self.pad - self.kh) / self.stride + 1, (self.w + 2 * self.pad - self.kw) / self.stride + 1)
+    }
+}
+
+fn geometry(model: &TypedModel, node: &TypedNode, conv: &Conv) -> TractResult<Option<Geometry>> {
+    let p = &conv.pool_spec;
+    let ok = conv.group == 1 && conv.q_params.is_none() && conv.kernel_fmt == KernelFormat::OIHW
+        && p.data_format == DataFormat::NCHW && p.kernel_shape.len() == 2
+        && p.dilations.as_ref().is_none_or(|d| d.iter().all(|&x| x == 1));
+    let fact = model.outlet_fact(node.inputs[0])?;
+    let Some(shape) = fact.shape.as_concrete() else { return Ok(None) };
+    if !ok || fact.datum_type != f32::datum_type() || shape.len() != 4 || shape[0] != 1 || shape[1] != p.input_channels {
+        return Ok(None);
+    }
+    let strides = p.strides.clone().unwrap_or_else(|| tvec![1, 1]);
+    let pad = match &p.padding {
+        PaddingSpec::Valid => 0,
+        PaddingSpec::Explicit(a, b) | PaddingSpec::ExplicitOnnxPool(a, b, false) if a == b && a.len() == 2 && a[0] == a[1] => a[0],
+        _ => return Ok(None),
+    };
+    if strides[0] != strides[1] {
+        return Ok(None);
+    }
+    let g = Geometry { h: shape[2], w: shape[3], kh: p.kernel_shape[0], kw: p.kernel_shape[1], stride: strides[0], pad };
+    Ok((g.h + 2 * pad >= g.kh && g.w + 2 * pad >= g.kw).then_some(g))
+}
+
+/// The ReLU node right after conv `id`, if it is the conv's only consumer.
+fn relu_after(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
+    let succ = &model.node(id).outputs[0].successors;
+    if succ.len() != 1 || model.output_outlets()?.contains(&OutletId::new(id, 0)) {
+        return Ok(None);
+    }
+    let next = model.node(succ[0].node);
+    let is_max = next.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Max>());
+    if !is_max || next.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let other = next.inputs[1 - succ[0].slot];
+    let zero = model.outlet_fact(other)?.konst.as_ref()
+        .is_some_and(|k| k.len() == 1 && k.cast_to_scalar::<f32>().is_ok_and(|v| v == 0.0));
+    Ok(zero.then_some(next.id))
+}
+
+/// A window over packed panels (pointer + panel stride): lets a thread give the kernel panels
+/// i0..i1 of A or B without copying, and lets us write B's panels ourselves.
+#[derive(Clone, Debug, Hash, PartialEq, Eq)]
+struct PanelView {
+    base: usize,
+    panel_bytes: usize,
+    mn: usize,
+    fact: PackedExoticFact,
+}
+
+impl fmt::Display for PanelView {
+    fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        write!(f, "PanelView({} mn={})", self.fact, self.mn)
+    }
+}
+
+impl MMMInputValue for PanelView {
+    fn format(&self) -> &dyn MMMInputFormat {
+        &*self.fact.format
+    }
+    fn scratch_panel_buffer_layout(&self) -> Option<std::alloc::Layout> {
+        None
+    }
+    fn panel_bytes(&self, i: usize, _: Option<*mut u8>) -> TractResult<*const u8> {
+        Ok((self.base + i * self.panel_bytes) as *const u8)
+    }
+    fn mn(&self) -> usize {
+        self.mn
+    }
+    fn k(&self) -> usize {
+        self.fact.k
+    }
+    fn exotic_fact(&self) -> &dyn ExoticFact {
+        &self.fact
+    }
+    fn extract_at_mn_f16(&self, _: usize, _: &mut [f16]) -> TractResult<()> {
+        bail!("PanelView does not unpack")
+    }
+    fn extract_at_mn_f32(&self, _: usize, _: &mut [f32]) -> TractResult<()> {
+        bail!("PanelView does not unpack")
+    }
+}
+
+/// Per-run buffers, kept between runs (the shapes are fixed at load).
+struct Workspace {
+    packed_b: Blob,
+    padded: Vec<f32>,
+    /// Offset in the padded input of im2col row k's first element.
+    k_offsets: Vec<u32>,
+    scratch: Vec<Box<dyn ScratchSpace>>,
+}
+
+/// One lowered convolution: packed weights, kernel, geometry, workspace.
+pub struct ConvKernel {
+    cin: usize,
+    cout: usize,
+    g: Geometry,
+    relu: bool,
+    path: ConvPath,
+    threads: usize,
+    k: usize,
+    mmm: Box<dyn MatMatMul>,
+    packing: usize,
+    _a_packed: Box<dyn MMMInputValue>, // owns the packed weights that a_base points into
+    a_base: usize,
+    a_panel_bytes: usize,
+    a_fact: PackedExoticFact,
+    b_fact: PackedExoticFact,
+    b_panel_bytes: usize,
+    bias: Tensor,
+    zero: Tensor,
+    work: Mutex<Workspace>,
+}
+
+// SAFETY: the raw addresses point into `_a_packed`, owned and never mutated after load; the
+// mutable workspace is behind a mutex.
+unsafe impl Sync for ConvKernel {}
+unsafe impl Send for ConvKernel {}
+
+impl ConvKernel {
+    #[allow(clippy::too_many_arguments)]
+    fn new(w: &[f32], bias: &[f32], cin: usize, cout: usize, g: Geometry, relu: bool, path: ConvPath, threads: usize)
+           -> TractResult<Self> {
+        let k = cin * g.kh * g.kw;
+        ensure!(w.len() == cout * k, "conv weights: {} values for {cout}x{k}", w.len());
+        let (mmm, packing) = match path {
+            ConvPath::Fp32 => (kernel(F32_KERNEL).context("no f32 kernel")?, 0),
+            ConvPath::Bf16 => (kernel(BF16_KERNEL).context("no AMX bf16 kernel")?, 1),
+            ConvPath::Tract => bail!("tract's path has no ConvKernel"),
+        };
+        let (a_fmt, b_fmt) = &mmm.packings()[packing];
+        let a_packed = a_fmt.prepare_one(&tensor1(w).into_shape(&[cout, k])?, 1, 0)?;
+        let eager = a_packed.downcast_ref::<EagerPackedInput>().context("packed weights are not eager")?;
+        let (a_base, a_panel_bytes, a_fact) = (eager.packed.as_ptr() as usize, eager.panel_bytes, eager.fact.clone());
+        let b_panel_bytes = match path {
+            ConvPath::Fp32 => {
+                let pf = b_fmt.downcast_ref::<PackedFormat>().context("f32 B packing")?;
+                ensure!(pf.r == mmm.nr(), "B packing width");
+                pf.single_panel_len(k) * 4
+            }
+            // The AMX kernel reads whole 32-deep K tiles of B while its packer pads K only to a
+            // multiple of 2: pad to 32 with zeros so the last tile never reads the next panel.
+            _ => k.div_ceil(32) * 32 * mmm.nr() * 2,
+        };
+        let b_fact = PackedExoticFact { format: b_fmt.clone(), mn: 0.to_dim(), k };
+        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+        let k_offsets = (0..k).map(|i| {
+            let (c, r) = (i / (g.kh * g.kw), i % (g.kh * g.kw));
+            (c * hp * wp + (r / g.kw) * wp + r % g.kw) as u32
+        }).collect();
+        let threads = threads.max(1);
+        let scratch = (0..threads).map(|_| unsafe { mmm.allocate_scratch_space() }).collect();
+        let padded = if g.pad > 0 { vec![0.0; cin * hp * wp] } else { vec![] };
+        Ok(ConvKernel {
+            cin, cout, g, relu, path, threads, k, mmm, packing, _a_packed: a_packed, a_base, a_panel_bytes, a_fact, b_fact,
+            b_panel_bytes, bias: tensor1(bias), zero: tensor0(0f32),
+            work: Mutex::new(Workspace { packed_b: unsafe { Blob::new_for_size_and_align(0, 64) }, padded, k_offsets, scratch }),
+        })
+    }
+
+    /// `input`: [1, cin, h, w]. Returns [1, cout, ho, wo].
+    fn run(&self, input: &[f32]) -> TractResult<Tensor> {
+        let g = self.g;
+        ensure!(input.len() == self.cin * g.h * g.w, "conv input has {} values, expected {}", input.len(), self.cin * g.h * g.w);
+        let (ho, wo) = g.out_hw();
+        let n = ho * wo;
+        let mut guard = self.work.lock().unwrap_or_else(|p| p.into_inner());
+        let Workspace { packed_b, padded, k_offsets, scratch } = &mut *guard;
+        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+        let src: &[f32] = if g.pad == 0 {
+            input
+        } else {
+            // The border stays zero from allocation; only the interior is rewritten.
+            for c in 0..self.cin {
+                for y in 0..g.h {
+                    let d = c * hp * wp + (y + g.pad) * wp + g.pad;
+                    padded[d..d + g.w].copy_from_slice(&input[(c * g.h + y) * g.w..][..g.w]);
+                }
+            }
+            padded
+        };
+        let (mr, nr) = (self.mmm.mr(), self.mmm.nr());
+        let n_panels = n.div_ceil(nr);
+        let m_panels = self.cout.div_ceil(mr);
+        let t = self.threads.min(n_panels.max(m_panels)).max(1);
+        // Few column panels (the last ResNet stage): split the rows instead, over one shared B.
+        let split_m = t > 1 && n_panels < 4 * t && m_panels >= 2 * t;
+        let chunk = if split_m { n_panels } else { (CHUNK_BYTES / self.b_panel_bytes).max(1) };
+        let per_thread = chunk.min(n_panels) * self.b_panel_bytes;
+        let need = if split_m { per_thread } else { per_thread * t };
+        if packed_b.len() < need {
+            *packed_b = unsafe { Blob::new_for_size_and_align(need, 64) };
+        }
+        let ws_base = packed_b.as_mut_ptr() as usize;
+        let out = unsafe { Tensor::uninitialized::<f32>(&[self.cout, n])? };
+        let barrier = Barrier::new(t);
+        let k_offsets: &[u32] = k_offsets;
+        let scratch: Vec<Mutex<&mut Box<dyn ScratchSpace>>> = scratch.iter_mut().map(Mutex::new).collect();
+        let matmul = |ti: usize, m0: usize, m1: usize, n0: usize, n1: usize, b_base: usize| -> TractResult<()> {
+            let a = PanelView { base: self.a_base + (m0 / mr) * self.a_panel_bytes, panel_bytes: self.a_panel_bytes,
+                                mn: m1 - m0, fact: self.a_fact.clone() };
+            let b = PanelView { base: b_base, panel_bytes: self.b_panel_bytes, mn: n1 - n0, fact: self.b_fact.clone() };
+            // SAFETY: [m0, m1) x [n0, n1) lies inside `out` ([cout, n] row-major), and each thread
+            // writes a disjoint block of it.
+            unsafe {
+                let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
+                let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
+                let bias = TensorView::offsetting_unchecked(&self.bias, &[m0]);
+                let mut ops: TVec<FusedSpec> = tvec![
+                    FusedSpec::AddMatMul { a: AsInputValue::Borrowed(&a), b: AsInputValue::Borrowed(&b), packing: self.packing },
+                    FusedSpec::BinPerRow(bias, BinOp::Add),
+                ];
+                if self.relu {
+                    ops.push(FusedSpec::BinScalar(&self.zero, BinOp::Max));
+                }
+                ops.push(FusedSpec::Store(store));
+                let mut s = scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
+                self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut ***s, &ops)
+            }
+        };
+        let pack = |pa: usize, pb: usize, b_base: usize| {
+            for pi in pa..pb {
+                let dst = (b_base + (pi - pa) * self.b_panel_bytes) as *mut u8;
+                // SAFETY: dst has b_panel_bytes for this panel; src is the padded input whose
+                // offsets k_offsets/columns were computed for.
+                unsafe {
+                    match self.path {
+                        ConvPath::Bf16 => pack_panel_bf16(src, k_offsets, self.k, dst, pi, n, wo, wp, g.stride, nr),
+                        _ => pack_panel_f32(src, k_offsets, dst, pi, n, wo, wp, g.stride, nr),
+                    }
+                }
+            }
+        };
+        let work = |ti: usize| -> TractResult<()> {
+            let (p0, p1) = (n_panels * ti / t, n_panels * (ti + 1) / t);
+            if split_m {
+                pack(p0, p1, ws_base + p0 * self.b_panel_bytes);
+                barrier.wait();
+                let (q0, q1) = (m_panels * ti / t, m_panels * (ti + 1) / t);
+                matmul(ti, q0 * mr, (q1 * mr).min(self.cout), 0, n, ws_base)
+            } else {
+                let buf = ws_base + ti * per_thread;
+                let mut pa = p0;
+                while pa < p1 {
+                    let pb = (pa + chunk).min(p1);
+                    pack(pa, pb, buf);
+                    matmul(ti, 0, self.cout, pa * nr, (pb * nr).min(n), buf)?;
+                    pa = pb;
+                }
+                Ok(())
+            }
+        };
+        if t == 1 {
+            work(0)?;
+        } else {
+            std::thread::scope(|sc| -> TractResult<()> {
+                let work = &work;
+                let others: Vec<_> = (1..t).map(|ti| sc.spawn(move || work(ti))).collect();
+                let first = work(0);
+                for h in others {
+                    h.join().map_err(|_| format_err!("conv worker panicked"))??;
+                }
+                first
+            })?;
+        }
+        out.into_shape(&[1, self.cout, ho, wo])
+    }
+}
+
+/// Per-column source offsets of panel `pi` (columns past `n` repeat the last one: never stored).
+#[inline(always)]
+fn column_offsets(pi: usize, n: usize, wo: usize, wp: usize, stride: usize, nr: usize) -> ([i32; 16], bool, u16) {
+    let n0 = pi * nr;
+    let width = nr.min(n - n0);
+    let mut col = [0i32; 16];
+    for (j, c) in col.iter_mut().enumerate() {
+        let nn = n0 + j.min(width - 1);
+        *c = ((nn / wo) * stride * wp + (nn % wo) * stride) as i32;
+    }
+    let contiguous = width == nr && stride == 1 && n0 / wo == (n0 + nr - 1) / wo;
+    (col, contiguous, if nr >= 16 { 0xFFFF } else { ((1u32 << nr) - 1) as u16 })
+}
+
+/// f32 panel (PackedFormat f32, nr wide): for each k, nr consecutive columns.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn pack_panel_f32(src: &[f32], k_offsets: &[u32], dst: *mut u8, pi: usize, n: usize, wo: usize, wp: usize,
+                         stride: usize, nr: usize) {
+    use std::arch::x86_64::*;
+    let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
+    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
+    let dst = dst as *mut f32;
+    for (kk, &off) in k_offsets.iter().enumerate() {
+        let base = src.as_ptr().add(off as usize);
+        let v = if contiguous {
+            _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
+        } else {
+            _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
+        };
+        _mm512_mask_storeu_ps(dst.add(kk * nr), mask, v);
+    }
+}
+
+/// bf16 panel (PackedBf16K2(16)): per pair of k, 16 columns x (bf16 B[2kb, j], bf16 B[2kb+1, j]),
+/// K padded with zeros to a multiple of 32.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn pack_panel_bf16(src: &[f32], k_offsets: &[u32], k: usize, dst: *mut u8, pi: usize, n: usize, wo: usize,
+                          wp: usize, stride: usize, nr: usize) {
+    use std::arch::x86_64::*;
+    let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
+    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
+    let row = |kk: usize| -> __m512 {
+        if kk >= k {
+            return _mm512_setzero_ps();
+        }
+        let base = src.as_ptr().add(*k_offsets.get_unchecked(kk) as usize);
+        if contiguous {
+            _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
+        } else {
+            _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
+        }
+    };
+    let mut idx = [0i16; 32];
+    for j in 0..16 {
+        idx[2 * j] = j as i16;
+        idx[2 * j + 1] = 16 + j as i16;
+    }
+    let vidx = _mm512_loadu_si512(idx.as_ptr() as *const _);
+    let dst = dst as *mut __m512i;
+    for kb in 0..k.div_ceil(32) * 16 {
+        // Low 16 bf16 = row 2kb, high 16 = row 2kb+1 (round to nearest even), then interleave.
+        let cv: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(row(2 * kb + 1), row(2 * kb)));
+        _mm512_storeu_si512(dst.add(kb) as *mut _, _mm512_permutexvar_epi16(vidx, cv));
+    }
+}
+
+/// The tract op standing in for a lowered convolution (+ ReLU).
+#[derive(Clone)]
+pub struct FastConv {
+    kernel: Arc<ConvKernel>,
+}
+
+impl fmt::Debug for FastConv {
+    fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        let k = &self.kernel;
+        write!(f, "FastConv({:?}, {}->{} {}x{}/{} pad {}{})", k.path, k.cin, k.cout, k.g.kh, k.g.kw, k.g.stride, k.g.pad,
+               if k.relu { " +relu" } else { "" })
+    }
+}
+
+impl PartialEq for FastConv {
+    fn eq(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.kernel, &other.kernel)
+    }
+}
+
+impl Eq for FastConv {}
+
+impl Op for FastConv {
+    fn name(&self) -> StaticName {
+        "PpgeoConv".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("{self:?}")])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for FastConv {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let out = self.kernel.run(inputs[0].try_as_plain_ram()?.as_slice::<f32>()?)?;
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for FastConv {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let (ho, wo) = self.kernel.g.out_hw();
+        Ok(tvec!(f32::fact([1, self.kernel.cout, ho, wo])))
+    }
+
+    as_op!();
+}
