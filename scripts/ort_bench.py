@@ -35,6 +35,8 @@ def session(path, threads):
     o.intra_op_num_threads = threads
     o.inter_op_num_threads = 1
     o.log_severity_level = 3
+    # Several sessions run back to back (the policy tick): spinning pools would fight for the cores.
+    o.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(path, o, providers=["CPUExecutionProvider"])
 
 

@@ -71,7 +71,7 @@ enum Cmd {
     Calib(calib::Cmd),
     /// Validate the config and the models (hashes, shapes, a warm-up run); non-zero exit on failure.
     Check,
-    /// Per-network latency: tract (1 and 2 threads) against onnxruntime on the same files.
+    /// Benchmark: tract vs onnxruntime per network, live end-to-end latency per stage, soak; report in --out.
     Bench(bench::Args),
 }
 

@@ -118,6 +118,7 @@ impl CameraSubscriber {
     /// Take every waiting sample, keep only the newest (replacing `held`), release the rest.
     pub fn drain(&self, held: &mut Option<CameraSample>, last_seq: &mut Option<u64>) -> Result<Drained, String> {
         let mut d = Drained::default();
+        let mut received = false; // the held sample is this drain's (not the previous tick's)
         loop {
             match self.subscriber.receive() {
                 Ok(Some(s)) => {
@@ -128,9 +129,10 @@ impl CameraSubscriber {
                         }
                     }
                     *last_seq = Some(seq);
-                    if held.is_some() {
+                    if held.is_some() && received {
                         d.superseded += 1;
                     }
+                    received = true;
                     *held = None; // release the older one before holding the next
                     *held = Some(s);
                 }

@@ -1,0 +1,181 @@
+//! `ppgeo bench`: one run that measures, on this machine, (1) per-network latency of tract against
+//! onnxruntime on the same files, (2) the end-to-end latency of a live daemon over iceoryx2 and
+//! zenoh split per stage, plus the bare iceoryx2 hand-off in-process, and (3) a soak at the
+//! configured rate (deadline misses, drops, missing messages, memory growth). Tables on stdout;
+//! report.json, report.md and two SVG plots in --out. This file owns the arguments, the order of
+//! the parts, the verdicts and the exit status. docs/performance.md explains every figure.
+
+mod e2e;
+mod handoff;
+mod live;
+mod networks;
+mod report;
+mod svg;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use ppgeo_runtime::config::Config;
+use ppgeo_runtime::Manifest;
+use serde_json::{json, Value};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Timed runs per network and thread count, after 3 warm-up runs [default: 20, 10 with --short].
+    #[arg(long)]
+    runs: Option<usize>,
+    /// Soak length in seconds at the configured rate [default: 600, 60 with --short].
+    #[arg(long)]
+    soak_secs: Option<u64>,
+    /// A quick run (60 s soak, 10 network runs) that finishes in under 5 minutes.
+    #[arg(long)]
+    short: bool,
+    /// Also exit 1 when the soak had a deadline miss or the daemon's private memory (RssAnon) grew
+    /// by 1 MiB or more.
+    #[arg(long)]
+    check: bool,
+    /// Image folder for the camera of the live run (default: a synthetic 1280x720 pattern).
+    #[arg(long)]
+    frames: Option<PathBuf>,
+    /// zenoh TCP port (127.0.0.1) of the bench's own daemon.
+    #[arg(long, default_value_t = 7460)]
+    port: u16,
+    /// Report folder: report.json, report.md, latency_hist.svg, tick_latency.svg.
+    #[arg(long, default_value = "bench-report")]
+    out: PathBuf,
+    /// Python with onnxruntime (default: $PPGEO_VENV/bin/python or .venv/bin/python).
+    #[arg(long)]
+    python: Option<PathBuf>,
+}
+
+const HANDOFF_FRAMES: u64 = 400;
+/// iceoryx2 prefix of the bench's services (their names carry the bench's pid). One fixed prefix,
+/// so that iceoryx2 reclaims what an interrupted run left behind.
+const ICEORYX_PREFIX: &str = "ppgeo_bench_";
+const RSS_LIMIT_KIB: i64 = 1024;
+
+pub struct Stats {
+    pub n: usize,
+    pub median: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// Median, p99 (nearest rank) and max of the finite values in `v`; None when there are none.
+pub fn stats(v: &[f64]) -> Option<Stats> {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    s.sort_by(f64::total_cmp);
+    let at = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
+    (!s.is_empty()).then(|| Stats { n: s.len(), median: s[s.len() / 2], p99: at(0.99), max: s[s.len() - 1] })
+}
+
+pub fn stats_json(v: &[f64]) -> Value {
+    match stats(v) {
+        Some(s) => json!({"n": s.n, "median": s.median, "p99": s.p99, "max": s.max}),
+        None => json!({"n": 0}),
+    }
+}
+
+fn python(args: &Args) -> PathBuf {
+    args.python.clone()
+        .or_else(|| std::env::var_os("PPGEO_VENV").map(|v| PathBuf::from(v).join("bin/python")))
+        .unwrap_or_else(|| PathBuf::from(".venv/bin/python"))
+}
+
+struct Verdict {
+    name: &'static str,
+    pass: bool,
+    figure: String,
+}
+
+fn verdicts(s: &e2e::Soak) -> Vec<Verdict> {
+    // Private memory: VmRSS also counts the camera's shared-memory pages as the daemon first
+    // touches them (a bounded step after a stall), which is not a leak.
+    let growth = s.growth_kib(|r| r.anon);
+    vec![
+        Verdict { name: "deadline misses", pass: s.ticks > 0 && s.deadline_misses() == 0,
+                  figure: format!("{} in {} ticks", s.deadline_misses(), s.ticks) },
+        Verdict { name: "private memory growth (RssAnon)", pass: growth.is_some_and(|g| g < RSS_LIMIT_KIB),
+                  figure: growth.map_or("no memory sample after the warm-up".into(), |g| format!("{g} KiB (limit < {RSS_LIMIT_KIB} KiB)")) },
+    ]
+}
+
+pub fn run(config: &Config, args: Args) -> Result<(), String> {
+    let began = Instant::now();
+    let runs = args.runs.unwrap_or(if args.short { 10 } else { 20 });
+    let soak_secs = args.soak_secs.unwrap_or(if args.short { 60 } else { 600 });
+    let models = Path::new(&config.models.dir);
+    let manifest = Manifest::load(models).map_err(|e| e.to_string())?;
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    let machine = report::machine();
+    let r = &config.rate;
+    let heading = format!("ppgeo bench: {} ({} CPUs, kernel {}), models {}{}; {} Hz, lane every {} ticks, {} policy thread(s), conv {}",
+        machine["cpu"].as_str().unwrap_or(""), machine["nproc"], machine["kernel"].as_str().unwrap_or(""), models.display(),
+        if manifest.untrained { " (UNTRAINED weights)" } else { "" }, r.rate_hz, r.lane_every, config.models.threads,
+        networks::conv_name(config.compute(1).conv));
+    println!("{heading}");
+
+    log::info!("part 1: per-network latency, onnxruntime then tract ({runs} timed runs each)");
+    let nets = networks::measure(config, &manifest, models, runs, &python(&args))?;
+    let net_table = networks::table(&nets, runs);
+    print!("{}", net_table.text());
+
+    log::info!("part 2: iceoryx2 hand-off in-process ({HANDOFF_FRAMES} frames)");
+    let handoff = handoff::measure(HANDOFF_FRAMES)?;
+    log::info!("parts 2 and 3: live daemon and camera, {soak_secs} s soak at {} Hz", r.rate_hz);
+    let live = live::run(config, &live::Options { port: args.port, frames: args.frames.clone(), soak_secs })?;
+    let split = e2e::split(&live);
+    let soak = e2e::soak(&live, config.period_ns() as f64 / 1e6, soak_secs);
+    let tables = [net_table, e2e::split_table(&split), handoff::table(&handoff), e2e::soak_table(&soak)];
+    tables[1..].iter().for_each(|t| print!("{}", t.text()));
+
+    let mut problems = live.problems.clone();
+    if soak.ticks == 0 {
+        problems.push("no ticks arrived from the daemon during the soak".into());
+    }
+    let verdicts = verdicts(&soak);
+    let verdict_lines: Vec<String> = verdicts.iter()
+        .map(|v| format!("{} {}: {}", if v.pass { "PASS" } else { "FAIL" }, v.name, v.figure)).collect();
+    println!();
+    verdict_lines.iter().for_each(|l| println!("{l}"));
+    if !args.check {
+        println!("(without --check these verdicts do not change the exit status)");
+    }
+    problems.iter().for_each(|p| println!("PROBLEM {p}"));
+
+    let wall_s = began.elapsed().as_secs_f64();
+    let doc = json!({
+        "machine": machine,
+        "models": {"dir": models.display().to_string(), "untrained": manifest.untrained},
+        "config": {"rate_hz": r.rate_hz, "lane_every": r.lane_every, "threads": config.models.threads,
+                   "conv": config.models.conv, "conv_resolved": networks::conv_name(config.compute(1).conv)},
+        "networks": networks::json(&nets, runs),
+        "end_to_end_ms": e2e::split_json(&split),
+        "iceoryx2_handoff_in_process": handoff::json(&handoff),
+        "soak": e2e::soak_json(&soak, &live),
+        "verdicts": verdicts.iter().map(|v| json!({"name": v.name, "pass": v.pass, "figure": v.figure})).collect::<Vec<_>>(),
+        "check": args.check,
+        "problems": problems,
+        "wall_s": wall_s,
+    });
+    let mut md = format!("# ppgeo bench report\n\n{heading}\n\n");
+    tables.iter().for_each(|t| md += &t.markdown());
+    md += &format!("### Verdicts\n\n{}\n", verdict_lines.iter().chain(problems.iter()).map(|l| format!("- {l}\n")).collect::<String>());
+    md += "\n![latency histogram](latency_hist.svg)\n\n![tick latency over the soak](tick_latency.svg)\n";
+    report::write(&args.out, &[
+        ("report.json", serde_json::to_string_pretty(&doc).expect("JSON values serialise") + "\n"),
+        ("report.md", md),
+        ("latency_hist.svg", e2e::latency_hist(&split)),
+        ("tick_latency.svg", e2e::tick_latency(&live, config.period_ns() as f64 / 1e6)),
+    ])?;
+    log::info!("report in {} ({wall_s:.0} s)", args.out.display());
+
+    if !problems.is_empty() {
+        return Err(problems.join("; "));
+    }
+    let failed: Vec<&str> = verdicts.iter().filter(|v| !v.pass).map(|v| v.name).collect();
+    if args.check && !failed.is_empty() {
+        return Err(format!("--check failed: {}", failed.join(", ")));
+    }
+    Ok(())
+}
