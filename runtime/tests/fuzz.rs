@@ -191,7 +191,8 @@ fn fuzz_frame_header_and_payload() {
                 }
                 let mut p = pre.borrow_mut();
                 let p = p.get_or_insert_with(|| {
-                    let m = Manifest::parse(&String::from_utf8(corpus("manifest")[0].clone()).unwrap()).unwrap();
+                    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/manifest/untrained.json");
+                    let m = Manifest::parse(&std::fs::read_to_string(path).unwrap()).unwrap();
                     Preprocessor::new(&m.preprocessing)
                 });
                 let mut out = vec![0f32; p.output_len()];
