@@ -14,10 +14,9 @@ pub struct EstimateOptions {
     pub threads: Compute,
 }
 
-/// What the estimate found, with the per-pair values (source camera pixels) for reporting.
+/// What the estimate found.
 pub struct Estimate {
     pub file: CalibrationFile,
-    pub per_pair: Vec<CameraIntrinsics>,
     pub pairs_invalid: usize,
 }
 
@@ -33,15 +32,11 @@ pub fn estimate(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)], opts: &Estimat
     let pairs = inputs.len() - opts.stride;
     let mut progress = Progress::new("PoseNet pairs", pairs);
     let mut net_k = Vec::with_capacity(pairs);
-    let mut per_pair = Vec::with_capacity(pairs);
     let mut pairs_invalid = 0;
     for i in 0..pairs {
         let (_, k) = lane.pose(&inputs[i], &inputs[i + opts.stride]).map_err(|e| e.to_string())?;
         match k {
-            Ok(k) => {
-                net_k.push(k);
-                per_pair.push(CameraIntrinsics::from_network(&k, &m.preprocessing, width, height));
-            }
+            Ok(k) => net_k.push(k),
             Err(e) => {
                 log::warn!("pair {i}: {e}");
                 pairs_invalid += 1;
@@ -64,5 +59,5 @@ pub fn estimate(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)], opts: &Estimat
         stride: opts.stride,
         spread: Spread { fx: r.spread[0] / sx, fy: r.spread[1] / sy, cx: r.spread[2] / sx, cy: r.spread[3] / sy },
     };
-    Ok(Estimate { file: CalibrationFile { camera, estimate: Some(info) }, per_pair, pairs_invalid })
+    Ok(Estimate { file: CalibrationFile { camera, estimate: Some(info) }, pairs_invalid })
 }

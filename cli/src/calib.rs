@@ -53,11 +53,7 @@ pub struct Input {
 }
 
 fn load(input: &Input) -> Result<Vec<(CameraHeader, Vec<u8>)>, String> {
-    match (&input.frames, &input.recording) {
-        (Some(d), _) => ppgeo_runtime::replay::frames_from_dir(d, 1),
-        (_, Some(r)) => ppgeo_runtime::replay::read_recording(r),
-        _ => unreachable!("clap requires one"),
-    }
+    ppgeo_runtime::replay::load_frames(input.frames.as_deref(), input.recording.as_deref(), 1)
 }
 
 const UNTRAINED: &str = "UNTRAINED PoseNet/DepthNet weights (seeded random): these numbers are meaningless";

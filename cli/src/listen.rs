@@ -27,12 +27,9 @@ pub struct Args {
     quiet: bool,
 }
 
-fn percentile(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[((v.len() - 1) as f64 * p).round() as usize]
+/// (median, p99) as the bench computes them; NaN without values.
+fn median_p99(v: &[f64]) -> (f64, f64) {
+    crate::bench::stats(v).map_or((f64::NAN, f64::NAN), |s| (s.median, s.p99))
 }
 
 pub fn run(config: &Config, args: Args) -> Result<(), String> {
@@ -77,10 +74,10 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
     if args.summary {
         eprintln!("--- ppgeo listen summary ---");
         eprintln!("controls received: {controls} ({failsafe} failsafe)");
-        eprintln!("frame capture -> control received: median {:.1} ms, p99 {:.1} ms (policy controls)",
-            percentile(&mut capture_to_rx, 0.5), percentile(&mut capture_to_rx, 0.99));
-        eprintln!("zenoh publish -> received: median {:.0} us, p99 {:.0} us",
-            percentile(&mut publish_to_rx, 0.5), percentile(&mut publish_to_rx, 0.99));
+        let (median, p99) = median_p99(&capture_to_rx);
+        eprintln!("frame capture -> control received: median {median:.1} ms, p99 {p99:.1} ms (policy controls)");
+        let (median, p99) = median_p99(&publish_to_rx);
+        eprintln!("zenoh publish -> received: median {median:.0} us, p99 {p99:.0} us");
         if let Some(h) = last_health {
             eprintln!("last health: {} ({}), latency {}, counters {}", h["state"], h["reason"], h["latency"], h["counters"]);
         }

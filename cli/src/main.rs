@@ -170,11 +170,7 @@ fn record(config: &Config, out: &std::path::Path, count: u64, timeout: f64) -> R
 fn replay(config: &Config, frames: Option<PathBuf>, recording: Option<PathBuf>, out: Option<PathBuf>,
           speed: f32, command: NavCommand) -> Result<(), String> {
     use ppgeo_runtime::replay;
-    let data = match (frames, recording) {
-        (Some(d), None) => replay::frames_from_dir(&d, config.period_ns())?,
-        (None, Some(r)) => replay::read_recording(&r)?,
-        _ => return Err("give --frames DIR or --recording FILE".into()),
-    };
+    let data = replay::load_frames(frames.as_deref(), recording.as_deref(), config.period_ns())?;
     let mut sink: Box<dyn std::io::Write> = match &out {
         Some(p) => Box::new(std::io::BufWriter::new(std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?)),
         None => Box::new(std::io::stdout().lock()),

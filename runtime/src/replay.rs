@@ -108,6 +108,16 @@ pub fn frames_from_dir(dir: &Path, period_ns: u64) -> Result<Vec<(CameraHeader, 
     }).collect()
 }
 
+/// The input of `ppgeo replay` and `ppgeo calib`: an image folder (timestamps `period_ns` apart)
+/// or a recording, exactly one of them.
+pub fn load_frames(frames: Option<&Path>, recording: Option<&Path>, period_ns: u64) -> Result<Vec<(CameraHeader, Vec<u8>)>, String> {
+    match (frames, recording) {
+        (Some(d), None) => frames_from_dir(d, period_ns),
+        (None, Some(r)) => read_recording(r),
+        _ => Err("give --frames DIR or --recording FILE".into()),
+    }
+}
+
 /// Run `frames` through the engine on logical time; one JSON line per message into `out`.
 /// Tick i happens at the capture time of frame i, with the given constant vehicle state.
 pub fn replay(config: &Config, frames: &[(CameraHeader, Vec<u8>)], speed_mps: f32, command: Command,

@@ -21,6 +21,7 @@ use proptest::test_runner::{Config as PtConfig, RngAlgorithm, TestCaseError, Tes
 use ppgeo_runtime::camera::{frame_from, CameraHeader, MAGIC, VERSION};
 use ppgeo_runtime::config::Config;
 use ppgeo_runtime::preprocess::MAX_FRAME_SIDE;
+use ppgeo_runtime::replay::header_from_bytes;
 use ppgeo_runtime::{Manifest, Preprocessor};
 
 fn corpus(target: &str) -> Vec<Vec<u8>> {
@@ -142,17 +143,6 @@ where S::Value: std::fmt::Debug {
         batch += 1;
     }
     eprintln!("fuzz target {name}: {cases} cases in {batch} batches, no failure");
-}
-
-/// The header exactly as a driver's bytes in shared memory would give it.
-fn header_from_bytes(b: &[u8; 40]) -> CameraHeader {
-    let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap());
-    let u16_at = |i: usize| u16::from_le_bytes(b[i..i + 2].try_into().unwrap());
-    let u64_at = |i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap());
-    CameraHeader {
-        magic: u32_at(0), version: u16_at(4), format: u16_at(6), width: u32_at(8), height: u32_at(12),
-        stride: u32_at(16), reserved: u32_at(20), sequence: u64_at(24), timestamp_ns: u64_at(32),
-    }
 }
 
 #[test]
