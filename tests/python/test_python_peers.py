@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import zenoh
 
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from helpers import REPO, models, ppgeo_bin, write_config
+
 sys.path.insert(0, os.path.join(REPO, "examples", "python"))
 import camera_publisher  # noqa: E402
 
@@ -20,32 +21,12 @@ PREFIX = "ppgeo/test/python"
 SERVICE = "ppgeo/test/python/camera"
 
 
-def ppgeo_bin():
-    b = os.environ.get("PPGEO_BIN") or os.path.expanduser("~/.cache/ppgeo-rt/target/release/ppgeo")
-    if not os.path.isfile(b):
-        pytest.fail(f"ppgeo binary not found at {b}: run bash scripts/test.sh")
-    return b
-
-
-def models():
-    m = os.environ.get("PPGEO_TEST_MODELS") or os.path.join(REPO, "models")
-    if not os.path.isfile(os.path.join(m, "manifest.json")):
-        pytest.fail(f"no models at {m}: run bash scripts/test.sh")
-    return m
-
-
 @pytest.fixture()
 def daemon(tmp_path):
     cfg = tmp_path / "config.toml"
-    text = open(os.path.join(REPO, "config", "default.toml")).read()
-    repl = {"dir": json.dumps(models()), "service": json.dumps(SERVICE), "prefix": json.dumps(PREFIX),
-            "listen": json.dumps([f"tcp/127.0.0.1:{PORT}"]), "rate_hz": "2.0", "lane_every": "0",
-            "max_frame_age_ms": "1000"}
-    lines = []
-    for line in text.splitlines():
-        key = line.split("=")[0].strip()
-        lines.append(f"{key} = {repl[key]}" if "=" in line and key in repl and not line.startswith("#") else line)
-    cfg.write_text("\n".join(lines) + "\n")
+    write_config(cfg, {"dir": json.dumps(models()), "service": json.dumps(SERVICE), "prefix": json.dumps(PREFIX),
+                       "listen": json.dumps([f"tcp/127.0.0.1:{PORT}"]), "rate_hz": "2.0", "lane_every": "0",
+                       "max_frame_age_ms": "1000"})
     p = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "run"], stderr=open(tmp_path / "daemon.log", "w"))
     yield p
     p.terminate()

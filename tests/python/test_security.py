@@ -11,28 +11,10 @@ import time
 import pytest
 import zenoh
 
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from helpers import REPO, models, ppgeo_bin, write_config
+
 EXAMPLES = os.path.join(REPO, "config", "zenoh")
 PORT_ACL, PORT_TLS, PORT_MTLS, PORT_NS_A, PORT_NS_B = 17482, 17483, 17484, 17485, 17486
-
-
-def ppgeo_bin():
-    b = os.environ.get("PPGEO_BIN") or os.path.expanduser("~/.cache/ppgeo-rt/target/release/ppgeo")
-    if not os.path.isfile(b):
-        pytest.fail(f"ppgeo binary not found at {b}: run bash scripts/test.sh")
-    return b
-
-
-def models():
-    m = os.environ.get("PPGEO_TEST_MODELS")
-    if not m:
-        m = os.path.join(REPO, "target-models", "untrained")
-        if not os.path.isdir(m):
-            m = os.path.join(REPO, "models")
-    m = os.path.abspath(m)
-    if not os.path.isfile(os.path.join(m, "manifest.json")):
-        pytest.fail(f"no models at {m}: run bash scripts/test.sh")
-    return m
 
 
 # ----------------------------------------------------------------------------------------------
@@ -40,22 +22,11 @@ def models():
 
 
 def daemon_config(path, *, prefix, service, iceoryx_prefix, listen, zenoh_file=""):
-    """The embedded default config with the test's values (same line-replacement as
-    test_python_peers). Every replaced key must exist, so a renamed key fails the test."""
-    repl = {"dir": json.dumps(models()), "service": json.dumps(service), "iceoryx_prefix": json.dumps(iceoryx_prefix),
-            "prefix": json.dumps(prefix), "listen": json.dumps(listen), "config_file": json.dumps(zenoh_file),
-            "rate_hz": "2.0", "lane_every": "0", "max_frame_age_ms": "1000"}
-    seen, lines = set(), []
-    for line in open(os.path.join(REPO, "config", "default.toml")).read().splitlines():
-        key = line.split("=")[0].strip()
-        if "=" in line and key in repl and not line.startswith("#"):
-            lines.append(f"{key} = {repl[key]}")
-            seen.add(key)
-        else:
-            lines.append(line)
-    assert seen == set(repl), f"config/default.toml lacks keys {set(repl) - seen}"
-    path.write_text("\n".join(lines) + "\n")
-    return str(path)
+    """The embedded default config with the test's values."""
+    return write_config(path, {"dir": json.dumps(models()), "service": json.dumps(service),
+                               "iceoryx_prefix": json.dumps(iceoryx_prefix), "prefix": json.dumps(prefix),
+                               "listen": json.dumps(listen), "config_file": json.dumps(zenoh_file),
+                               "rate_hz": "2.0", "lane_every": "0", "max_frame_age_ms": "1000"})
 
 
 def example(name, out, replacements):
