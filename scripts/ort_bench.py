@@ -1,6 +1,8 @@
 """onnxruntime latency on the exported models and their golden inputs, for `ppgeo bench`.
 
-Prints JSON: {file: {"1": {"median_ms", "p99_ms"}, "2": {...}}, "policy": {...}} on stdout.
+Prints JSON: {file: {"1": {"median_ms", "p99_ms"}, "2": {...}}, "policy": {...}} on stdout. When the
+export wrote int8 copies (`<net>.int8.onnx`, onnxruntime QDQ), they are timed too, under their own
+file names, and "policy.int8" is the policy tick with the int8 encoder.
 """
 import argparse
 import json
@@ -58,18 +60,24 @@ def main():
     p.add_argument("--runs", type=int, default=20)
     a = p.parse_args()
     ins = golden_inputs(a.models)
+    for f in list(ins):
+        q = f[:-len(".onnx")] + ".int8.onnx"
+        if os.path.exists(os.path.join(a.models, q)):
+            ins[q] = ins[f]
     out = {}
     for threads in (1, 2):
         sess = {f: session(os.path.join(a.models, f), threads) for f in ins}
         for f, x in ins.items():
             out.setdefault(f, {})[str(threads)] = timed(lambda: sess[f].run(None, x), a.runs)
 
-        def policy():
-            feat, fmap = sess["encoder.onnx"].run(None, ins["encoder.onnx"])
+        def policy(encoder):
+            feat, fmap = sess[encoder].run(None, ins["encoder.onnx"])
             sess["cilrs.onnx"].run(None, {**ins["cilrs.onnx"], "feature": feat})
             sess["planner.onnx"].run(None, {"feature": feat})
             sess["motion.onnx"].run(None, {"feature_map": fmap})
-        out.setdefault("policy", {})[str(threads)] = timed(policy, a.runs)
+        out.setdefault("policy", {})[str(threads)] = timed(lambda: policy("encoder.onnx"), a.runs)
+        if "encoder.int8.onnx" in sess:
+            out.setdefault("policy.int8", {})[str(threads)] = timed(lambda: policy("encoder.int8.onnx"), a.runs)
     print(json.dumps(out))
 
 

@@ -30,6 +30,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="export seeded random weights for every network (no checkpoints)")
     p.add_argument("--seed", type=int, default=0, help="seed for untrained weights (default 0)")
     p.add_argument("--frames", metavar="DIR", help="real camera frames (jpg/png) to add to the golden fixtures")
+    p.add_argument("--calibration-frames", metavar="DIR",
+                   help="real camera frames (jpg/png) to calibrate int8 on: writes <net>.int8.onnx "
+                        "(onnxruntime QDQ) and the activation scales into the manifest")
+    p.add_argument("--calibration-count", type=int, default=8, metavar="N",
+                   help="calibrate on every other frame of DIR, N frames (default 8)")
     p.add_argument("--trust-checkpoints", action="store_true",
                    help="allow full unpickling of checkpoints that are not weights-only")
     p.add_argument("--quiet", "-q", action="store_true", help="only print errors")
@@ -52,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         cks = [load_checkpoint(spec, trust=args.trust_checkpoints) for spec in args.checkpoint]
         for ck in cks:
             log(f"checkpoint {ck.path}: {ck.kind} -> {', '.join(sorted(ck.parts))}")
-        export_all(args.out, cks, seed=args.seed, frames_dir=args.frames, log=log)
+        export_all(args.out, cks, seed=args.seed, frames_dir=args.frames,
+                   calibration_dir=args.calibration_frames, calibration_count=args.calibration_count, log=log)
     except (CheckpointError, ExportError) as e:
         log(f"error: {e}")
         return 1

@@ -21,7 +21,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from . import INPUT_HEIGHT, INPUT_WIDTH, preprocess
+from . import INPUT_HEIGHT, INPUT_WIDTH, preprocess, quantize
 from .checkpoints import Checkpoint, CheckpointError, load_strict, sha256_file
 from .depth import DepthNet
 from .encoders import ResnetEncoder
@@ -389,9 +389,40 @@ def _installed(dist: str) -> bool:
         return False
 
 
+def load_calibration_frames(directory: str, count: int) -> list[tuple[str, np.ndarray]]:
+    """Every other frame of `directory` in name order, up to `count`: the rest stay unseen by the
+    calibration, for accuracy checks."""
+    if count < 2:
+        raise ExportError(f"--calibration-count {count}: at least 2 frames are needed (PoseNet takes pairs)")
+    frames = load_frames(directory, limit=2 * count)[::2]
+    if len(frames) < 2:
+        raise ExportError(f"--calibration-frames: {directory} has fewer than 3 frames")
+    return frames
+
+
+def calibrate_int8(out_dir: str, files: dict, frames: list[tuple[str, np.ndarray]], log=print) -> None:
+    """Add each conv network's int8 calibration to its manifest entry, and its onnxruntime QDQ
+    copy as a file entry of its own (precision int8)."""
+    for file in list(files):
+        inputs = quantize.calibration_inputs(file, frames)
+        if inputs is None:
+            continue
+        t = time.monotonic()
+        ref = file[:-len(".onnx")] + ".int8.onnx"
+        scales = quantize.quantize(os.path.join(out_dir, file), os.path.join(out_dir, ref), inputs)
+        files[file]["int8"] = {"reference": ref, "scheme": quantize.SCHEME,
+                               "calibration_frames": [n for n, _ in frames], "activation_scales": scales}
+        files[ref] = {**{k: files[file][k] for k in ("inputs", "outputs", "weights")},
+                      "sha256": sha256_file(os.path.join(out_dir, ref)),
+                      "bytes": os.path.getsize(os.path.join(out_dir, ref)),
+                      "precision": "int8", "quantized_from": file}
+        log(f"int8: {file} -> {ref}, {len(scales)} convolutions calibrated on {len(frames)} frames "
+            f"({time.monotonic() - t:.1f} s)")
+
+
 def export_all(out_dir: str, checkpoints: list[Checkpoint], seed: int = 0,
                frames_dir: str | None = None, height: int = INPUT_HEIGHT, width: int = INPUT_WIDTH,
-               log=print) -> dict:
+               calibration_dir: str | None = None, calibration_count: int = 8, log=print) -> dict:
     if (height, width) != (INPUT_HEIGHT, INPUT_WIDTH):
         raise ExportError(f"input {width}x{height} is not supported: PPGeo networks take "
                           f"{INPUT_WIDTH}x{INPUT_HEIGHT} (the preprocessing crop is fixed)")
@@ -428,6 +459,8 @@ def export_all(out_dir: str, checkpoints: list[Checkpoint], seed: int = 0,
         frames += real
         sequences.append([n for n, _ in real])
     write_golden(out_dir, nets, sessions, frames, sequences, log=log)
+    if calibration_dir:
+        calibrate_int8(out_dir, files, load_calibration_frames(calibration_dir, calibration_count), log=log)
     untrained = [f for f, e in files.items() if not e["weights"]["trained"]]
     manifest = {
         "schema": MANIFEST_SCHEMA,

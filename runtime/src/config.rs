@@ -8,6 +8,11 @@ use crate::model::{Compute, Threads};
 
 pub const DEFAULT_TOML: &str = include_str!("../../config/default.toml");
 
+/// What `models.conv = "auto"` starts from (falling back to slower paths this CPU lacks): the
+/// fastest path within the accuracy bound on the golden and dashcam frames (docs/performance.md;
+/// runtime/tests/reduced_precision.rs holds each path to that bound).
+const AUTO: ConvPath = ConvPath::Bf16;
+
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
@@ -116,7 +121,7 @@ impl Config {
             return Err(("models.threads", format!("{} is not in 1..=64", self.models.threads)));
         }
         if self.models.conv != "auto" && ConvPath::from_name(&self.models.conv).is_none() {
-            return Err(("models.conv", format!("{:?} is not one of auto, bf16, fp32, tract", self.models.conv)));
+            return Err(("models.conv", format!("{:?} is not one of auto, int8, bf16, fp32, tract", self.models.conv)));
         }
         if self.models.dir.is_empty() {
             return Err(("models.dir", "must not be empty".into()));
@@ -177,8 +182,8 @@ impl Config {
     /// fastest available path within the accuracy bound; a named path this CPU lacks falls back
     /// to the next slower one, with a warning).
     pub fn compute(&self, threads: usize) -> Compute {
-        let order = [ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract];
-        let want = ConvPath::from_name(&self.models.conv).unwrap_or(ConvPath::Bf16);
+        let order = [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract];
+        let want = ConvPath::from_name(&self.models.conv).unwrap_or(AUTO);
         let start = order.iter().position(|&p| p == want).unwrap_or(0);
         let conv = order[start..].iter().copied().find(|p| p.available()).unwrap_or(ConvPath::Tract);
         if conv != want && self.models.conv != "auto" {

@@ -41,6 +41,10 @@ pub enum ConvPath {
     Fp32,
     /// Ours, bf16 inputs and weights with f32 accumulation on AMX.
     Bf16,
+    /// Ours, int8 on AMX: per-output-channel symmetric weights, per-tensor symmetric activations
+    /// with the scale calibrated at export (the manifest's int8 table). A convolution without a
+    /// calibrated scale runs on bf16 (or fp32 where bf16 is not available).
+    Int8,
 }
 
 impl ConvPath {
@@ -49,6 +53,7 @@ impl ConvPath {
             "tract" => Some(ConvPath::Tract),
             "fp32" => Some(ConvPath::Fp32),
             "bf16" => Some(ConvPath::Bf16),
+            "int8" => Some(ConvPath::Int8),
             _ => None,
         }
     }
@@ -60,12 +65,19 @@ impl ConvPath {
             ConvPath::Fp32 => cpu_has_avx512() && kernel(F32_KERNEL).is_some(),
             ConvPath::Bf16 => cpu_has_avx512() && std::arch::is_x86_feature_detected!("avx512bf16")
                 && tract_linalg::x86_64::amx_bf16::has_amx_bf16() && kernel(BF16_KERNEL).is_some(),
+            ConvPath::Int8 => cpu_has_avx512() && tract_linalg::x86_64::amx::has_amx_int8() && kernel(INT8_KERNEL).is_some(),
         }
+    }
+
+    /// The float path an int8 model uses for its uncalibrated convolutions.
+    fn float_fallback() -> Self {
+        if ConvPath::Bf16.available() { ConvPath::Bf16 } else { ConvPath::Fp32 }
     }
 }
 
 const F32_KERNEL: &str = "avx512_mmm_f32_16x12";
 const BF16_KERNEL: &str = "avx512amx_mmm_f32_16x16";
+const INT8_KERNEL: &str = "avx512amx_mmm_i32_16x16";
 /// Packed B per chunk and thread: stays in L2 (2 MB per core on the target Xeon) with the weights.
 const CHUNK_BYTES: usize = 256 * 1024;
 
@@ -77,10 +89,16 @@ fn kernel(name: &str) -> Option<Box<dyn MatMatMul>> {
     MmmDispatch::native().runnable().iter().find(|k| k.name() == name).cloned()
 }
 
+/// Per-tensor activation scales for the int8 path, by ONNX convolution node name: the input of
+/// convolution `name` is quantised as round(x / scale), clamped to [-127, 127].
+pub type ActivationScales = std::collections::BTreeMap<String, f32>;
+
 /// Replace every convolution of `model` we can lower (NCHW, OIHW constant weights, one group, no
 /// dilation, square stride and symmetric padding) with [`FastConv`], fusing a following ReLU.
 /// Returns how many were replaced. `Tract`, or a CPU without the kernels, replaces none.
-pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize) -> TractResult<usize> {
+/// `scales` is read by the int8 path only.
+pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize, scales: &ActivationScales)
+                          -> TractResult<usize> {
     if path == ConvPath::Tract || !path.available() {
         return Ok(0);
     }
@@ -101,7 +119,15 @@ pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize
         };
         // A following ReLU (tract: max with a constant 0) is fused when nothing else reads the conv.
         let relu = relu_after(model, id)?;
-        let kernel = ConvKernel::new(w.try_as_plain_ram()?.as_slice::<f32>()?, &bias, cin, cout, geometry, relu.is_some(), path, threads)?;
+        let precision = match path {
+            ConvPath::Int8 => match scales.get(&node.name) {
+                Some(&s) if s.is_finite() && s > 0.0 => Precision::Int8 { act_scale: s },
+                _ => Precision::Float(ConvPath::float_fallback()),
+            },
+            p => Precision::Float(p),
+        };
+        let kernel = ConvKernel::new(w.try_as_plain_ram()?.as_slice::<f32>()?, &bias, cin, cout, geometry, relu.is_some(),
+                                     precision, threads)?;
         let out_node = relu.unwrap_or(id);
         let mut patch = TypedModelPatch::default();
         let x = patch.tap_model(model, node.inputs[0])?;
@@ -225,13 +251,24 @@ struct Workspace {
     scratch: Vec<Box<dyn ScratchSpace>>,
 }
 
+/// The arithmetic of one lowered convolution.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Precision {
+    /// `Fp32` or `Bf16`.
+    Float(ConvPath),
+    /// Inputs quantised with `act_scale`; weights per output channel.
+    Int8 { act_scale: f32 },
+}
+
 /// One lowered convolution: packed weights, kernel, geometry, workspace.
 pub struct ConvKernel {
     cin: usize,
     cout: usize,
     g: Geometry,
     relu: bool,
-    path: ConvPath,
+    precision: Precision,
+    /// int8: per output channel, act_scale * weight_scale (i32 accumulator -> f32).
+    dequant: Vec<f32>,
     threads: usize,
     k: usize,
     mmm: Box<dyn MatMatMul>,
@@ -254,28 +291,38 @@ unsafe impl Send for ConvKernel {}
 
 impl ConvKernel {
     #[allow(clippy::too_many_arguments)]
-    fn new(w: &[f32], bias: &[f32], cin: usize, cout: usize, g: Geometry, relu: bool, path: ConvPath, threads: usize)
-           -> TractResult<Self> {
+    fn new(w: &[f32], bias: &[f32], cin: usize, cout: usize, g: Geometry, relu: bool, precision: Precision,
+           threads: usize) -> TractResult<Self> {
         let k = cin * g.kh * g.kw;
         ensure!(w.len() == cout * k, "conv weights: {} values for {cout}x{k}", w.len());
-        let (mmm, packing) = match path {
-            ConvPath::Fp32 => (kernel(F32_KERNEL).context("no f32 kernel")?, 0),
-            ConvPath::Bf16 => (kernel(BF16_KERNEL).context("no AMX bf16 kernel")?, 1),
-            ConvPath::Tract => bail!("tract's path has no ConvKernel"),
+        let (mmm, packing) = match precision {
+            Precision::Float(ConvPath::Fp32) => (kernel(F32_KERNEL).context("no f32 kernel")?, 0),
+            Precision::Float(ConvPath::Bf16) => (kernel(BF16_KERNEL).context("no AMX bf16 kernel")?, 1),
+            Precision::Int8 { .. } => (kernel(INT8_KERNEL).context("no AMX int8 kernel")?, 1),
+            Precision::Float(p) => bail!("{p:?} has no ConvKernel"),
         };
         let (a_fmt, b_fmt) = &mmm.packings()[packing];
-        let a_packed = a_fmt.prepare_one(&tensor1(w).into_shape(&[cout, k])?, 1, 0)?;
+        let (weights, dequant) = match precision {
+            Precision::Int8 { act_scale } => {
+                let (q, scales) = quantize_weights(w, cout, k);
+                (tensor1(&q).into_shape(&[cout, k])?, scales.iter().map(|s| s * act_scale).collect())
+            }
+            Precision::Float(_) => (tensor1(w).into_shape(&[cout, k])?, vec![]),
+        };
+        let a_packed = a_fmt.prepare_one(&weights, 1, 0)?;
         let eager = a_packed.downcast_ref::<EagerPackedInput>().context("packed weights are not eager")?;
         let (a_base, a_panel_bytes, a_fact) = (eager.packed.as_ptr() as usize, eager.panel_bytes, eager.fact.clone());
-        let b_panel_bytes = match path {
-            ConvPath::Fp32 => {
+        let b_panel_bytes = match precision {
+            Precision::Float(ConvPath::Fp32) => {
                 let pf = b_fmt.downcast_ref::<PackedFormat>().context("f32 B packing")?;
                 ensure!(pf.r == mmm.nr(), "B packing width");
                 pf.single_panel_len(k) * 4
             }
-            // The AMX kernel reads whole 32-deep K tiles of B while its packer pads K only to a
-            // multiple of 2: pad to 32 with zeros so the last tile never reads the next panel.
-            _ => k.div_ceil(32) * 32 * mmm.nr() * 2,
+            // The AMX kernels read whole K tiles of B (32 deep for bf16, 64 for int8) while their
+            // packers pad K only to 2 or 4: pad to the tile with zeros so that the last tile never
+            // reads the next panel.
+            Precision::Float(_) => k.div_ceil(32) * 32 * mmm.nr() * 2,
+            Precision::Int8 { .. } => k.div_ceil(64) * 64 * mmm.nr(),
         };
         let b_fact = PackedExoticFact { format: b_fmt.clone(), mn: 0.to_dim(), k };
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
@@ -287,7 +334,7 @@ impl ConvKernel {
         let scratch = (0..threads).map(|_| unsafe { mmm.allocate_scratch_space() }).collect();
         let padded = if g.pad > 0 { vec![0.0; cin * hp * wp] } else { vec![] };
         Ok(ConvKernel {
-            cin, cout, g, relu, path, threads, k, mmm, packing, _a_packed: a_packed, a_base, a_panel_bytes, a_fact, b_fact,
+            cin, cout, g, relu, precision, dequant, threads, k, mmm, packing, _a_packed: a_packed, a_base, a_panel_bytes, a_fact, b_fact,
             b_panel_bytes, bias: tensor1(bias), zero: tensor0(0f32),
             work: Mutex::new(Workspace { packed_b: unsafe { Blob::new_for_size_and_align(0, 64) }, padded, k_offsets, scratch }),
         })
@@ -337,6 +384,24 @@ impl ConvKernel {
             let b = PanelView { base: b_base, panel_bytes: self.b_panel_bytes, mn: n1 - n0, fact: self.b_fact.clone() };
             // SAFETY: [m0, m1) x [n0, n1) lies inside `out` ([cout, n] row-major), and each thread
             // writes a disjoint block of it.
+            if let Precision::Int8 { .. } = self.precision {
+                unsafe {
+                    // i32 accumulators straight into the f32 output's memory, then scaled in place
+                    // while the block is still in cache.
+                    let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
+                    let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
+                    let ops = [FusedSpec::AddMatMul { a: AsInputValue::Borrowed(&a), b: AsInputValue::Borrowed(&b),
+                                                      packing: self.packing }, FusedSpec::Store(store)];
+                    let mut s = scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
+                    self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut ***s, &ops)?;
+                    let base = out.as_ptr_unchecked::<f32>() as *mut f32;
+                    let bias = self.bias.as_slice_unchecked::<f32>();
+                    for m in m0..m1 {
+                        dequantize_row(base.add(m * n + n0), n1 - n0, self.dequant[m], bias[m], self.relu);
+                    }
+                }
+                return Ok(());
+            }
             unsafe {
                 let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
                 let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
@@ -359,8 +424,9 @@ impl ConvKernel {
                 // SAFETY: dst has b_panel_bytes for this panel; src is the padded input whose
                 // offsets k_offsets/columns were computed for.
                 unsafe {
-                    match self.path {
-                        ConvPath::Bf16 => pack_panel_bf16(src, k_offsets, self.k, dst, pi, n, wo, wp, g.stride, nr),
+                    match self.precision {
+                        Precision::Float(ConvPath::Bf16) => pack_panel_bf16(src, k_offsets, self.k, dst, pi, n, wo, wp, g.stride, nr),
+                        Precision::Int8 { act_scale } => pack_panel_i8(src, k_offsets, self.k, 1.0 / act_scale, dst, pi, n, wo, wp, g.stride, nr),
                         _ => pack_panel_f32(src, k_offsets, dst, pi, n, wo, wp, g.stride, nr),
                     }
                 }
@@ -470,6 +536,72 @@ unsafe fn pack_panel_bf16(src: &[f32], k_offsets: &[u32], k: usize, dst: *mut u8
     }
 }
 
+/// int8 panel (PackedI8K4(16)): per block of 4 k, 16 columns x (q[4kb..4kb+4, j]) as 4 bytes,
+/// K padded with zeros to a multiple of 64. q = round_half_even(x * inv_scale) clamped to +-127.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn pack_panel_i8(src: &[f32], k_offsets: &[u32], k: usize, inv_scale: f32, dst: *mut u8, pi: usize, n: usize,
+                        wo: usize, wp: usize, stride: usize, nr: usize) {
+    use std::arch::x86_64::*;
+    let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
+    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
+    let (vinv, lo, hi, byte) = (_mm512_set1_ps(inv_scale), _mm512_set1_epi32(-127), _mm512_set1_epi32(127),
+                                _mm512_set1_epi32(0xFF));
+    let row = |kk: usize| -> __m512i {
+        if kk >= k {
+            return _mm512_setzero_si512();
+        }
+        let base = src.as_ptr().add(*k_offsets.get_unchecked(kk) as usize);
+        let v = if contiguous {
+            _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
+        } else {
+            _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
+        };
+        let q = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(v, vinv));
+        _mm512_and_si512(_mm512_min_epi32(_mm512_max_epi32(q, lo), hi), byte)
+    };
+    let dst = dst as *mut __m512i;
+    for kb in 0..k.div_ceil(64) * 16 {
+        // Column j's dword holds rows 4kb..4kb+4 as bytes 0..4 (little-endian).
+        let d = _mm512_or_si512(
+            _mm512_or_si512(row(4 * kb), _mm512_slli_epi32::<8>(row(4 * kb + 1))),
+            _mm512_or_si512(_mm512_slli_epi32::<16>(row(4 * kb + 2)), _mm512_slli_epi32::<24>(row(4 * kb + 3))),
+        );
+        _mm512_storeu_si512(dst.add(kb) as *mut _, d);
+    }
+}
+
+/// `len` i32 accumulators at `p`, in place: f32 = acc * scale + bias, then ReLU if asked.
+#[target_feature(enable = "avx512f")]
+unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
+    use std::arch::x86_64::*;
+    let (vs, vb, zero) = (_mm512_set1_ps(scale), _mm512_set1_ps(bias), _mm512_setzero_ps());
+    let mut i = 0;
+    while i < len {
+        let m: u16 = if len - i >= 16 { 0xFFFF } else { ((1u32 << (len - i)) - 1) as u16 };
+        let acc = _mm512_maskz_loadu_epi32(m, p.add(i) as *const i32);
+        let mut y = _mm512_fmadd_ps(_mm512_cvtepi32_ps(acc), vs, vb);
+        if relu {
+            y = _mm512_max_ps(y, zero);
+        }
+        _mm512_mask_storeu_ps(p.add(i), m, y);
+        i += 16;
+    }
+}
+
+/// Symmetric per-output-channel int8 weights: scale = max|w| / 127 (1 for an all-zero channel).
+fn quantize_weights(w: &[f32], cout: usize, k: usize) -> (Vec<i8>, Vec<f32>) {
+    let mut q = Vec::with_capacity(w.len());
+    let mut scales = Vec::with_capacity(cout);
+    for row in w.chunks_exact(k).take(cout) {
+        let max = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let s = if max > 0.0 { max / 127.0 } else { 1.0 };
+        q.extend(row.iter().map(|v| (v / s).round_ties_even().clamp(-127.0, 127.0) as i8));
+        scales.push(s);
+    }
+    (q, scales)
+}
+
 /// The tract op standing in for a lowered convolution (+ ReLU).
 #[derive(Clone)]
 pub struct FastConv {
@@ -479,7 +611,7 @@ pub struct FastConv {
 impl fmt::Debug for FastConv {
     fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
         let k = &self.kernel;
-        write!(f, "FastConv({:?}, {}->{} {}x{}/{} pad {}{})", k.path, k.cin, k.cout, k.g.kh, k.g.kw, k.g.stride, k.g.pad,
+        write!(f, "FastConv({:?}, {}->{} {}x{}/{} pad {}{})", k.precision, k.cin, k.cout, k.g.kh, k.g.kw, k.g.stride, k.g.pad,
                if k.relu { " +relu" } else { "" })
     }
 }

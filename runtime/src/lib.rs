@@ -4,7 +4,8 @@
 //! Modules, one concept each:
 //! - [`manifest`]: `models/manifest.json` and hash-checked model files
 //! - [`model`]: one tract network with a reusable run state
-//! - [`fastconv`]: our lowering of convolutions onto tract-linalg's kernels (f32, AMX bf16)
+//! - [`fastconv`]: our lowering of convolutions onto tract-linalg's kernels (f32, AMX bf16, AMX int8)
+//! - [`accuracy`]: a reduced-precision path against fp32, and the bound it must meet
 //! - [`preprocess`]: borrowed camera frame -> network input tensor
 //! - [`resize`]: PIL-exact antialiased bilinear resize with precomputed weights
 //! - [`geometry`]: PPGeo's pose conventions, intrinsics, depth, projection (nalgebra)
@@ -24,6 +25,7 @@
 //! - [`clock`]: CLOCK_MONOTONIC, absolute-deadline sleep, real-time set-up
 //! - [`golden`]: the export step's golden fixtures, for parity tests and the bench
 
+pub mod accuracy;
 pub mod bus;
 pub mod calibration;
 pub mod camera;

@@ -55,9 +55,26 @@ pub struct FileEntry {
     pub sha256: String,
     pub inputs: Vec<TensorSpec>,
     pub outputs: Vec<TensorSpec>,
+    /// "fp32" for the networks, "int8" for onnxruntime's quantised reference copies.
     #[serde(default = "fp32")]
     pub precision: String,
     pub weights: Weights,
+    /// The int8 calibration of this fp32 network, if the export was given calibration frames.
+    #[serde(default)]
+    pub int8: Option<Int8Calibration>,
+}
+
+/// Static int8 quantisation measured at export on real frames: one symmetric per-tensor scale
+/// for the input of each convolution (by ONNX node name). Weights are quantised per output
+/// channel at load, from the fp32 file itself.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Int8Calibration {
+    /// onnxruntime's QDQ copy quantised with these same scales (the int8 reference).
+    #[serde(default)]
+    pub reference: Option<String>,
+    /// Names of the frames the scales were measured on (held out of accuracy checks).
+    pub calibration_frames: Vec<String>,
+    pub activation_scales: BTreeMap<String, f32>,
 }
 
 fn fp32() -> String {

@@ -78,7 +78,17 @@ impl Network {
             input_names.push(name);
         }
         let mut typed = model.into_typed().and_then(|m| m.into_decluttered()).map_err(|e| Error::tract(file, e))?;
-        let lowered = lower_convolutions(&mut typed, conv, threads.0).map_err(|e| Error::tract(file, e))?;
+        let no_scales = Default::default();
+        let scales = match (&entry.int8, conv) {
+            (Some(int8), ConvPath::Int8) => &int8.activation_scales,
+            (None, ConvPath::Int8) => {
+                log::warn!("{file}: the manifest has no int8 calibration (export with --calibration-frames): \
+                            its convolutions run on the float path");
+                &no_scales
+            }
+            _ => &no_scales,
+        };
+        let lowered = lower_convolutions(&mut typed, conv, threads.0, scales).map_err(|e| Error::tract(file, e))?;
         if conv != ConvPath::Tract && lowered == 0 {
             log::debug!("{file}: no convolution lowered for {conv:?} (CPU without the kernels, or none eligible)");
         }
@@ -124,6 +134,20 @@ impl Network {
     /// Run once. Inputs in `input_names` order; outputs in `output_names` order.
     pub fn run(&mut self, inputs: TVec<TValue>) -> Result<TVec<TValue>> {
         self.state.run(inputs).map_err(|e| Error::tract(&self.file, e))
+    }
+
+    /// Run once, timing each node of the plan: (node name, op, ms) in plan order. For
+    /// performance work (examples/profile.rs); the daemon never calls it.
+    pub fn profile(&mut self, inputs: TVec<TValue>) -> Result<Vec<(String, String, f64)>> {
+        let mut times = vec![];
+        self.state.run_plan_with_eval(inputs, |ctx, state, node, input| {
+            let t = std::time::Instant::now();
+            let out = tract_onnx::tract_core::plan::eval(ctx, state, node, input);
+            let info = node.op().info().ok().and_then(|i| i.into_iter().next()).unwrap_or_default();
+            times.push((node.name.clone(), format!("{} {info}", node.op().name()), t.elapsed().as_secs_f64() * 1e3));
+            out
+        }).map_err(|e| Error::tract(&self.file, e))?;
+        Ok(times)
     }
 
     /// The optimised plan, one node per line, for performance work.

@@ -1,11 +1,14 @@
 //! Part 1 of `ppgeo bench`: per-network latency of tract at 1 and 2 threads, on the convolution path
 //! the config resolves to on this CPU (`models.conv`, as the daemon loads it) and on every other
 //! path the CPU has (tract's own, the reference, last), and of onnxruntime on the same ONNX files and golden inputs
-//! measured in the same run (scripts/ort_bench.py), as ratios.
+//! measured in the same run (scripts/ort_bench.py), as ratios: against onnxruntime fp32, and against
+//! onnxruntime int8 (the export's QDQ copies) where the network has one. Also the accuracy of each
+//! reduced-precision path against fp32 (runtime/src/accuracy.rs).
 
 use std::path::Path;
 use std::time::Instant;
 
+use ppgeo_runtime::accuracy::{compare, evaluation_frames, Accuracy, BOUND};
 use ppgeo_runtime::golden::Index;
 use ppgeo_runtime::model::InputTensor;
 use ppgeo_runtime::config::Config;
@@ -25,6 +28,8 @@ pub struct Row {
     pub conv: String,
     pub tract: (f64, f64),
     pub ort: (f64, f64),
+    /// onnxruntime on the network's int8 QDQ copy, if the export calibrated one.
+    pub ort_int8: Option<(f64, f64)>,
 }
 
 /// The config's name of a convolution path (models.conv).
@@ -35,6 +40,10 @@ pub fn conv_name(p: ConvPath) -> String {
 impl Row {
     pub fn ratio(&self) -> f64 {
         self.tract.0 / self.ort.0
+    }
+
+    pub fn ratio_int8(&self) -> Option<f64> {
+        self.ort_int8.map(|o| self.tract.0 / o.0)
     }
 }
 
@@ -109,28 +118,33 @@ fn ort(python: &Path, models: &Path, runs: usize) -> Result<Value, String> {
 pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python: &Path) -> Result<Vec<Row>, String> {
     let index = Index::load(models).map_err(|e| e.to_string())?;
     let ort = ort(python, models, runs)?;
-    let ort_of = |key: &str, threads: usize| -> Result<(f64, f64), String> {
+    let ort_of = |key: &str, threads: usize| -> Option<(f64, f64)> {
         let o = &ort[key][threads.to_string()];
-        match (o["median_ms"].as_f64(), o["p99_ms"].as_f64()) {
-            (Some(med), Some(p99)) => Ok((med, p99)),
-            _ => Err(format!("onnxruntime bench output has no {key} at {threads} threads")),
-        }
+        Some((o["median_ms"].as_f64()?, o["p99_ms"].as_f64()?))
     };
+    let ort_fp32 = |key: &str, threads: usize| {
+        ort_of(key, threads).ok_or_else(|| format!("onnxruntime bench output has no {key} at {threads} threads"))
+    };
+    let int8_key = |key: &str| key.strip_suffix(".onnx").map_or(format!("{key}.int8"), |stem| format!("{stem}.int8.onnx"));
     // The path the daemon runs first, then every other one this CPU has (tract's own last).
     let configured = config.compute(1).conv;
     let mut paths = vec![configured];
-    paths.extend([ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract].into_iter().filter(|p| *p != configured && p.available()));
+    paths.extend([ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract].into_iter()
+        .filter(|p| *p != configured && p.available()));
     let mut rows = vec![];
     for conv in paths {
         let name = conv_name(conv);
         for threads in [1, 2] {
             let compute = Compute { threads: Threads(threads), conv };
-            let row = |network: &str, tract, ort| Row { network: network.into(), threads, conv: name.clone(), tract, ort };
+            let row = |network: &str, key: &str, tract| -> Result<Row, String> {
+                Ok(Row { network: network.into(), threads, conv: name.clone(), tract, ort: ort_fp32(key, threads)?,
+                         ort_int8: ort_of(&int8_key(key), threads) })
+            };
             for file in NETWORKS {
                 log::info!("tract {file}, {threads} thread(s), conv {name}");
-                rows.push(row(file, time_tract(m, &index, file, compute, runs)?, ort_of(file, threads)?));
+                rows.push(row(file, file, time_tract(m, &index, file, compute, runs)?)?);
             }
-            rows.push(row("policy tick", time_policy(m, &index, compute, runs)?, ort_of("policy", threads)?));
+            rows.push(row("policy tick", "policy", time_policy(m, &index, compute, runs)?)?);
         }
     }
     Ok(rows)
@@ -139,16 +153,53 @@ pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python
 pub fn table(rows: &[Row], runs: usize) -> Table {
     Table {
         title: format!("Per network ({runs} timed runs each, ms)"),
-        header: ["network", "threads", "conv", "tract median", "tract p99", "ort median", "ort p99", "tract/ort"].map(String::from).to_vec(),
+        header: ["network", "threads", "conv", "tract median", "tract p99", "ort median", "ort p99", "tract/ort",
+                 "ort int8 median", "tract/ort int8"].map(String::from).to_vec(),
         rows: rows.iter().map(|r| vec![r.network.clone(), r.threads.to_string(), r.conv.clone(), ms(r.tract.0), ms(r.tract.1),
-                                       ms(r.ort.0), ms(r.ort.1), format!("{:.2}", r.ratio())]).collect(),
+                                       ms(r.ort.0), ms(r.ort.1), format!("{:.2}", r.ratio()),
+                                       r.ort_int8.map_or("-".into(), |o| ms(o.0)),
+                                       r.ratio_int8().map_or("-".into(), |x| format!("{x:.2}"))]).collect(),
         note: "policy tick = encoder + cilrs + planner + motion (one encoder pass); conv = the convolution path \
-               (models.conv as resolved on this CPU first, then the others); tract/ort = ratio of medians".into(),
+               (models.conv as resolved on this CPU first, then the others); tract/ort = ratio of medians against \
+               onnxruntime fp32; ort int8 = onnxruntime on the export's int8 QDQ copy (policy tick: int8 encoder)".into(),
     }
 }
 
 pub fn json(rows: &[Row], runs: usize) -> Value {
     json!({"runs": runs, "rows": rows.iter().map(|r| json!({"network": r.network, "threads": r.threads, "conv": r.conv,
         "tract_median_ms": r.tract.0, "tract_p99_ms": r.tract.1, "ort_median_ms": r.ort.0, "ort_p99_ms": r.ort.1,
-        "ratio_tract_over_ort": r.ratio()})).collect::<Vec<_>>()})
+        "ratio_tract_over_ort": r.ratio(), "ort_int8_median_ms": r.ort_int8.map(|o| o.0),
+        "ort_int8_p99_ms": r.ort_int8.map(|o| o.1), "ratio_tract_over_ort_int8": r.ratio_int8()})).collect::<Vec<_>>()})
+}
+
+/// The accuracy of every reduced-precision path this CPU has against fp32, on the golden frames
+/// and the images in `frames` (minus the int8 calibration's).
+pub fn accuracy(m: &Manifest, frames: Option<&Path>) -> Result<Vec<(String, Accuracy)>, String> {
+    let inputs: Vec<Vec<f32>> = evaluation_frames(m, frames).map_err(|e| e.to_string())?.into_iter().map(|(_, x)| x).collect();
+    let mut out = vec![];
+    for conv in [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32].into_iter().filter(|p| p.available()) {
+        log::info!("accuracy of conv {} against fp32 on {} frames", conv_name(conv), inputs.len());
+        let acc = compare(m, Compute { threads: Threads(1), conv }, &inputs).map_err(|e| e.to_string())?;
+        out.push((conv_name(conv), acc));
+    }
+    Ok(out)
+}
+
+pub fn accuracy_table(rows: &[(String, Accuracy)]) -> Table {
+    let b = BOUND;
+    Table {
+        title: "Accuracy against fp32 (tract's own convolutions)".into(),
+        header: ["conv", "frames", "control max |d|", "waypoints max |d| m", "depth median rel", "PoseNet motion max |d|", "within bound"]
+            .map(String::from).to_vec(),
+        rows: rows.iter().map(|(name, a)| vec![name.clone(), a.frames.to_string(), format!("{:.2e}", a.control),
+            format!("{:.2e}", a.waypoints_m), format!("{:.2e}", a.depth_median_rel), format!("{:.2e}", a.motion),
+            if a.within(&b) { "yes" } else { "NO" }.into()]).collect(),
+        note: format!("bound: control {}, waypoints {} m, depth {} median relative; frames = golden + --accuracy-frames \
+                       images the int8 calibration did not see", b.control, b.waypoints_m, b.depth_median_rel),
+    }
+}
+
+pub fn accuracy_json(rows: &[(String, Accuracy)]) -> Value {
+    json!({"bound": BOUND, "paths": rows.iter().map(|(name, a)| json!({"conv": name, "accuracy": a, "within_bound": a.within(&BOUND)}))
+        .collect::<Vec<_>>()})
 }

@@ -1,0 +1,87 @@
+"""Static int8 calibration of the exported networks on real camera frames.
+
+For every fp32 file with convolutions, onnxruntime's static quantiser (MinMax over the calibration
+frames) writes a QDQ copy, `<stem>.int8.onnx`: symmetric int8 activations per tensor, symmetric
+int8 weights per output channel, only the convolutions quantised. That copy is the int8 reference
+the runtime's bench measures against. The activation scale that copy uses at each convolution's
+input is read back from it and recorded in the manifest, so that ppgeo-rt's own int8 path
+quantises exactly where and how onnxruntime does (weights are re-quantised per channel at load,
+from the fp32 file, by the same symmetric rule).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+import onnx
+from onnx import numpy_helper
+
+from . import preprocess
+
+SCHEME = ("onnxruntime quantize_static, QDQ, MinMax calibration; activations int8 symmetric per "
+          "tensor, weights int8 symmetric per output channel; Conv only")
+
+
+def calibration_inputs(file: str, frames: list[tuple[str, np.ndarray]]) -> list[dict[str, np.ndarray]] | None:
+    """The inputs each network sees on `frames` (consecutive pairs for PoseNet); None for the
+    head networks, whose inputs are features rather than images."""
+    xs = [preprocess.to_tensor(rgb) for _, rgb in frames]
+    if file in ("encoder.onnx", "depth.onnx"):
+        return [{"image": x} for x in xs]
+    if file == "pose.onnx":
+        return [{"image_pair": np.concatenate([a, b], axis=1)} for a, b in zip(xs, xs[1:])]
+    return None
+
+
+class _Reader:
+    """onnxruntime's CalibrationDataReader protocol over a list of input dicts."""
+
+    def __init__(self, inputs: list[dict[str, np.ndarray]]):
+        self._it = iter(inputs)
+
+    def get_next(self):
+        return next(self._it, None)
+
+
+def quantize(fp32_path: str, int8_path: str, inputs: list[dict[str, np.ndarray]]) -> dict[str, float]:
+    """Write the QDQ copy of `fp32_path` calibrated on `inputs`; return {conv node: input scale}."""
+    import logging
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    # Its advice to pre-process (shape inference) concerns dynamic shapes; ours are static.
+    logging.getLogger().setLevel(logging.ERROR)
+    fp32_path, int8_path = os.path.abspath(fp32_path), os.path.abspath(int8_path)
+    cwd = os.getcwd()
+    with tempfile.TemporaryDirectory() as tmp:
+        # The calibrator writes an augmented model into the working directory: keep it out of the
+        # models folder.
+        os.chdir(tmp)
+        try:
+            quantize_static(fp32_path, int8_path, _Reader(inputs), quant_format=QuantFormat.QDQ,
+                            op_types_to_quantize=["Conv"], per_channel=True,
+                            activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                            calibrate_method=CalibrationMethod.MinMax,
+                            extra_options={"ActivationSymmetric": True, "WeightSymmetric": True})
+        finally:
+            os.chdir(cwd)
+    return conv_input_scales(int8_path)
+
+
+def conv_input_scales(int8_path: str) -> dict[str, float]:
+    """{Conv node name: scale of the DequantizeLinear feeding its input 0} in a QDQ model."""
+    m = onnx.load(int8_path)
+    inits = {t.name: numpy_helper.to_array(t) for t in m.graph.initializer}
+    producer = {o: n for n in m.graph.node for o in n.output}
+    scales = {}
+    for n in m.graph.node:
+        if n.op_type != "Conv":
+            continue
+        dq = producer.get(n.input[0])
+        if dq is None or dq.op_type != "DequantizeLinear":
+            continue
+        scale = inits[dq.input[1]]
+        zero = inits[dq.input[2]] if len(dq.input) > 2 and dq.input[2] else np.zeros(1)
+        if scale.size != 1 or np.any(zero != 0):
+            raise ValueError(f"{int8_path}: {n.name} input is not per-tensor symmetric")
+        scales[n.name] = float(scale.reshape(()))
+    return scales

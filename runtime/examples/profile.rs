@@ -1,0 +1,51 @@
+//! Where one network's time goes: each node of its optimised plan, timed over a few runs on the
+//! golden inputs, slowest first. For performance work on the convolution paths.
+//!
+//!     cargo run --release -p ppgeo-runtime --example profile -- models pose.onnx int8 [threads]
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use ppgeo_runtime::golden::Index;
+use ppgeo_runtime::model::InputTensor;
+use ppgeo_runtime::{Compute, ConvPath, Manifest, Network, Threads};
+use tract_onnx::prelude::tvec;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let [_, models, file, conv, rest @ ..] = &args[..] else {
+        return Err("usage: profile MODELS_DIR FILE CONV(tract|fp32|bf16|int8) [THREADS]".into());
+    };
+    let conv = ConvPath::from_name(conv).ok_or("CONV is one of tract, fp32, bf16, int8")?;
+    let threads = Threads(rest.first().map(|t| t.parse()).transpose()?.unwrap_or(1));
+    let m = Manifest::load(Path::new(models))?;
+    let index = Index::load(Path::new(models))?;
+    let mut net = Network::load(&m, file, Compute { threads, conv })?;
+    let x = index.read_f32(&index.fixtures[0].input)?;
+    let image = |channels: usize| {
+        let mut t = InputTensor::zeros(&[1, channels, 160, 320]);
+        t.as_mut_slice().chunks_mut(x.len()).for_each(|c| c.copy_from_slice(&x[..c.len()]));
+        t.value()
+    };
+    let input = match net.input_names()[0].as_str() {
+        "image_pair" => image(6),
+        "image" => image(3),
+        other => return Err(format!("{file}: input {other} is not an image").into()),
+    };
+    let runs = 5;
+    let mut total: BTreeMap<(usize, String, String), f64> = BTreeMap::new();
+    net.profile(tvec![input.clone()])?; // warm-up
+    for _ in 0..runs {
+        for (i, (name, op, ms)) in net.profile(tvec![input.clone()])?.into_iter().enumerate() {
+            *total.entry((i, name, op)).or_default() += ms / runs as f64;
+        }
+    }
+    let mut rows: Vec<_> = total.into_iter().collect();
+    let sum: f64 = rows.iter().map(|r| r.1).sum();
+    rows.sort_by(|a, b| b.1.total_cmp(&a.1));
+    println!("{file} on {conv:?}, {} thread(s): {sum:.2} ms per run (mean of {runs} after a warm-up)", threads.0);
+    for ((_, name, op), ms) in rows.iter().take(25) {
+        println!("{ms:8.3} ms  {name}  {op}");
+    }
+    Ok(())
+}

@@ -1,0 +1,118 @@
+//! The accuracy of a reduced-precision compute path against the fp32 reference (tract's own
+//! convolutions, which match onnxruntime to 1e-4), on the same frames: the export's golden
+//! frames plus real camera frames the int8 calibration did not see.
+//!
+//! The bound (issue 7): |steer|, throttle and brake within 0.02, waypoints within 0.1 m, DepthNet
+//! depth within 2 % median relative error. runtime/tests/reduced_precision.rs holds every path to
+//! it and `ppgeo bench` reports it beside the timings.
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::golden::Index;
+use crate::{Command, Compute, FrameView, GeometryLane, Manifest, PixelFormat, Policy, Preprocessor, Threads};
+
+/// The largest differences a path may show against fp32.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Bound {
+    pub control: f32,
+    pub waypoints_m: f32,
+    pub depth_median_rel: f32,
+}
+
+pub const BOUND: Bound = Bound { control: 0.02, waypoints_m: 0.1, depth_median_rel: 0.02 };
+
+/// Worst differences over the frames compared.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Accuracy {
+    pub frames: usize,
+    /// max |delta| of steer, throttle, brake.
+    pub control: f32,
+    /// max |delta| of any waypoint coordinate, metres.
+    pub waypoints_m: f32,
+    /// max over frames of the median |delta depth| / depth.
+    pub depth_median_rel: f32,
+    /// max |delta| of PoseNet's translation and axis-angle (reported, not bounded).
+    pub motion: f32,
+}
+
+impl Accuracy {
+    pub fn within(&self, b: &Bound) -> bool {
+        self.control <= b.control && self.waypoints_m <= b.waypoints_m && self.depth_median_rel <= b.depth_median_rel
+    }
+}
+
+/// Network inputs of the golden frames in `m`'s folder and of the images (jpg/png) in `camera`,
+/// minus any frame the manifest's int8 calibration used. Returns (name, input) in a fixed order.
+pub fn evaluation_frames(m: &Manifest, camera: Option<&Path>) -> Result<Vec<(String, Vec<f32>)>> {
+    let mut pre = Preprocessor::new(&m.preprocessing);
+    let index = Index::load(&m.dir)?;
+    let calibration: Vec<&str> = m.files.values().filter_map(|e| e.int8.as_ref())
+        .flat_map(|c| c.calibration_frames.iter().map(String::as_str)).collect();
+    let mut out = vec![];
+    for fx in &index.fixtures {
+        let rgb = index.read_frame(&fx.frame)?;
+        let f = FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8)?;
+        let mut t = vec![0f32; pre.output_len()];
+        // The golden set holds one frame of an unusable size on purpose: it has no input.
+        if pre.run(&f, &mut t).is_ok() {
+            out.push((fx.name.clone(), t));
+        }
+    }
+    let Some(dir) = camera else { return Ok(out) };
+    let io = |source| Error::Io { path: dir.to_path_buf(), source };
+    let mut files: Vec<_> = std::fs::read_dir(dir).map_err(io)?.filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png")))
+        .collect();
+    files.sort();
+    for p in files {
+        let name = p.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
+        if calibration.contains(&name.as_str()) {
+            continue;
+        }
+        let img = image::open(&p).map_err(|e| Error::Io { path: p.clone(), source: std::io::Error::other(e) })?.to_rgb8();
+        let f = FrameView::new(img.as_raw(), img.width(), img.height(), img.width() * 3, PixelFormat::Rgb8)?;
+        let mut t = vec![0f32; pre.output_len()];
+        pre.run(&f, &mut t)?;
+        out.push((name, t));
+    }
+    Ok(out)
+}
+
+/// Run the policy and the PoseNet/DepthNet lane on `inputs` with fp32 (tract's own
+/// convolutions) and with `candidate`, and return the worst differences. Frame i is paired with
+/// frame i-1 for PoseNet; each frame gets command i mod 4 at 5 m/s.
+pub fn compare(m: &Manifest, candidate: Compute, inputs: &[Vec<f32>]) -> Result<Accuracy> {
+    let reference = Threads(candidate.threads.0);
+    let (mut p32, mut pc) = (Policy::load(m, reference)?, Policy::load(m, candidate)?);
+    let (mut l32, mut lc) = (GeometryLane::load(m, reference)?, GeometryLane::load(m, candidate)?);
+    let mut acc = Accuracy { frames: inputs.len(), ..Default::default() };
+    for (i, x) in inputs.iter().enumerate() {
+        let cmd = Command::ALL[i % 4];
+        p32.image_mut().copy_from_slice(x);
+        pc.image_mut().copy_from_slice(x);
+        let (a, b) = (p32.run(5.0, cmd)?, pc.run(5.0, cmd)?);
+        let (Ok(ca), Ok(cb)) = (a.control, b.control) else {
+            return Err(Error::tract("cilrs.onnx", "a control output did not decode (non-finite?)"));
+        };
+        acc.control = acc.control.max((ca.steer - cb.steer).abs()).max((ca.throttle - cb.throttle).abs())
+            .max((ca.brake - cb.brake).abs());
+        let (Ok(ta), Ok(tb)) = (a.trajectory, b.trajectory) else {
+            return Err(Error::tract("planner.onnx", "a trajectory did not decode (non-finite?)"));
+        };
+        for (p, q) in ta.waypoints.iter().zip(&tb.waypoints) {
+            acc.waypoints_m = acc.waypoints_m.max((p[0] - q[0]).abs()).max((p[1] - q[1]).abs());
+        }
+        let prev = &inputs[i.saturating_sub(1)];
+        let (la, lb) = (l32.run(prev, x)?, lc.run(prev, x)?);
+        let mut rel: Vec<f32> = l32.depth_map().iter().zip(lc.depth_map()).map(|(p, q)| (p - q).abs() / p).collect();
+        rel.sort_by(|p, q| p.total_cmp(q));
+        acc.depth_median_rel = acc.depth_median_rel.max(rel[rel.len() / 2]);
+        if let (Ok(ma), Ok(mb)) = (la.motion, lb.motion) {
+            for (p, q) in ma.translation.iter().chain(&ma.axisangle).zip(mb.translation.iter().chain(&mb.axisangle)) {
+                acc.motion = acc.motion.max((p - q).abs());
+            }
+        }
+    }
+    Ok(acc)
+}
