@@ -19,6 +19,8 @@
 use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
+use crate::team::Team;
+
 use tract_linalg::mmm::{AsInputValue, EagerPackedInput, FusedSpec, MMMInputFormat, MMMInputValue, MatMatMul, MmmDispatch,
                         PackedExoticFact, ScratchSpace};
 use tract_linalg::pack::PackedFormat;
@@ -103,11 +105,19 @@ pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize
         return Ok(0);
     }
     let convs: Vec<usize> = model.nodes().iter().filter(|n| n.op_is::<Conv>()).map(|n| n.id).collect();
+    // One team per network: the policy's and the lane's convolutions never wait for each other.
+    let team = if threads > 1 { Some(Arc::new(Team::new(threads)?)) } else { None };
     let mut replaced = 0;
     for id in convs {
         let node = model.node(id);
         let conv = node.op_as::<Conv>().unwrap();
-        let Some(geometry) = geometry(model, node, conv)? else { continue };
+        let Some(mut geometry) = geometry(model, node, conv)? else { continue };
+        // DepthNet's decoder reflect-pads before each convolution: that pad is ours to write.
+        let mut input = node.inputs[0];
+        if let Some((pad, source)) = reflect_pad_before(model, node, &geometry)? {
+            geometry = Geometry { h: geometry.h - 2 * pad, w: geometry.w - 2 * pad, pad, reflect: true, ..geometry };
+            input = source;
+        }
         let (Some(w), Some(b)) = (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
         else { continue };
         let (cout, cin) = (conv.output_channels(), conv.input_channels());
@@ -127,10 +137,10 @@ pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize
             p => Precision::Float(p),
         };
         let kernel = ConvKernel::new(w.try_as_plain_ram()?.as_slice::<f32>()?, &bias, cin, cout, geometry, relu.is_some(),
-                                     precision, threads)?;
+                                     precision, team.clone())?;
         let out_node = relu.unwrap_or(id);
         let mut patch = TypedModelPatch::default();
-        let x = patch.tap_model(model, node.inputs[0])?;
+        let x = patch.tap_model(model, input)?;
         let name = format!("{}.ppgeo_conv", model.node(out_node).name);
         let y = patch.wire_node(name, FastConv { kernel: Arc::new(kernel) }, &[x])?[0];
         patch.shunt_outside(model, OutletId::new(out_node, 0), y)?;
@@ -151,22 +161,38 @@ struct Geometry {
     kw: usize,
     stride: usize,
     pad: usize,
+    /// NCHW with N = 1 (else CHW).
+    batched: bool,
+    /// The padding mirrors the input (ONNX Pad mode reflect) instead of zeros.
+    reflect: bool,
 }
 
 impl Geometry {
     fn out_hw(&self) -> (usize, usize) {
         ((self.h + 2 * self.pad - self.kh) / self.stride + 1, (self.w + 2 * self.pad - self.kw) / self.stride + 1)
     }
+
+    fn out_shape(&self, cout: usize) -> TVec<usize> {
+        let (ho, wo) = self.out_hw();
+        if self.batched { tvec![1, cout, ho, wo] } else { tvec![cout, ho, wo] }
+    }
 }
 
 fn geometry(model: &TypedModel, node: &TypedNode, conv: &Conv) -> TractResult<Option<Geometry>> {
     let p = &conv.pool_spec;
     let ok = conv.group == 1 && conv.q_params.is_none() && conv.kernel_fmt == KernelFormat::OIHW
-        && p.data_format == DataFormat::NCHW && p.kernel_shape.len() == 2
+        && matches!(p.data_format, DataFormat::NCHW | DataFormat::CHW) && p.kernel_shape.len() == 2
         && p.dilations.as_ref().is_none_or(|d| d.iter().all(|&x| x == 1));
     let fact = model.outlet_fact(node.inputs[0])?;
     let Some(shape) = fact.shape.as_concrete() else { return Ok(None) };
-    if !ok || fact.datum_type != f32::datum_type() || shape.len() != 4 || shape[0] != 1 || shape[1] != p.input_channels {
+    // Batch 1 only; tract drops the batch axis (CHW) where it can.
+    let batched = p.data_format == DataFormat::NCHW;
+    let shape: &[usize] = match shape {
+        [1, rest @ ..] if batched => rest,
+        _ if batched => return Ok(None),
+        s => s,
+    };
+    if !ok || fact.datum_type != f32::datum_type() || shape.len() != 3 || shape[0] != p.input_channels {
         return Ok(None);
     }
     let strides = p.strides.clone().unwrap_or_else(|| tvec![1, 1]);
@@ -178,8 +204,25 @@ fn geometry(model: &TypedModel, node: &TypedNode, conv: &Conv) -> TractResult<Op
     if strides[0] != strides[1] {
         return Ok(None);
     }
-    let g = Geometry { h: shape[2], w: shape[3], kh: p.kernel_shape[0], kw: p.kernel_shape[1], stride: strides[0], pad };
+    let g = Geometry { h: shape[1], w: shape[2], kh: p.kernel_shape[0], kw: p.kernel_shape[1], stride: strides[0], pad, batched, reflect: false };
     Ok((g.h + 2 * pad >= g.kh && g.w + 2 * pad >= g.kw).then_some(g))
+}
+
+/// For an unpadded convolution fed only by a reflect Pad of its two spatial axes by the same
+/// amount p (< the unpadded sizes): (p, the Pad's input).
+fn reflect_pad_before(model: &TypedModel, conv: &TypedNode, g: &Geometry) -> TractResult<Option<(usize, OutletId)>> {
+    use tract_onnx::tract_core::ops::array::{Pad, PadMode};
+    let prev = model.node(conv.inputs[0].node);
+    let Some(pad) = prev.op_as::<Pad>() else { return Ok(None) };
+    if g.pad != 0 || !matches!(pad.mode, PadMode::Reflect) || prev.outputs[0].successors.len() != 1
+        || model.output_outlets()?.contains(&conv.inputs[0]) {
+        return Ok(None);
+    }
+    let spatial = pad.pads.len() - 2;
+    let p = pad.pads[spatial].0;
+    let ok = pad.pads[..spatial].iter().all(|&x| x == (0, 0)) && pad.pads[spatial..].iter().all(|&x| x == (p, p))
+        && p > 0 && g.h > 3 * p && g.w > 3 * p;
+    Ok(ok.then_some((p, prev.inputs[0])))
 }
 
 /// The ReLU node right after conv `id`, if it is the conv's only consumer.
@@ -248,7 +291,6 @@ struct Workspace {
     padded: Vec<f32>,
     /// Offset in the padded input of im2col row k's first element.
     k_offsets: Vec<u32>,
-    scratch: Vec<Box<dyn ScratchSpace>>,
 }
 
 /// The arithmetic of one lowered convolution.
@@ -269,7 +311,9 @@ pub struct ConvKernel {
     precision: Precision,
     /// int8: per output channel, act_scale * weight_scale (i32 accumulator -> f32).
     dequant: Vec<f32>,
-    threads: usize,
+    team: Option<Arc<Team>>,
+    /// The kernel's scratch space, one per part of the team.
+    scratch: Vec<Mutex<Box<dyn ScratchSpace>>>,
     k: usize,
     mmm: Box<dyn MatMatMul>,
     packing: usize,
@@ -292,7 +336,7 @@ unsafe impl Send for ConvKernel {}
 impl ConvKernel {
     #[allow(clippy::too_many_arguments)]
     fn new(w: &[f32], bias: &[f32], cin: usize, cout: usize, g: Geometry, relu: bool, precision: Precision,
-           threads: usize) -> TractResult<Self> {
+           team: Option<Arc<Team>>) -> TractResult<Self> {
         let k = cin * g.kh * g.kw;
         ensure!(w.len() == cout * k, "conv weights: {} values for {cout}x{k}", w.len());
         let (mmm, packing) = match precision {
@@ -330,13 +374,13 @@ impl ConvKernel {
             let (c, r) = (i / (g.kh * g.kw), i % (g.kh * g.kw));
             (c * hp * wp + (r / g.kw) * wp + r % g.kw) as u32
         }).collect();
-        let threads = threads.max(1);
-        let scratch = (0..threads).map(|_| unsafe { mmm.allocate_scratch_space() }).collect();
+        let parts = team.as_ref().map_or(1, |t| t.size());
+        let scratch = (0..parts).map(|_| Mutex::new(unsafe { mmm.allocate_scratch_space() })).collect();
         let padded = if g.pad > 0 { vec![0.0; cin * hp * wp] } else { vec![] };
         Ok(ConvKernel {
-            cin, cout, g, relu, precision, dequant, threads, k, mmm, packing, _a_packed: a_packed, a_base, a_panel_bytes, a_fact, b_fact,
+            cin, cout, g, relu, precision, dequant, team, scratch, k, mmm, packing, _a_packed: a_packed, a_base, a_panel_bytes, a_fact, b_fact,
             b_panel_bytes, bias: tensor1(bias), zero: tensor0(0f32),
-            work: Mutex::new(Workspace { packed_b: unsafe { Blob::new_for_size_and_align(0, 64) }, padded, k_offsets, scratch }),
+            work: Mutex::new(Workspace { packed_b: unsafe { Blob::new_for_size_and_align(0, 64) }, padded, k_offsets }),
         })
     }
 
@@ -347,16 +391,30 @@ impl ConvKernel {
         let (ho, wo) = g.out_hw();
         let n = ho * wo;
         let mut guard = self.work.lock().unwrap_or_else(|p| p.into_inner());
-        let Workspace { packed_b, padded, k_offsets, scratch } = &mut *guard;
+        let Workspace { packed_b, padded, k_offsets } = &mut *guard;
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
         let src: &[f32] = if g.pad == 0 {
             input
         } else {
-            // The border stays zero from allocation; only the interior is rewritten.
-            for c in 0..self.cin {
+            // A zero border stays zero from allocation; only the interior is rewritten. A reflected
+            // border is rewritten too: columns from the row's own interior, then rows from rows.
+            let p = g.pad;
+            for (c, plane) in padded.chunks_exact_mut(hp * wp).enumerate().take(self.cin) {
                 for y in 0..g.h {
-                    let d = c * hp * wp + (y + g.pad) * wp + g.pad;
-                    padded[d..d + g.w].copy_from_slice(&input[(c * g.h + y) * g.w..][..g.w]);
+                    let row = &mut plane[(y + p) * wp..][..wp];
+                    row[p..p + g.w].copy_from_slice(&input[(c * g.h + y) * g.w..][..g.w]);
+                    if g.reflect {
+                        for j in 0..p {
+                            row[p - 1 - j] = row[p + 1 + j];
+                            row[p + g.w + j] = row[p + g.w - 2 - j];
+                        }
+                    }
+                }
+                if g.reflect {
+                    for j in 0..p {
+                        plane.copy_within((p + 1 + j) * wp..(p + 2 + j) * wp, (p - 1 - j) * wp);
+                        plane.copy_within((p + g.h - 2 - j) * wp..(p + g.h - 1 - j) * wp, (p + g.h + j) * wp);
+                    }
                 }
             }
             padded
@@ -364,7 +422,7 @@ impl ConvKernel {
         let (mr, nr) = (self.mmm.mr(), self.mmm.nr());
         let n_panels = n.div_ceil(nr);
         let m_panels = self.cout.div_ceil(mr);
-        let t = self.threads.min(n_panels.max(m_panels)).max(1);
+        let t = self.scratch.len().min(n_panels.max(m_panels)).max(1);
         // Few column panels (the last ResNet stage): split the rows instead, over one shared B.
         let split_m = t > 1 && n_panels < 4 * t && m_panels >= 2 * t;
         let chunk = if split_m { n_panels } else { (CHUNK_BYTES / self.b_panel_bytes).max(1) };
@@ -377,7 +435,6 @@ impl ConvKernel {
         let out = unsafe { Tensor::uninitialized::<f32>(&[self.cout, n])? };
         let barrier = Barrier::new(t);
         let k_offsets: &[u32] = k_offsets;
-        let scratch: Vec<Mutex<&mut Box<dyn ScratchSpace>>> = scratch.iter_mut().map(Mutex::new).collect();
         let matmul = |ti: usize, m0: usize, m1: usize, n0: usize, n1: usize, b_base: usize| -> TractResult<()> {
             let a = PanelView { base: self.a_base + (m0 / mr) * self.a_panel_bytes, panel_bytes: self.a_panel_bytes,
                                 mn: m1 - m0, fact: self.a_fact.clone() };
@@ -392,8 +449,8 @@ impl ConvKernel {
                     let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
                     let ops = [FusedSpec::AddMatMul { a: AsInputValue::Borrowed(&a), b: AsInputValue::Borrowed(&b),
                                                       packing: self.packing }, FusedSpec::Store(store)];
-                    let mut s = scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
-                    self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut ***s, &ops)?;
+                    let mut s = self.scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
+                    self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut **s, &ops)?;
                     let base = out.as_ptr_unchecked::<f32>() as *mut f32;
                     let bias = self.bias.as_slice_unchecked::<f32>();
                     for m in m0..m1 {
@@ -414,8 +471,8 @@ impl ConvKernel {
                     ops.push(FusedSpec::BinScalar(&self.zero, BinOp::Max));
                 }
                 ops.push(FusedSpec::Store(store));
-                let mut s = scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
-                self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut ***s, &ops)
+                let mut s = self.scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
+                self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut **s, &ops)
             }
         };
         let pack = |pa: usize, pb: usize, b_base: usize| {
@@ -451,20 +508,22 @@ impl ConvKernel {
                 Ok(())
             }
         };
-        if t == 1 {
-            work(0)?;
-        } else {
-            std::thread::scope(|sc| -> TractResult<()> {
-                let work = &work;
-                let others: Vec<_> = (1..t).map(|ti| sc.spawn(move || work(ti))).collect();
-                let first = work(0);
-                for h in others {
-                    h.join().map_err(|_| format_err!("conv worker panicked"))??;
+        match &self.team {
+            Some(team) if t > 1 => {
+                let failure: Mutex<Option<TractError>> = Mutex::new(None);
+                let finished = team.run(t, &|ti| {
+                    if let Err(e) = work(ti) {
+                        failure.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
+                    }
+                });
+                if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+                    return Err(e);
                 }
-                first
-            })?;
+                ensure!(finished, "a convolution worker panicked");
+            }
+            _ => work(0)?,
         }
-        out.into_shape(&[1, self.cout, ho, wo])
+        out.into_shape(&g.out_shape(self.cout))
     }
 }
 
@@ -611,7 +670,8 @@ pub struct FastConv {
 impl fmt::Debug for FastConv {
     fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
         let k = &self.kernel;
-        write!(f, "FastConv({:?}, {}->{} {}x{}/{} pad {}{})", k.precision, k.cin, k.cout, k.g.kh, k.g.kw, k.g.stride, k.g.pad,
+        write!(f, "FastConv({:?}, {}->{} {}x{}/{} pad {}{}{})", k.precision, k.cin, k.cout, k.g.kh, k.g.kw, k.g.stride, k.g.pad,
+               if k.g.reflect { " reflect" } else { "" },
                if k.relu { " +relu" } else { "" })
     }
 }
@@ -647,8 +707,7 @@ impl EvalOp for FastConv {
 
 impl TypedOp for FastConv {
     fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let (ho, wo) = self.kernel.g.out_hw();
-        Ok(tvec!(f32::fact([1, self.kernel.cout, ho, wo])))
+        Ok(tvec!(f32::fact(self.kernel.g.out_shape(self.kernel.cout))))
     }
 
     as_op!();

@@ -5,6 +5,7 @@
 //! - [`manifest`]: `models/manifest.json` and hash-checked model files
 //! - [`model`]: one tract network with a reusable run state
 //! - [`fastconv`]: our lowering of convolutions onto tract-linalg's kernels (f32, AMX bf16, AMX int8)
+//! - [`team`]: the worker threads a network's convolutions are split over
 //! - [`accuracy`]: a reduced-precision path against fp32, and the bound it must meet
 //! - [`preprocess`]: borrowed camera frame -> network input tensor
 //! - [`resize`]: PIL-exact antialiased bilinear resize with precomputed weights
@@ -46,6 +47,7 @@ pub mod pipeline;
 pub mod preprocess;
 pub mod replay;
 pub mod resize;
+pub mod team;
 
 pub use error::{Error, FrameError, Result};
 pub use manifest::Manifest;

@@ -23,7 +23,7 @@ fn run(threads: usize, conv: ConvPath) -> Vec<String> {
 
 #[test]
 fn two_runs_are_bit_identical_and_thread_count_does_not_matter() {
-    for conv in [ConvPath::Tract, ConvPath::Fp32, ConvPath::Bf16] {
+    for conv in [ConvPath::Tract, ConvPath::Fp32, ConvPath::Bf16, ConvPath::Int8] {
         if !conv.available() {
             eprintln!("{conv:?}: not available on this CPU, not tested here");
             continue;

@@ -34,6 +34,9 @@ pub struct Args {
     /// by 1 MiB or more.
     #[arg(long)]
     check: bool,
+    /// Only the live run and the soak (parts 2 and 3): for finding the rate a machine holds.
+    #[arg(long)]
+    soak_only: bool,
     /// Image folder for the camera of the live run (default: a synthetic 1280x720 pattern).
     #[arg(long)]
     frames: Option<PathBuf>,
@@ -105,7 +108,8 @@ fn verdicts(s: &e2e::Soak, conv: &str, accuracy: &[(String, ppgeo_runtime::accur
         match accuracy.iter().find(|(name, _)| name == conv) {
             Some((_, a)) => Verdict { name: "accuracy of the configured conv path", pass: a.within(&ppgeo_runtime::accuracy::BOUND),
                                       figure: format!("{conv}: control {:.1e}, waypoints {:.1e} m, depth {:.1e}", a.control, a.waypoints_m, a.depth_median_rel) },
-            None => Verdict { name: "accuracy of the configured conv path", pass: true, figure: format!("{conv} is the fp32 reference") },
+            None => Verdict { name: "accuracy of the configured conv path", pass: true,
+                              figure: if accuracy.is_empty() { "not measured (--soak-only)".into() } else { format!("{conv} is the fp32 reference") } },
         },
     ]
 }
@@ -125,13 +129,18 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
         networks::conv_name(config.compute(1).conv));
     println!("{heading}");
 
-    log::info!("part 1: per-network latency, onnxruntime then tract ({runs} timed runs each)");
-    let nets = networks::measure(config, &manifest, models, runs, &python(&args))?;
+    let (nets, accuracy) = if args.soak_only {
+        (vec![], vec![])
+    } else {
+        log::info!("part 1: per-network latency, onnxruntime then tract ({runs} timed runs each)");
+        (networks::measure(config, &manifest, models, runs, &python(&args))?,
+         networks::accuracy(&manifest, args.accuracy_frames.as_deref())?)
+    };
     let net_table = networks::table(&nets, runs);
-    print!("{}", net_table.text());
-    let accuracy = networks::accuracy(&manifest, args.accuracy_frames.as_deref())?;
     let accuracy_table = networks::accuracy_table(&accuracy);
-    print!("{}", accuracy_table.text());
+    if !args.soak_only {
+        print!("{}{}", net_table.text(), accuracy_table.text());
+    }
 
     log::info!("part 2: iceoryx2 hand-off in-process ({HANDOFF_FRAMES} frames)");
     let handoff = handoff::measure(HANDOFF_FRAMES)?;

@@ -1,0 +1,166 @@
+//! A fixed team of worker threads for one network's convolutions: started once at load, parked
+//! between jobs, joined when the network is dropped.
+//!
+//! Why not a thread per job: a lowered convolution takes 0.3-3 ms, and a fresh thread costs tens
+//! of microseconds to start plus its first AMX use (the kernel traps and allocates the thread's
+//! tile state). Why not a shared pool: the policy and the PoseNet/DepthNet lane run on different
+//! threads at once, and each network's work must not queue behind the other's. A job is split
+//! into fixed parts (part 0 on the caller), so which thread computes what never changes the
+//! result.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+
+/// A borrowed job, lifetime erased: [`Team::run`] does not return before every part has finished
+/// with it.
+#[derive(Clone, Copy)]
+struct Job(*const (dyn Fn(usize) + Sync + 'static));
+
+// SAFETY: the pointee is Sync and outlives every use (see Job).
+unsafe impl Send for Job {}
+
+struct State {
+    epoch: u64,
+    job: Option<Job>,
+    parts: usize,
+    pending: usize,
+    panicked: bool,
+    shutdown: bool,
+}
+
+struct Shared {
+    state: Mutex<State>,
+    start: Condvar,
+    done: Condvar,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+pub struct Team {
+    shared: Arc<Shared>,
+    workers: Vec<JoinHandle<()>>,
+}
+
+impl Team {
+    /// A team of `size` threads in all: the caller of [`run`](Self::run) and `size - 1` workers.
+    pub fn new(size: usize) -> std::io::Result<Self> {
+        let shared = Arc::new(Shared {
+            state: Mutex::new(State { epoch: 0, job: None, parts: 0, pending: 0, panicked: false, shutdown: false }),
+            start: Condvar::new(),
+            done: Condvar::new(),
+        });
+        let workers = (1..size.max(1)).map(|part| {
+            let shared = shared.clone();
+            std::thread::Builder::new().name(format!("ppgeo-conv-{part}")).spawn(move || work(&shared, part))
+        }).collect::<std::io::Result<_>>()?;
+        Ok(Team { shared, workers })
+    }
+
+    pub fn size(&self) -> usize {
+        self.workers.len() + 1
+    }
+
+    /// Run `f(0)` .. `f(parts - 1)`, part 0 on this thread, the others on the workers, and return
+    /// when all have finished. `parts` is clamped to the team's size. Returns false if a part
+    /// panicked (the panic is contained; the team stays usable).
+    pub fn run(&self, parts: usize, f: &(dyn Fn(usize) + Sync)) -> bool {
+        let parts = parts.clamp(1, self.size());
+        if parts == 1 {
+            return catch_unwind(AssertUnwindSafe(|| f(0))).is_ok();
+        }
+        // SAFETY: only the lifetime is erased; this function waits below until no worker holds
+        // the job any more.
+        let job = Job(unsafe { std::mem::transmute::<*const (dyn Fn(usize) + Sync + '_), *const (dyn Fn(usize) + Sync + 'static)>(f) });
+        {
+            let mut s = self.shared.lock();
+            s.epoch += 1;
+            s.job = Some(job);
+            s.parts = parts;
+            s.pending = parts - 1;
+            s.panicked = false;
+        }
+        self.shared.start.notify_all();
+        let mine = catch_unwind(AssertUnwindSafe(|| f(0))).is_ok();
+        let mut s = self.shared.lock();
+        while s.pending > 0 {
+            s = self.shared.done.wait(s).unwrap_or_else(|p| p.into_inner());
+        }
+        s.job = None;
+        mine && !s.panicked
+    }
+}
+
+fn work(shared: &Shared, part: usize) {
+    let mut seen = 0;
+    loop {
+        let job = {
+            let mut s = shared.lock();
+            while s.epoch == seen && !s.shutdown {
+                s = shared.start.wait(s).unwrap_or_else(|p| p.into_inner());
+            }
+            if s.shutdown {
+                return;
+            }
+            seen = s.epoch;
+            if part >= s.parts {
+                continue;
+            }
+            s.job.expect("a job is set while parts are pending")
+        };
+        // SAFETY: Team::run keeps the job alive until `pending` reaches 0, after this call.
+        let ok = catch_unwind(AssertUnwindSafe(|| unsafe { (*job.0)(part) })).is_ok();
+        let mut s = shared.lock();
+        s.panicked |= !ok;
+        s.pending -= 1;
+        if s.pending == 0 {
+            shared.done.notify_one();
+        }
+    }
+}
+
+impl Drop for Team {
+    fn drop(&mut self) {
+        self.shared.lock().shutdown = true;
+        self.shared.start.notify_all();
+        for w in self.workers.drain(..) {
+            let _ = w.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn every_part_runs_once_per_job() {
+        let team = Team::new(3).unwrap();
+        let hits: Vec<AtomicUsize> = (0..3).map(|_| AtomicUsize::new(0)).collect();
+        for round in 0..200 {
+            let parts = 1 + round % 3;
+            assert!(team.run(parts, &|p| {
+                hits[p].fetch_add(1, Ordering::Relaxed);
+            }));
+        }
+        let counts: Vec<usize> = hits.iter().map(|h| h.load(Ordering::Relaxed)).collect();
+        // part 0 in every round, part 1 when parts >= 2 (2 rounds in 3), part 2 in 1 round in 3.
+        assert_eq!(counts, vec![200, 133, 66]);
+    }
+
+    #[test]
+    fn a_panicking_part_is_reported_and_the_team_survives() {
+        let team = Team::new(2).unwrap();
+        assert!(!team.run(2, &|p| assert_ne!(p, 1, "part 1 fails")));
+        let n = AtomicUsize::new(0);
+        assert!(team.run(2, &|_| {
+            n.fetch_add(1, Ordering::Relaxed);
+        }));
+        assert_eq!(n.load(Ordering::Relaxed), 2);
+    }
+}
