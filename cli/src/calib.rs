@@ -60,7 +60,7 @@ const UNTRAINED: &str = "UNTRAINED PoseNet/DepthNet weights (seeded random): the
 
 pub fn run(config: &Config, cmd: Cmd) -> Result<(), String> {
     let m = Manifest::load(Path::new(&config.models.dir)).map_err(|e| e.to_string())?;
-    let threads = config.compute(config.models.threads);
+    let threads = config.compute(config.models.threads, &m);
     match cmd {
         Cmd::Estimate { input, out, stride } => {
             let frames = load(&input)?;

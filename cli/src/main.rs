@@ -185,10 +185,10 @@ fn check(config: &Config) -> Result<(), String> {
     use ppgeo_runtime::{GeometryLane, Manifest, Policy};
     let dir = std::path::Path::new(&config.models.dir);
     let m = Manifest::load(dir).map_err(|e| e.to_string())?;
-    let compute = config.compute(config.models.threads);
+    let compute = config.compute(config.models.threads, &m);
     let mut policy = Policy::load(&m, compute).map_err(|e| e.to_string())?;
     let out = policy.run(0.0, NavCommand::LaneFollow).map_err(|e| e.to_string())?;
-    GeometryLane::load(&m, config.compute(1)).map_err(|e| e.to_string())?;
+    GeometryLane::load(&m, config.compute(1, &m)).map_err(|e| e.to_string())?;
     println!("config: ok (rate {} Hz, camera {:?}, outputs {}/*)", config.rate.rate_hz, config.camera.service, config.zenoh.prefix);
     println!("models: ok ({} files in {}, hashes verified{})", m.files.len(), dir.display(),
              if m.untrained { ", UNTRAINED weights" } else { "" });

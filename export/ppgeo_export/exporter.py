@@ -389,15 +389,16 @@ def _installed(dist: str) -> bool:
         return False
 
 
-def load_calibration_frames(directory: str, count: int) -> list[tuple[str, np.ndarray]]:
-    """Every other frame of `directory` in name order, up to `count`: the rest stay unseen by the
-    calibration, for accuracy checks."""
+def load_calibration_frames(directory: str, count: int) -> tuple[list, list]:
+    """(calibration, held out): every other frame of `directory` in name order, up to `count`
+    each. The held-out frames judge the int8 copies against fp32."""
     if count < 2:
         raise ExportError(f"--calibration-count {count}: at least 2 frames are needed (PoseNet takes pairs)")
-    frames = load_frames(directory, limit=2 * count)[::2]
-    if len(frames) < 2:
-        raise ExportError(f"--calibration-frames: {directory} has fewer than 3 frames")
-    return frames
+    frames = load_frames(directory, limit=2 * count)
+    if len(frames) < 4:
+        raise ExportError(f"--calibration-frames: {directory} has fewer than 4 frames "
+                          "(half calibrate, half are held out to check the accuracy)")
+    return frames[::2], frames[1::2]
 
 
 def calibrate_int8(out_dir: str, files: dict, frames: list[tuple[str, np.ndarray]], log=print) -> None:
@@ -459,8 +460,15 @@ def export_all(out_dir: str, checkpoints: list[Checkpoint], seed: int = 0,
         frames += real
         sequences.append([n for n, _ in real])
     write_golden(out_dir, nets, sessions, frames, sequences, log=log)
+    int8 = None
     if calibration_dir:
-        calibrate_int8(out_dir, files, load_calibration_frames(calibration_dir, calibration_count), log=log)
+        calibration, held_out = load_calibration_frames(calibration_dir, calibration_count)
+        calibrate_int8(out_dir, files, calibration, log=log)
+        int8 = quantize.evaluate(out_dir, held_out)
+        w = int8["worst"]
+        log(f"int8 vs fp32 (onnxruntime) on {len(held_out)} held-out frames: control {w['control']:.2e}, "
+            f"waypoints {w['waypoints_m']:.2e} m, depth median rel {w['depth_median_rel']:.2e}: "
+            + ("within" if int8["within_bound"] else "OUTSIDE") + " the bound")
     untrained = [f for f, e in files.items() if not e["weights"]["trained"]]
     manifest = {
         "schema": MANIFEST_SCHEMA,
@@ -474,6 +482,7 @@ def export_all(out_dir: str, checkpoints: list[Checkpoint], seed: int = 0,
         "golden": {"index": "golden/index.json",
                    "sha256": sha256_file(os.path.join(out_dir, "golden", "index.json"))},
         "commands": list(COMMANDS),
+        **({"int8": int8} if int8 else {}),
         "tools": tool_versions(),
     }
     with open(os.path.join(out_dir, "manifest.json"), "w") as f:

@@ -85,3 +85,47 @@ def conv_input_scales(int8_path: str) -> dict[str, float]:
             raise ValueError(f"{int8_path}: {n.name} input is not per-tensor symmetric")
         scales[n.name] = float(scale.reshape(()))
     return scales
+
+
+# The accuracy bound a reduced-precision path must meet against fp32 (issue 7; the runtime's
+# accuracy.rs holds the same numbers).
+BOUND = {"control": 0.02, "waypoints_m": 0.1, "depth_median_rel": 0.02}
+
+
+def evaluate(out_dir: str, frames: list[tuple[str, np.ndarray]]) -> dict:
+    """onnxruntime int8 copies against fp32 on `frames` (frames the calibration did not see):
+    the policy's control and waypoints with the int8 encoder, DepthNet's median relative depth
+    error, PoseNet's motion. The runtime's "auto" picks int8 only if this is within BOUND."""
+    import onnxruntime as ort
+
+    def session(f):
+        o = ort.SessionOptions()
+        o.log_severity_level = 3
+        return ort.InferenceSession(os.path.join(out_dir, f), o, providers=["CPUExecutionProvider"])
+
+    s = {f: session(f) for f in ("encoder.onnx", "encoder.int8.onnx", "cilrs.onnx", "planner.onnx",
+                                  "depth.onnx", "depth.int8.onnx", "pose.onnx", "pose.int8.onnx")}
+    worst = {"control": 0.0, "waypoints_m": 0.0, "depth_median_rel": 0.0, "motion": 0.0}
+    xs = [preprocess.to_tensor(rgb) for _, rgb in frames]
+    for i, x in enumerate(xs):
+        command = np.zeros((1, 4), np.float32)
+        command[0, i % 4] = 1.0
+        speed = np.array([[5.0]], np.float32)
+        outs = []
+        for enc in ("encoder.onnx", "encoder.int8.onnx"):
+            feature, _ = s[enc].run(None, {"image": x})
+            control = s["cilrs.onnx"].run(["control"], {"feature": feature, "speed": speed, "command": command})[0]
+            waypoints = s["planner.onnx"].run(None, {"feature": feature})[0]
+            outs.append((control, waypoints))
+        worst["control"] = max(worst["control"], float(np.abs(outs[0][0] - outs[1][0]).max()))
+        worst["waypoints_m"] = max(worst["waypoints_m"], float(np.abs(outs[0][1] - outs[1][1]).max()))
+        d32 = s["depth.onnx"].run(["depth"], {"image": x})[0]
+        d8 = s["depth.int8.onnx"].run(["depth"], {"image": x})[0]
+        worst["depth_median_rel"] = max(worst["depth_median_rel"], float(np.median(np.abs(d8 - d32) / d32)))
+        pair = {"image_pair": np.concatenate([xs[i - 1] if i else x, x], axis=1)}
+        m32 = s["pose.onnx"].run(["axisangle", "translation"], pair)
+        m8 = s["pose.int8.onnx"].run(["axisangle", "translation"], pair)
+        worst["motion"] = max(worst["motion"], *(float(np.abs(a - b).max()) for a, b in zip(m32, m8)))
+    within = all(worst[k] <= v for k, v in BOUND.items())
+    return {"frames": [n for n, _ in frames], "reference": "onnxruntime int8 copies vs fp32",
+            "bound": BOUND, "worst": worst, "within_bound": within}

@@ -4,14 +4,11 @@
 use serde::{Deserialize, Serialize};
 
 use crate::fastconv::ConvPath;
+use crate::manifest::Manifest;
 use crate::model::{Compute, Threads};
 
 pub const DEFAULT_TOML: &str = include_str!("../../config/default.toml");
 
-/// What `models.conv = "auto"` starts from (falling back to slower paths this CPU lacks): the
-/// fastest path within the accuracy bound on the golden and dashcam frames (docs/performance.md;
-/// runtime/tests/reduced_precision.rs holds each path to that bound).
-const AUTO: ConvPath = ConvPath::Bf16;
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -178,16 +175,22 @@ impl Config {
         Ok(())
     }
 
-    /// The compute path for the networks: `models.conv` resolved for this CPU ("auto": the
-    /// fastest available path within the accuracy bound; a named path this CPU lacks falls back
-    /// to the next slower one, with a warning).
-    pub fn compute(&self, threads: usize) -> Compute {
+    /// The compute path for the networks of `manifest`: `models.conv` resolved for this CPU and
+    /// these models. "auto" is the fastest path within the accuracy bound: int8 where the export
+    /// calibrated it and found it within the bound (manifest `int8`), else bf16 on AMX, else fp32
+    /// on AVX-512, else tract's own. A named path this CPU (or, for int8, the manifest) lacks
+    /// falls back to the next slower one, with a warning.
+    pub fn compute(&self, threads: usize, manifest: &Manifest) -> Compute {
         let order = [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract];
-        let want = ConvPath::from_name(&self.models.conv).unwrap_or(AUTO);
+        let auto = self.models.conv == "auto";
+        let want = ConvPath::from_name(&self.models.conv).unwrap_or(ConvPath::Int8);
         let start = order.iter().position(|&p| p == want).unwrap_or(0);
-        let conv = order[start..].iter().copied().find(|p| p.available()).unwrap_or(ConvPath::Tract);
-        if conv != want && self.models.conv != "auto" {
-            log::warn!("models.conv = {:?} is not available on this CPU: using {conv:?}", self.models.conv);
+        let usable = |p: ConvPath| p.available() && (p != ConvPath::Int8 || manifest.int8_within_bound()
+            || (!auto && manifest.files.values().any(|e| e.int8.is_some())));
+        let conv = order[start..].iter().copied().find(|&p| usable(p)).unwrap_or(ConvPath::Tract);
+        if conv != want && !auto {
+            log::warn!("models.conv = {:?} is not available here (CPU without the kernels, or int8 without a calibration \
+                        in the manifest: export with --calibration-frames): using {conv:?}", self.models.conv);
         }
         Compute { threads: Threads(threads), conv }
     }

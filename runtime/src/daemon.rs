@@ -49,11 +49,11 @@ struct LaneDone {
 pub fn run(config: &Config, max_ticks: Option<u64>) -> Result<(), String> {
     let models = std::path::Path::new(&config.models.dir);
     let manifest = Manifest::load(models).map_err(|e| e.to_string())?;
-    let threads = config.compute(config.models.threads);
+    let threads = config.compute(config.models.threads, &manifest);
     let policy = Policy::load(&manifest, threads).map_err(|e| e.to_string())?;
     let lane = if config.rate.lane_every > 0 {
         let k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)?;
-        Some(GeometryLane::load(&manifest, config.compute(1)).map_err(|e| e.to_string())?
+        Some(GeometryLane::load(&manifest, config.compute(1, &manifest)).map_err(|e| e.to_string())?
             .with_photometric_check(config.perception.photometric_every, k))
     } else {
         None

@@ -20,8 +20,20 @@ pub struct Manifest {
     pub files: BTreeMap<String, FileEntry>,
     #[serde(default)]
     pub commands: Vec<String>,
+    /// The export's check of its int8 copies against fp32 on held-out frames, if it calibrated.
+    #[serde(default)]
+    pub int8: Option<Int8Check>,
     #[serde(skip)]
     pub dir: PathBuf,
+}
+
+/// What the export measured of int8 (onnxruntime's copies, same scales) against fp32.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Int8Check {
+    pub frames: Vec<String>,
+    pub within_bound: bool,
+    #[serde(default)]
+    pub worst: BTreeMap<String, f64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -98,6 +110,14 @@ pub struct Weights {
 }
 
 impl Manifest {
+    /// Whether the int8 path may be chosen by "auto": every convolution network has a
+    /// calibration and the export found its int8 copies within the accuracy bound.
+    pub fn int8_within_bound(&self) -> bool {
+        let calibrated = ["encoder.onnx", "depth.onnx", "pose.onnx"].iter()
+            .all(|f| self.files.get(*f).is_some_and(|e| e.int8.is_some()));
+        calibrated && self.int8.as_ref().is_some_and(|c| c.within_bound)
+    }
+
     /// Parse `dir/manifest.json` and check it is internally consistent.
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join("manifest.json");

@@ -124,7 +124,7 @@ pub fn replay(config: &Config, frames: &[(CameraHeader, Vec<u8>)], speed_mps: f3
               out: &mut dyn Write) -> Result<u64, String> {
     let models = Path::new(&config.models.dir);
     let manifest = Manifest::load(models).map_err(|e| e.to_string())?;
-    let threads = config.compute(config.models.threads);
+    let threads = config.compute(config.models.threads, &manifest);
     let policy = Policy::load(&manifest, threads).map_err(|e| e.to_string())?;
     let mut lane = if config.rate.lane_every > 0 {
         let k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)?;

@@ -31,7 +31,8 @@ fn controls_arrive_at_the_rate_and_equal_the_runtime_core() {
     // Equality with the runtime core on the same frame, speed and command.
     let img = image::open(frames.join("frame_000.png")).unwrap().to_rgb8();
     // The same compute path as the daemon's config (models.conv = "auto" resolved for this CPU).
-    let conv = ppgeo_runtime::config::Config::embedded_default().compute(1).conv;
+    let manifest = ppgeo_runtime::Manifest::load(&models_dir()).unwrap();
+    let conv = ppgeo_runtime::config::Config::embedded_default().compute(1, &manifest).conv;
     let mut p = Pipeline::load(&models_dir(), PipelineOptions { threads: Some(Threads(1)), geometry_lane: false, conv }).unwrap();
     let f = FrameView::new(img.as_raw(), 640, 360, 640 * 3, PixelFormat::Rgb8).unwrap();
     let want = p.tick(&f, 5.0, Command::Left).unwrap().policy.control.unwrap();

@@ -126,7 +126,7 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
     let heading = format!("ppgeo bench: {} ({} CPUs, kernel {}), models {}{}; {} Hz, lane every {} ticks, {} policy thread(s), conv {}",
         machine["cpu"].as_str().unwrap_or(""), machine["nproc"], machine["kernel"].as_str().unwrap_or(""), models.display(),
         if manifest.untrained { " (UNTRAINED weights)" } else { "" }, r.rate_hz, r.lane_every, config.models.threads,
-        networks::conv_name(config.compute(1).conv));
+        networks::conv_name(config.compute(1, &manifest).conv));
     println!("{heading}");
 
     let (nets, accuracy) = if args.soak_only {
@@ -155,7 +155,7 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
     if soak.ticks == 0 {
         problems.push("no ticks arrived from the daemon during the soak".into());
     }
-    let verdicts = verdicts(&soak, &networks::conv_name(config.compute(1).conv), &accuracy);
+    let verdicts = verdicts(&soak, &networks::conv_name(config.compute(1, &manifest).conv), &accuracy);
     let verdict_lines: Vec<String> = verdicts.iter()
         .map(|v| format!("{} {}: {}", if v.pass { "PASS" } else { "FAIL" }, v.name, v.figure)).collect();
     println!();
@@ -170,7 +170,7 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
         "machine": machine,
         "models": {"dir": models.display().to_string(), "untrained": manifest.untrained},
         "config": {"rate_hz": r.rate_hz, "lane_every": r.lane_every, "threads": config.models.threads,
-                   "conv": config.models.conv, "conv_resolved": networks::conv_name(config.compute(1).conv)},
+                   "conv": config.models.conv, "conv_resolved": networks::conv_name(config.compute(1, &manifest).conv)},
         "networks": networks::json(&nets, runs),
         "accuracy": networks::accuracy_json(&accuracy),
         "end_to_end_ms": e2e::split_json(&split),

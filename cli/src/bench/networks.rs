@@ -127,7 +127,7 @@ pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python
     };
     let int8_key = |key: &str| key.strip_suffix(".onnx").map_or(format!("{key}.int8"), |stem| format!("{stem}.int8.onnx"));
     // The path the daemon runs first, then every other one this CPU has (tract's own last).
-    let configured = config.compute(1).conv;
+    let configured = config.compute(1, m).conv;
     let mut paths = vec![configured];
     paths.extend([ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract].into_iter()
         .filter(|p| *p != configured && p.available()));
