@@ -3,18 +3,22 @@
 //! Why: tract's own lowering leaves its fast kernels idle (single-threaded im2col into a generic
 //! packing; its AMX kernels cannot be fed by its im2col). Here, per convolution:
 //! - weights [O, I*KH*KW] are packed once at load with the chosen kernel's own A packer;
-//! - per run, the input is zero-padded once, and im2col is written *directly* into the kernel's
+//! - per run, the input is padded once (zeros, or a mirror of itself where a reflect Pad fed the
+//!   convolution: that Pad is absorbed), and im2col is written *directly* into the kernel's
 //!   packed-B panel layout, in L2-sized chunks that the kernel consumes at once;
-//! - the kernel runs with bias and ReLU fused, storing straight into the NCHW output;
-//! - work is split over the configured threads by output columns (or rows, when there are few
-//!   columns). Each output element is one kernel dot product over the full K in a fixed order,
-//!   whatever the split, so results are bit-identical for any thread count.
+//! - the kernel runs with bias and ReLU fused, storing straight into the output;
+//! - work is split by output columns (or rows, when there are few columns) over the network's
+//!   worker [`Team`]. Each output element is one kernel dot product over the full K in a fixed
+//!   order, whatever the split, so results are bit-identical for any thread count.
 //!
 //! Precision: `Fp32` uses the AVX-512 f32 kernel (`avx512_mmm_f32_16x12`, the same arithmetic as
 //! tract's); `Bf16` rounds weights and im2col values to bf16 (round to nearest even) and
-//! accumulates in f32 on AMX (`avx512amx_mmm_f32_16x16`). tract stays the graph engine and
-//! loader: [`lower_convolutions`] is a model transform on its typed graph, and every
-//! convolution it cannot take (groups, dilation, asymmetric padding, another CPU) stays tract's.
+//! accumulates in f32 on AMX (`avx512amx_mmm_f32_16x16`); `Int8` quantises weights per output
+//! channel and the input with the export's calibrated per-tensor scale (symmetric, [-127, 127]),
+//! accumulates in i32 on AMX (`avx512amx_mmm_i32_16x16`) and turns the i32 block into f32 with
+//! scale, bias and ReLU in one pass while it is in cache. tract stays the graph engine and loader:
+//! [`lower_convolutions`] is a model transform on its typed graph, and every convolution it cannot
+//! take (groups, dilation, asymmetric padding, another CPU) stays tract's.
 
 use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
@@ -711,4 +715,124 @@ impl TypedOp for FastConv {
     }
 
     as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A small seeded input and weights (no rand dependency: a fixed LCG).
+    fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+        let mut s = seed;
+        (0..n).map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * scale
+        }).collect()
+    }
+
+    /// Input value at padded position (y, x) of channel c, for zero or reflect padding.
+    fn padded(x: &[f32], g: &Geometry, c: usize, y: isize, xx: isize) -> f32 {
+        let (h, w, p) = (g.h as isize, g.w as isize, g.pad as isize);
+        let (mut y, mut xx) = (y - p, xx - p);
+        if g.reflect {
+            y = if y < 0 { -y } else if y >= h { 2 * h - 2 - y } else { y };
+            xx = if xx < 0 { -xx } else if xx >= w { 2 * w - 2 - xx } else { xx };
+        } else if y < 0 || y >= h || xx < 0 || xx >= w {
+            return 0.0;
+        }
+        x[(c * g.h + y as usize) * g.w + xx as usize]
+    }
+
+    /// The convolution computed directly, with `q` applied to every input and weight value.
+    fn reference(x: &[f32], w: &[f32], b: &[f32], cin: usize, cout: usize, g: &Geometry, relu: bool,
+                 dot: impl Fn(usize, &[(f32, f32)]) -> f32) -> Vec<f32> {
+        let (ho, wo) = g.out_hw();
+        let mut out = vec![0f32; cout * ho * wo];
+        for o in 0..cout {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut terms = vec![];
+                    for c in 0..cin {
+                        for ky in 0..g.kh {
+                            for kx in 0..g.kw {
+                                let v = padded(x, g, c, (oy * g.stride + ky) as isize, (ox * g.stride + kx) as isize);
+                                terms.push((w[((o * cin + c) * g.kh + ky) * g.kw + kx], v));
+                            }
+                        }
+                    }
+                    let y = dot(o, &terms) + b[o];
+                    out[(o * ho + oy) * wo + ox] = if relu { y.max(0.0) } else { y };
+                }
+            }
+        }
+        out
+    }
+
+    fn geometry(reflect: bool) -> Geometry {
+        Geometry { h: 9, w: 21, kh: 3, kw: 3, stride: if reflect { 1 } else { 2 }, pad: 1, batched: true, reflect }
+    }
+
+    #[test]
+    fn int8_matches_integer_arithmetic_exactly() {
+        if !ConvPath::Int8.available() {
+            eprintln!("no AMX int8 on this CPU: not tested here");
+            return;
+        }
+        let (cin, cout, g) = (5, 19, geometry(false));
+        let (x, w, b) = (values(cin * g.h * g.w, 1, 3.0), values(cout * cin * 9, 2, 0.5), values(cout, 3, 0.1));
+        let act_scale = 3.0 / 127.0;
+        let k = ConvKernel::new(&w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, None).unwrap();
+        let got = k.run(&x).unwrap();
+        let (qw, sw) = quantize_weights(&w, cout, cin * 9);
+        let inv = 1.0 / act_scale;
+        let want = reference(&x, &w, &b, cin, cout, &g, true, |o, terms| {
+            // The kernel's arithmetic: exact i32 sums of int8 products, then one f32 fma.
+            let acc: i32 = terms.iter().enumerate().map(|(i, &(_, v))| {
+                let qx = (v * inv).round_ties_even().clamp(-127.0, 127.0) as i32;
+                qx * qw[o * cin * 9 + i] as i32
+            }).sum();
+            (acc as f32).mul_add(sw[o] * act_scale, 0.0)
+        });
+        // The reference adds the bias after its own fma(acc, scale, 0); the kernel fuses it into
+        // one fma: equal to within one rounding of the output.
+        for (a, e) in got.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().zip(&want) {
+            assert!((a - e).abs() <= 1e-6 * e.abs().max(1.0), "{a} vs {e}");
+        }
+        // And it is a real int8 approximation of the f32 convolution.
+        let f32_ref = reference(&x, &w, &b, cin, cout, &g, true, |_, t| t.iter().map(|(a, b)| a * b).sum());
+        let worst = got.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().zip(&f32_ref).map(|(a, e)| (a - e).abs()).fold(0f32, f32::max);
+        assert!(worst > 0.0 && worst < 0.25, "int8 vs f32: {worst}");
+    }
+
+    #[test]
+    fn reflect_padding_matches_a_mirrored_input() {
+        if !ConvPath::Fp32.available() {
+            eprintln!("no AVX-512 on this CPU: not tested here");
+            return;
+        }
+        let (cin, cout, g) = (4, 17, geometry(true));
+        let (x, w, b) = (values(cin * g.h * g.w, 4, 1.0), values(cout * cin * 9, 5, 0.5), values(cout, 6, 0.1));
+        let k = ConvKernel::new(&w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None).unwrap();
+        let want = reference(&x, &w, &b, cin, cout, &g, false, |_, t| t.iter().map(|(a, b)| a * b).sum());
+        // Twice: the border is rewritten on every run, not only at the first.
+        for _ in 0..2 {
+            let got = k.run(&x).unwrap();
+            for (a, e) in got.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().zip(&want) {
+                assert!((a - e).abs() <= 1e-5, "{a} vs {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn weights_quantise_per_channel_within_half_a_step() {
+        let w = [0.5f32, -1.0, 0.25, 0.0, 0.0, 0.0, 3.0, 1.5, -3.0];
+        let (q, s) = quantize_weights(&w, 3, 3);
+        assert_eq!(s, vec![1.0 / 127.0, 1.0, 3.0 / 127.0]);
+        assert_eq!(&q[..3], &[64, -127, 32]);
+        assert_eq!(&q[3..6], &[0, 0, 0]);
+        assert_eq!(&q[6..], &[127, 64, -127]);
+        for (i, (&v, &qi)) in w.iter().zip(&q).enumerate() {
+            assert!((qi as f32 * s[i / 3] - v).abs() <= s[i / 3] / 2.0);
+        }
+    }
 }

@@ -19,6 +19,32 @@ struct Axis {
     weights: Vec<i32>,
 }
 
+/// The horizontal taps laid out for 16 output pixels at a time: for tap j and output x, the byte
+/// offset of source pixel start[x] + j (start[x] past the taps, whose weight is 0, so that no
+/// read leaves the row) and its weight, tap-major.
+#[derive(Debug, Clone)]
+struct Lanes {
+    offsets: Vec<i32>,
+    weights: Vec<i32>,
+}
+
+impl Lanes {
+    fn new(a: &Axis, out: usize) -> Self {
+        let padded = out.div_ceil(16) * 16;
+        let (mut offsets, mut weights) = (vec![0i32; a.ksize * padded], vec![0i32; a.ksize * padded]);
+        for j in 0..a.ksize {
+            for x in 0..padded {
+                let xi = x.min(out - 1);
+                let (x0, k) = a.taps(xi);
+                let (off, w) = if j < k.len() && x < out { (x0 + j, k[j]) } else { (x0, 0) };
+                offsets[j * padded + x] = (off * 3) as i32;
+                weights[j * padded + x] = w;
+            }
+        }
+        Lanes { offsets, weights }
+    }
+}
+
 fn triangle(x: f64) -> f64 {
     let x = x.abs();
     if x < 1.0 { 1.0 - x } else { 0.0 }
@@ -75,9 +101,15 @@ pub struct Resampler {
     src: (usize, usize),
     dst: (usize, usize),
     horiz: Option<Axis>,
+    /// `horiz` for the AVX-512 pass, when this CPU has it.
+    lanes: Option<Lanes>,
+    /// One source row with spare bytes after it, for the AVX-512 pass's 4-byte gathers.
+    row: Vec<u8>,
     vert: Option<Axis>,
     /// Horizontal pass output: rows `first_row..last_row` of the source at the target width.
     temp: Vec<u8>,
+    /// One output row of vertical-pass accumulators.
+    acc: Vec<i32>,
     first_row: usize,
     last_row: usize,
 }
@@ -91,7 +123,12 @@ impl Resampler {
             None => (0, src_height),
         };
         let temp = vec![0u8; (last_row - first_row) * dst_width * 3];
-        Resampler { src: (src_width, src_height), dst: (dst_width, dst_height), horiz, vert, temp, first_row, last_row }
+        let acc = vec![0; dst_width * 3];
+        let simd = std::arch::is_x86_feature_detected!("avx512f") && src_width * 3 < i32::MAX as usize;
+        let lanes = horiz.as_ref().filter(|_| simd).map(|h| Lanes::new(h, dst_width));
+        let row = vec![0u8; if lanes.is_some() { src_width * 3 + 4 } else { 0 }];
+        Resampler { src: (src_width, src_height), dst: (dst_width, dst_height), horiz, lanes, row, vert, temp, acc,
+                    first_row, last_row }
     }
 
     pub fn source_size(&self) -> (usize, usize) {
@@ -107,21 +144,28 @@ impl Resampler {
         for (t, y) in (self.first_row..self.last_row).enumerate() {
             let src = row(y);
             let dst = &mut self.temp[t * dw * 3..(t + 1) * dw * 3];
-            match &self.horiz {
-                None => dst.copy_from_slice(&src[..dw * 3]),
-                Some(h) => {
-                    for xx in 0..dw {
+            match (&self.horiz, &self.lanes) {
+                (None, _) => dst.copy_from_slice(&src[..dw * 3]),
+                // SAFETY: the CPU has AVX-512 (checked when `lanes` was made); every offset in
+                // `lanes` points inside a source row of this width.
+                (Some(h), Some(l)) => {
+                    let n = self.src.0 * 3;
+                    self.row[..n].copy_from_slice(&src[..n]);
+                    unsafe { horizontal_avx512(&self.row, l, h.ksize, dst) }
+                }
+                (Some(h), None) => {
+                    for (xx, d) in dst.chunks_exact_mut(3).enumerate() {
                         let (x0, k) = h.taps(xx);
                         let mut acc = [1i32 << (PRECISION_BITS - 1); 3];
-                        for (j, &w) in k.iter().enumerate() {
-                            let p = &src[(x0 + j) * 3..(x0 + j) * 3 + 3];
+                        // One slice per output pixel: the tap loop runs without bounds checks.
+                        for (p, &w) in src[x0 * 3..(x0 + k.len()) * 3].chunks_exact(3).zip(k) {
                             acc[0] += p[0] as i32 * w;
                             acc[1] += p[1] as i32 * w;
                             acc[2] += p[2] as i32 * w;
                         }
-                        dst[xx * 3] = clip8(acc[0]);
-                        dst[xx * 3 + 1] = clip8(acc[1]);
-                        dst[xx * 3 + 2] = clip8(acc[2]);
+                        d[0] = clip8(acc[0]);
+                        d[1] = clip8(acc[1]);
+                        d[2] = clip8(acc[2]);
                     }
                 }
             }
@@ -134,15 +178,50 @@ impl Resampler {
                 for yy in 0..dh {
                     let (y0, k) = v.taps(yy);
                     let y0 = y0 - self.first_row;
-                    let dst = &mut out[yy * stride..(yy + 1) * stride];
-                    for (x, d) in dst.iter_mut().enumerate() {
-                        let mut acc = 1i32 << (PRECISION_BITS - 1);
-                        for (j, &w) in k.iter().enumerate() {
-                            acc += self.temp[(y0 + j) * stride + x] as i32 * w;
+                    // Tap-outer over a row of accumulators: each pass is a vectorisable row
+                    // multiply-add. Integer sums, so the order does not change the result.
+                    let acc = &mut self.acc[..stride];
+                    acc.fill(1i32 << (PRECISION_BITS - 1));
+                    for (j, &w) in k.iter().enumerate() {
+                        for (a, &t) in acc.iter_mut().zip(&self.temp[(y0 + j) * stride..(y0 + j + 1) * stride]) {
+                            *a += t as i32 * w;
                         }
-                        *d = clip8(acc);
+                    }
+                    for (d, &a) in out[yy * stride..(yy + 1) * stride].iter_mut().zip(acc.iter()) {
+                        *d = clip8(a);
                     }
                 }
+            }
+        }
+    }
+}
+
+/// One row of the horizontal pass, 16 output pixels per step and channel: per tap a gather of
+/// the 16 source bytes and a multiply-add into i32 lanes. Integer sums: the same result as the
+/// scalar pass, in any order. `row` is the source row followed by at least 3 spare bytes (each
+/// gather reads 4 bytes at an offset).
+#[target_feature(enable = "avx512f")]
+unsafe fn horizontal_avx512(row: &[u8], l: &Lanes, ksize: usize, dst: &mut [u8]) {
+    use std::arch::x86_64::*;
+    let out = dst.len() / 3;
+    let padded = out.div_ceil(16) * 16;
+    let (byte, half, lo, hi) = (_mm512_set1_epi32(0xFF), _mm512_set1_epi32(1 << (PRECISION_BITS - 1)),
+                                _mm512_setzero_si512(), _mm512_set1_epi32(255));
+    let mut lanes = [0i32; 16];
+    for c in 0..3 {
+        let base = row.as_ptr().add(c) as *const i32;
+        for x0 in (0..out).step_by(16) {
+            let mut acc = half;
+            for j in 0..ksize {
+                let offs = _mm512_loadu_si512(l.offsets.as_ptr().add(j * padded + x0) as *const _);
+                let w = _mm512_loadu_si512(l.weights.as_ptr().add(j * padded + x0) as *const _);
+                let v = _mm512_i32gather_epi32::<1>(offs, base as *const _);
+                acc = _mm512_add_epi32(acc, _mm512_mullo_epi32(_mm512_and_si512(v, byte), w));
+            }
+            let q = _mm512_min_epi32(_mm512_max_epi32(_mm512_srai_epi32::<{ PRECISION_BITS }>(acc), lo), hi);
+            _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, q);
+            for (i, &v) in lanes.iter().enumerate().take(out - x0) {
+                *dst.get_unchecked_mut((x0 + i) * 3 + c) = v as u8;
             }
         }
     }
@@ -151,6 +230,25 @@ impl Resampler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn simd_and_scalar_horizontal_passes_are_identical() {
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        for (w, h, dw, dh) in [(1280usize, 720usize, 320usize, 180usize), (1000, 563, 320, 180), (333, 200, 320, 180), (641, 181, 320, 180)] {
+            let src: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7919) % 251) as u8 ^ ((i / 3000) as u8)).collect();
+            let row = |y: usize| &src[y * w * 3..(y + 1) * w * 3];
+            let mut simd = Resampler::new(w, h, dw, dh);
+            assert!(simd.lanes.is_some());
+            let mut scalar = simd.clone();
+            scalar.lanes = None;
+            let (mut a, mut b) = (vec![0u8; dw * dh * 3], vec![1u8; dw * dh * 3]);
+            simd.run(row, &mut a);
+            scalar.run(row, &mut b);
+            assert!(a == b, "{w}x{h} -> {dw}x{dh}: the AVX-512 pass differs from the scalar one");
+        }
+    }
 
     #[test]
     fn weights_sum_to_one_in_fixed_point() {

@@ -189,7 +189,7 @@ pub fn accuracy_table(rows: &[(String, Accuracy)]) -> Table {
     let b = BOUND;
     Table {
         title: "Accuracy against fp32 (tract's own convolutions)".into(),
-        header: ["conv", "frames", "control max |d|", "waypoints max |d| m", "depth median rel", "PoseNet motion max |d|", "within bound"]
+        header: ["conv", "frames", "control max abs diff", "waypoints max abs diff m", "depth median rel", "PoseNet motion max abs diff", "within bound"]
             .map(String::from).to_vec(),
         rows: rows.iter().map(|(name, a)| vec![name.clone(), a.frames.to_string(), format!("{:.2e}", a.control),
             format!("{:.2e}", a.waypoints_m), format!("{:.2e}", a.depth_median_rel), format!("{:.2e}", a.motion),
