@@ -8,7 +8,7 @@ use ppgeo_calib::verify::{verify, VerifyOptions};
 use ppgeo_runtime::calibration::CalibrationFile;
 use ppgeo_runtime::camera::CameraHeader;
 use ppgeo_runtime::config::Config;
-use ppgeo_runtime::Manifest;
+use ppgeo_runtime::{Compute, Manifest, Threads};
 
 #[derive(clap::Subcommand)]
 pub enum Cmd {
@@ -60,7 +60,9 @@ const UNTRAINED: &str = "UNTRAINED PoseNet/DepthNet weights (seeded random): the
 
 pub fn run(config: &Config, cmd: Cmd) -> Result<(), String> {
     let m = Manifest::load(Path::new(&config.models.dir)).map_err(|e| e.to_string())?;
-    let threads = config.compute(config.models.threads, &m);
+    // Offline, so accuracy over speed: the fp32 reference path whatever models.conv says (an int8
+    // PoseNet moves K by ~1e-5, which is enough to change which pairs the MAD rule keeps).
+    let threads = Compute::from(Threads(config.models.threads));
     match cmd {
         Cmd::Estimate { input, out, stride } => {
             let frames = load(&input)?;

@@ -185,6 +185,10 @@ fn check(config: &Config) -> Result<(), String> {
     use ppgeo_runtime::{GeometryLane, Manifest, Policy};
     let dir = std::path::Path::new(&config.models.dir);
     let m = Manifest::load(dir).map_err(|e| e.to_string())?;
+    // Every file the manifest names, the int8 reference copies too (the daemon loads only its own).
+    for file in m.files.keys() {
+        m.read_verified(file).map_err(|e| e.to_string())?;
+    }
     let compute = config.compute(config.models.threads, &m);
     let mut policy = Policy::load(&m, compute).map_err(|e| e.to_string())?;
     let out = policy.run(0.0, NavCommand::LaneFollow).map_err(|e| e.to_string())?;
@@ -192,7 +196,11 @@ fn check(config: &Config) -> Result<(), String> {
     println!("config: ok (rate {} Hz, camera {:?}, outputs {}/*)", config.rate.rate_hz, config.camera.service, config.zenoh.prefix);
     println!("models: ok ({} files in {}, hashes verified{})", m.files.len(), dir.display(),
              if m.untrained { ", UNTRAINED weights" } else { "" });
-    println!("compute: {} thread(s), convolutions {:?} (models.conv = {:?})", compute.threads.0, compute.conv, config.models.conv);
+    println!("compute: {} thread(s), convolutions {:?} (models.conv = {:?}{})", compute.threads.0, compute.conv, config.models.conv,
+             match &m.int8 {
+                 Some(c) => format!("; the export's int8 check: {} the accuracy bound", if c.within_bound { "within" } else { "OUTSIDE" }),
+                 None => "; no int8 calibration in the manifest".into(),
+             });
     println!("warm-up: control {:?}", out.control.map(|c| (c.steer, c.throttle, c.brake)));
     Ok(())
 }
