@@ -188,6 +188,10 @@ impl Config {
         let usable = |p: ConvPath| p.available() && (p != ConvPath::Int8 || manifest.int8_within_bound()
             || (!auto && manifest.files.values().any(|e| e.int8.is_some())));
         let conv = order[start..].iter().copied().find(|&p| usable(p)).unwrap_or(ConvPath::Tract);
+        if conv == ConvPath::Int8 && !auto && !manifest.int8_within_bound() {
+            log::warn!("models.conv = \"int8\": the manifest's int8 check is not within the accuracy bound (or is missing); \
+                        running int8 as configured, \"auto\" would not");
+        }
         if conv != want && !auto {
             log::warn!("models.conv = {:?} is not available here (CPU without the kernels, or int8 without a calibration \
                         in the manifest: export with --calibration-frames): using {conv:?}", self.models.conv);
@@ -203,6 +207,33 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A manifest with the three convolution networks, calibrated or not, and the export's check.
+    fn manifest(calibrated: bool, within_bound: Option<bool>) -> Manifest {
+        let int8 = if calibrated { r#", "int8": {"calibration_frames": ["a"], "activation_scales": {"c": 0.1}}"# } else { "" };
+        let file = |name: &str| format!(r#""{name}": {{"sha256": "{}", "inputs": [], "outputs": [], "weights": {{"trained": false}}{int8}}}"#,
+                                        "0".repeat(64));
+        let check = within_bound.map_or(String::new(), |w| format!(r#", "int8": {{"frames": ["b"], "within_bound": {w}}}"#));
+        Manifest::parse(&format!(r#"{{"schema": 1, "untrained": true, "input": {{"height": 160, "width": 320}},
+            "preprocessing": {{"resize": {{"width": 320, "height": 180}}, "crop": {{"top": 10, "left": 0, "height": 160, "width": 320}}}},
+            "files": {{{}, {}, {}}}{check}}}"#, file("encoder.onnx"), file("depth.onnx"), file("pose.onnx"))).unwrap()
+    }
+
+    #[test]
+    fn auto_takes_int8_only_when_the_export_found_it_within_the_bound() {
+        let c = Config::embedded_default();
+        let float = [ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract].into_iter().find(|p| p.available()).unwrap();
+        let best = if ConvPath::Int8.available() { ConvPath::Int8 } else { float };
+        assert_eq!(c.compute(1, &manifest(true, Some(true))).conv, best);
+        assert_eq!(c.compute(1, &manifest(true, Some(false))).conv, float);
+        assert_eq!(c.compute(1, &manifest(true, None)).conv, float);
+        assert_eq!(c.compute(1, &manifest(false, None)).conv, float);
+        // Named explicitly, int8 runs wherever a calibration exists (with a warning if unchecked).
+        let mut named = c.clone();
+        named.models.conv = "int8".into();
+        assert_eq!(named.compute(1, &manifest(true, Some(false))).conv, best);
+        assert_eq!(named.compute(1, &manifest(false, None)).conv, float);
+    }
 
     #[test]
     fn embedded_default_is_valid() {
