@@ -124,6 +124,9 @@ pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize
         }
         let (Some(w), Some(b)) = (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
         else { continue };
+        if w.datum_type() != f32::datum_type() || b.datum_type() != f32::datum_type() {
+            continue; // tract's to compute
+        }
         let (cout, cin) = (conv.output_channels(), conv.input_channels());
         let b = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
         let bias = match b.len() {
@@ -496,8 +499,10 @@ impl ConvKernel {
         let work = |ti: usize| -> TractResult<()> {
             let (p0, p1) = (n_panels * ti / t, n_panels * (ti + 1) / t);
             if split_m {
-                pack(p0, p1, ws_base + p0 * self.b_panel_bytes);
+                // Every part reaches the barrier, even one whose packing panicked (then reported).
+                let packed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pack(p0, p1, ws_base + p0 * self.b_panel_bytes)));
                 barrier.wait();
+                ensure!(packed.is_ok(), "packing a convolution's input panicked");
                 let (q0, q1) = (m_panels * ti / t, m_panels * (ti + 1) / t);
                 matmul(ti, q0 * mr, (q1 * mr).min(self.cout), 0, n, ws_base)
             } else {
@@ -608,7 +613,7 @@ unsafe fn pack_panel_i8(src: &[f32], k_offsets: &[u32], k: usize, inv_scale: f32
     use std::arch::x86_64::*;
     let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
     let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
-    let (vinv, lo, hi, byte) = (_mm512_set1_ps(inv_scale), _mm512_set1_epi32(-127), _mm512_set1_epi32(127),
+    let (vinv, lo, hi, byte) = (_mm512_set1_ps(inv_scale), _mm512_set1_ps(-127.0), _mm512_set1_ps(127.0),
                                 _mm512_set1_epi32(0xFF));
     let row = |kk: usize| -> __m512i {
         if kk >= k {
@@ -620,8 +625,11 @@ unsafe fn pack_panel_i8(src: &[f32], k_offsets: &[u32], k: usize, inv_scale: f32
         } else {
             _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
         };
-        let q = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(v, vinv));
-        _mm512_and_si512(_mm512_min_epi32(_mm512_max_epi32(q, lo), hi), byte)
+        // Clamp in float first: the conversion turns anything past i32 (and +inf) into i32::MIN.
+        // (NaN is not expected here: the network's own outputs are checked for it.)
+        let x = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(v, vinv), lo), hi);
+        let q = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
+        _mm512_and_si512(q, byte)
     };
     let dst = dst as *mut __m512i;
     for kb in 0..k.div_ceil(64) * 16 {

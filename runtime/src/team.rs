@@ -44,6 +44,10 @@ impl Shared {
 pub struct Team {
     shared: Arc<Shared>,
     workers: Vec<JoinHandle<()>>,
+    /// Held for the length of a job: a second `run` from another thread waits for the first
+    /// instead of sharing its workers. (A part must not call `run` on its own team: it would wait
+    /// for itself.)
+    busy: Mutex<()>,
 }
 
 impl Team {
@@ -54,11 +58,13 @@ impl Team {
             start: Condvar::new(),
             done: Condvar::new(),
         });
-        let workers = (1..size.max(1)).map(|part| {
-            let shared = shared.clone();
-            std::thread::Builder::new().name(format!("ppgeo-conv-{part}")).spawn(move || work(&shared, part))
-        }).collect::<std::io::Result<_>>()?;
-        Ok(Team { shared, workers })
+        let mut team = Team { shared, workers: vec![], busy: Mutex::new(()) };
+        for part in 1..size.max(1) {
+            let shared = team.shared.clone();
+            // On an error, dropping `team` stops and joins the workers started so far.
+            team.workers.push(std::thread::Builder::new().name(format!("ppgeo-conv-{part}")).spawn(move || work(&shared, part))?);
+        }
+        Ok(team)
     }
 
     pub fn size(&self) -> usize {
@@ -73,6 +79,7 @@ impl Team {
         if parts == 1 {
             return catch_unwind(AssertUnwindSafe(|| f(0))).is_ok();
         }
+        let busy = self.busy.lock().unwrap_or_else(|p| p.into_inner());
         // SAFETY: only the lifetime is erased; this function waits below until no worker holds
         // the job any more.
         let job = Job(unsafe { std::mem::transmute::<*const (dyn Fn(usize) + Sync + '_), *const (dyn Fn(usize) + Sync + 'static)>(f) });
@@ -91,6 +98,7 @@ impl Team {
             s = self.shared.done.wait(s).unwrap_or_else(|p| p.into_inner());
         }
         s.job = None;
+        drop(busy);
         mine && !s.panicked
     }
 }
@@ -151,6 +159,24 @@ mod tests {
         let counts: Vec<usize> = hits.iter().map(|h| h.load(Ordering::Relaxed)).collect();
         // part 0 in every round, part 1 when parts >= 2 (2 rounds in 3), part 2 in 1 round in 3.
         assert_eq!(counts, vec![200, 133, 66]);
+    }
+
+    #[test]
+    fn runs_from_two_threads_take_turns() {
+        let team = Team::new(2).unwrap();
+        let n = AtomicUsize::new(0);
+        std::thread::scope(|s| {
+            for _ in 0..2 {
+                s.spawn(|| {
+                    for _ in 0..100 {
+                        assert!(team.run(2, &|_| {
+                            n.fetch_add(1, Ordering::Relaxed);
+                        }));
+                    }
+                });
+            }
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 400);
     }
 
     #[test]
