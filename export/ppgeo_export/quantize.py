@@ -96,14 +96,9 @@ def evaluate(out_dir: str, frames: list[tuple[str, np.ndarray]]) -> dict:
     """onnxruntime int8 copies against fp32 on `frames` (frames the calibration did not see):
     the policy's control and waypoints with the int8 encoder, DepthNet's median relative depth
     error, PoseNet's motion. The runtime's "auto" picks int8 only if this is within BOUND."""
-    import onnxruntime as ort
+    from .exporter import ort_session  # here: the exporter imports this module
 
-    def session(f):
-        o = ort.SessionOptions()
-        o.log_severity_level = 3
-        return ort.InferenceSession(os.path.join(out_dir, f), o, providers=["CPUExecutionProvider"])
-
-    s = {f: session(f) for f in ("encoder.onnx", "encoder.int8.onnx", "cilrs.onnx", "planner.onnx",
+    s = {f: ort_session(os.path.join(out_dir, f)) for f in ("encoder.onnx", "encoder.int8.onnx", "cilrs.onnx", "planner.onnx",
                                   "depth.onnx", "depth.int8.onnx", "pose.onnx", "pose.int8.onnx")}
     worst = {"control": 0.0, "waypoints_m": 0.0, "depth_median_rel": 0.0, "motion": 0.0}
     xs = [preprocess.to_tensor(rgb) for _, rgb in frames]

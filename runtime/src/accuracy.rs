@@ -10,7 +10,8 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::golden::Index;
-use crate::{Command, Compute, FrameView, GeometryLane, Manifest, PixelFormat, Policy, Preprocessor, Threads};
+use crate::{Command, Compute, Control, EgoMotion, FrameView, GeometryLane, Manifest, PixelFormat, Policy, Preprocessor, Threads,
+            Trajectory};
 
 /// The largest differences a path may show against fp32.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
@@ -60,11 +61,8 @@ pub fn evaluation_frames(m: &Manifest, camera: Option<&Path>) -> Result<Vec<(Str
         }
     }
     let Some(dir) = camera else { return Ok(out) };
-    let io = |source| Error::Io { path: dir.to_path_buf(), source };
-    let mut files: Vec<_> = std::fs::read_dir(dir).map_err(io)?.filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png")))
-        .collect();
-    files.sort();
+    let files = crate::replay::image_files(dir)
+        .map_err(|e| Error::Io { path: dir.to_path_buf(), source: std::io::Error::other(e) })?;
     for p in files {
         let name = p.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
         if calibration.contains(&name.as_str()) {
@@ -79,40 +77,51 @@ pub fn evaluation_frames(m: &Manifest, camera: Option<&Path>) -> Result<Vec<(Str
     Ok(out)
 }
 
-/// Run the policy and the PoseNet/DepthNet lane on `inputs` with fp32 (tract's own
-/// convolutions) and with `candidate`, and return the worst differences. Frame i is paired with
-/// frame i-1 for PoseNet; each frame gets command i mod 4 at 5 m/s.
-pub fn compare(m: &Manifest, candidate: Compute, inputs: &[Vec<f32>]) -> Result<Accuracy> {
-    let reference = Threads(candidate.threads.0);
-    let (mut p32, mut pc) = (Policy::load(m, reference)?, Policy::load(m, candidate)?);
-    let (mut l32, mut lc) = (GeometryLane::load(m, reference)?, GeometryLane::load(m, candidate)?);
-    let mut acc = Accuracy { frames: inputs.len(), ..Default::default() };
-    for (i, x) in inputs.iter().enumerate() {
-        let cmd = Command::ALL[i % 4];
-        p32.image_mut().copy_from_slice(x);
-        pc.image_mut().copy_from_slice(x);
-        let (a, b) = (p32.run(5.0, cmd)?, pc.run(5.0, cmd)?);
-        let (Ok(ca), Ok(cb)) = (a.control, b.control) else {
-            return Err(Error::tract("cilrs.onnx", "a control output did not decode (non-finite?)"));
-        };
-        acc.control = acc.control.max((ca.steer - cb.steer).abs()).max((ca.throttle - cb.throttle).abs())
-            .max((ca.brake - cb.brake).abs());
-        let (Ok(ta), Ok(tb)) = (a.trajectory, b.trajectory) else {
-            return Err(Error::tract("planner.onnx", "a trajectory did not decode (non-finite?)"));
-        };
-        for (p, q) in ta.waypoints.iter().zip(&tb.waypoints) {
-            acc.waypoints_m = acc.waypoints_m.max((p[0] - q[0]).abs()).max((p[1] - q[1]).abs());
-        }
-        let prev = &inputs[i.saturating_sub(1)];
-        let (la, lb) = (l32.run(prev, x)?, lc.run(prev, x)?);
-        let mut rel: Vec<f32> = l32.depth_map().iter().zip(lc.depth_map()).map(|(p, q)| (p - q).abs() / p).collect();
-        rel.sort_by(|p, q| p.total_cmp(q));
-        acc.depth_median_rel = acc.depth_median_rel.max(rel[rel.len() / 2]);
-        if let (Ok(ma), Ok(mb)) = (la.motion, lb.motion) {
-            for (p, q) in ma.translation.iter().chain(&ma.axisangle).zip(mb.translation.iter().chain(&mb.axisangle)) {
-                acc.motion = acc.motion.max((p - q).abs());
+/// What one path gives on one frame.
+struct FrameOutputs {
+    control: Control,
+    waypoints: Trajectory,
+    depth: Vec<f32>,
+    motion: Option<EgoMotion>,
+}
+
+/// The policy and the PoseNet/DepthNet lane on every frame. Frame i is paired with frame i-1
+/// for PoseNet; each frame gets command i mod 4 at 5 m/s.
+fn run(m: &Manifest, compute: Compute, inputs: &[Vec<f32>]) -> Result<Vec<FrameOutputs>> {
+    let (mut policy, mut lane) = (Policy::load(m, compute)?, GeometryLane::load(m, compute)?);
+    inputs.iter().enumerate().map(|(i, x)| {
+        policy.image_mut().copy_from_slice(x);
+        let out = policy.run(5.0, Command::ALL[i % 4])?;
+        let control = out.control.map_err(|_| Error::tract("cilrs.onnx", "a control output did not decode (non-finite?)"))?;
+        let waypoints = out.trajectory.map_err(|_| Error::tract("planner.onnx", "a trajectory did not decode (non-finite?)"))?;
+        let motion = lane.run(&inputs[i.saturating_sub(1)], x)?.motion.ok();
+        Ok(FrameOutputs { control, waypoints, depth: lane.depth_map().to_vec(), motion })
+    }).collect()
+}
+
+/// Each of `candidates` against fp32 (tract's own convolutions, run once at the first
+/// candidate's thread count) on `inputs`: the worst differences, in the order given.
+pub fn compare(m: &Manifest, candidates: &[Compute], inputs: &[Vec<f32>]) -> Result<Vec<Accuracy>> {
+    let Some(first) = candidates.first() else { return Ok(vec![]) };
+    let reference = run(m, Compute::from(Threads(first.threads.0)), inputs)?;
+    candidates.iter().map(|&c| {
+        let mut acc = Accuracy { frames: inputs.len(), ..Default::default() };
+        for (a, b) in reference.iter().zip(run(m, c, inputs)?) {
+            let (ca, cb) = (a.control, b.control);
+            acc.control = acc.control.max((ca.steer - cb.steer).abs()).max((ca.throttle - cb.throttle).abs())
+                .max((ca.brake - cb.brake).abs());
+            for (p, q) in a.waypoints.waypoints.iter().zip(&b.waypoints.waypoints) {
+                acc.waypoints_m = acc.waypoints_m.max((p[0] - q[0]).abs()).max((p[1] - q[1]).abs());
+            }
+            let mut rel: Vec<f32> = a.depth.iter().zip(&b.depth).map(|(p, q)| (p - q).abs() / p).collect();
+            rel.sort_by(|p, q| p.total_cmp(q));
+            acc.depth_median_rel = acc.depth_median_rel.max(rel[rel.len() / 2]);
+            if let (Some(ma), Some(mb)) = (a.motion, b.motion) {
+                for (p, q) in ma.translation.iter().chain(&ma.axisangle).zip(mb.translation.iter().chain(&mb.axisangle)) {
+                    acc.motion = acc.motion.max((p - q).abs());
+                }
             }
         }
-    }
-    Ok(acc)
+        Ok(acc)
+    }).collect()
 }

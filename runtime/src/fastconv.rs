@@ -446,41 +446,35 @@ impl ConvKernel {
             let a = PanelView { base: self.a_base + (m0 / mr) * self.a_panel_bytes, panel_bytes: self.a_panel_bytes,
                                 mn: m1 - m0, fact: self.a_fact.clone() };
             let b = PanelView { base: b_base, panel_bytes: self.b_panel_bytes, mn: n1 - n0, fact: self.b_fact.clone() };
+            let int8 = matches!(self.precision, Precision::Int8 { .. });
             // SAFETY: [m0, m1) x [n0, n1) lies inside `out` ([cout, n] row-major), and each thread
             // writes a disjoint block of it.
-            if let Precision::Int8 { .. } = self.precision {
-                unsafe {
-                    // i32 accumulators straight into the f32 output's memory, then scaled in place
-                    // while the block is still in cache.
-                    let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
-                    let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
-                    let ops = [FusedSpec::AddMatMul { a: AsInputValue::Borrowed(&a), b: AsInputValue::Borrowed(&b),
-                                                      packing: self.packing }, FusedSpec::Store(store)];
-                    let mut s = self.scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
-                    self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut **s, &ops)?;
+            unsafe {
+                let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
+                let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
+                let mut ops: TVec<FusedSpec> = tvec![
+                    FusedSpec::AddMatMul { a: AsInputValue::Borrowed(&a), b: AsInputValue::Borrowed(&b), packing: self.packing },
+                ];
+                // Float: bias and ReLU in the kernel. int8: the kernel stores i32 sums straight into
+                // the f32 output's memory; scale, bias and ReLU follow below, while the block is hot.
+                if !int8 {
+                    ops.push(FusedSpec::BinPerRow(TensorView::offsetting_unchecked(&self.bias, &[m0]), BinOp::Add));
+                    if self.relu {
+                        ops.push(FusedSpec::BinScalar(&self.zero, BinOp::Max));
+                    }
+                }
+                ops.push(FusedSpec::Store(store));
+                let mut s = self.scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
+                self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut **s, &ops)?;
+                if int8 {
                     let base = out.as_ptr_unchecked::<f32>() as *mut f32;
                     let bias = self.bias.as_slice_unchecked::<f32>();
                     for m in m0..m1 {
                         dequantize_row(base.add(m * n + n0), n1 - n0, self.dequant[m], bias[m], self.relu);
                     }
                 }
-                return Ok(());
             }
-            unsafe {
-                let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
-                let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
-                let bias = TensorView::offsetting_unchecked(&self.bias, &[m0]);
-                let mut ops: TVec<FusedSpec> = tvec![
-                    FusedSpec::AddMatMul { a: AsInputValue::Borrowed(&a), b: AsInputValue::Borrowed(&b), packing: self.packing },
-                    FusedSpec::BinPerRow(bias, BinOp::Add),
-                ];
-                if self.relu {
-                    ops.push(FusedSpec::BinScalar(&self.zero, BinOp::Max));
-                }
-                ops.push(FusedSpec::Store(store));
-                let mut s = self.scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
-                self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut **s, &ops)
-            }
+            Ok(())
         };
         let pack = |pa: usize, pb: usize, b_base: usize| {
             for pi in pa..pb {
@@ -751,7 +745,7 @@ mod tests {
         x[(c * g.h + y as usize) * g.w + xx as usize]
     }
 
-    /// The convolution computed directly, with `q` applied to every input and weight value.
+    /// The convolution computed directly; `dot(o, [(weight, input)])` sums output channel o's terms.
     fn reference(x: &[f32], w: &[f32], b: &[f32], cin: usize, cout: usize, g: &Geometry, relu: bool,
                  dot: impl Fn(usize, &[(f32, f32)]) -> f32) -> Vec<f32> {
         let (ho, wo) = g.out_hw();
@@ -780,6 +774,15 @@ mod tests {
         Geometry { h: 9, w: 21, kh: 3, kw: 3, stride: if reflect { 1 } else { 2 }, pad: 1, batched: true, reflect }
     }
 
+    /// Seeded input, weights and bias for a 3x3 convolution of `cin` -> `cout` channels.
+    fn case(cin: usize, cout: usize, g: &Geometry, seed: u64, input_scale: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        (values(cin * g.h * g.w, seed, input_scale), values(cout * cin * 9, seed + 1, 0.5), values(cout, seed + 2, 0.1))
+    }
+
+    fn f32s(t: &Tensor) -> &[f32] {
+        t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap()
+    }
+
     #[test]
     fn int8_matches_integer_arithmetic_exactly() {
         if !ConvPath::Int8.available() {
@@ -787,7 +790,7 @@ mod tests {
             return;
         }
         let (cin, cout, g) = (5, 19, geometry(false));
-        let (x, w, b) = (values(cin * g.h * g.w, 1, 3.0), values(cout * cin * 9, 2, 0.5), values(cout, 3, 0.1));
+        let (x, w, b) = case(cin, cout, &g, 1, 3.0);
         let act_scale = 3.0 / 127.0;
         let k = ConvKernel::new(&w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, None).unwrap();
         let got = k.run(&x).unwrap();
@@ -803,12 +806,12 @@ mod tests {
         });
         // The reference adds the bias after its own fma(acc, scale, 0); the kernel fuses it into
         // one fma: equal to within one rounding of the output.
-        for (a, e) in got.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().zip(&want) {
+        for (a, e) in f32s(&got).iter().zip(&want) {
             assert!((a - e).abs() <= 1e-6 * e.abs().max(1.0), "{a} vs {e}");
         }
         // And it is a real int8 approximation of the f32 convolution.
         let f32_ref = reference(&x, &w, &b, cin, cout, &g, true, |_, t| t.iter().map(|(a, b)| a * b).sum());
-        let worst = got.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().zip(&f32_ref).map(|(a, e)| (a - e).abs()).fold(0f32, f32::max);
+        let worst = f32s(&got).iter().zip(&f32_ref).map(|(a, e)| (a - e).abs()).fold(0f32, f32::max);
         assert!(worst > 0.0 && worst < 0.25, "int8 vs f32: {worst}");
     }
 
@@ -819,13 +822,13 @@ mod tests {
             return;
         }
         let (cin, cout, g) = (4, 17, geometry(true));
-        let (x, w, b) = (values(cin * g.h * g.w, 4, 1.0), values(cout * cin * 9, 5, 0.5), values(cout, 6, 0.1));
+        let (x, w, b) = case(cin, cout, &g, 4, 1.0);
         let k = ConvKernel::new(&w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None).unwrap();
         let want = reference(&x, &w, &b, cin, cout, &g, false, |_, t| t.iter().map(|(a, b)| a * b).sum());
         // Twice: the border is rewritten on every run, not only at the first.
         for _ in 0..2 {
             let got = k.run(&x).unwrap();
-            for (a, e) in got.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().zip(&want) {
+            for (a, e) in f32s(&got).iter().zip(&want) {
                 assert!((a - e).abs() <= 1e-5, "{a} vs {e}");
             }
         }

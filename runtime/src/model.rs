@@ -78,17 +78,13 @@ impl Network {
             input_names.push(name);
         }
         let mut typed = model.into_typed().and_then(|m| m.into_decluttered()).map_err(|e| Error::tract(file, e))?;
-        let no_scales = Default::default();
-        let scales = match (&entry.int8, conv) {
-            (Some(int8), ConvPath::Int8) => &int8.activation_scales,
-            (None, ConvPath::Int8) => {
-                log::warn!("{file}: the manifest has no int8 calibration (export with --calibration-frames): \
-                            its convolutions run on the float path");
-                &no_scales
-            }
-            _ => &no_scales,
-        };
-        let lowered = lower_convolutions(&mut typed, conv, threads.0, scales).map_err(|e| Error::tract(file, e))?;
+        let scales = entry.int8.as_ref().map(|c| &c.activation_scales);
+        if conv == ConvPath::Int8 && scales.is_none() {
+            log::warn!("{file}: the manifest has no int8 calibration (export with --calibration-frames): \
+                        its convolutions run on the float path");
+        }
+        let lowered = lower_convolutions(&mut typed, conv, threads.0, scales.unwrap_or(&Default::default()))
+            .map_err(|e| Error::tract(file, e))?;
         if conv != ConvPath::Tract && lowered == 0 {
             log::debug!("{file}: no convolution lowered for {conv:?} (CPU without the kernels, or none eligible)");
         }

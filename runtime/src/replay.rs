@@ -91,11 +91,7 @@ pub fn read_recording(path: &Path) -> Result<Vec<(CameraHeader, Vec<u8>)>, Strin
 
 /// Image files of a folder (sorted by name) as RGB8 camera frames with sequence 0, 1, ...
 pub fn frames_from_dir(dir: &Path, period_ns: u64) -> Result<Vec<(CameraHeader, Vec<u8>)>, String> {
-    let mut names: Vec<_> = std::fs::read_dir(dir).map_err(|e| format!("{}: {e}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| matches!(p.extension().and_then(|x| x.to_str()).map(|x| x.to_ascii_lowercase()).as_deref(), Some("jpg" | "jpeg" | "png")))
-        .collect();
-    names.sort();
+    let names = image_files(dir)?;
     if names.is_empty() {
         return Err(format!("{}: no .jpg/.jpeg/.png images", dir.display()));
     }
@@ -106,6 +102,16 @@ pub fn frames_from_dir(dir: &Path, period_ns: u64) -> Result<Vec<(CameraHeader, 
                                     reserved: 0, sequence: i as u64, timestamp_ns: (i as u64 + 1) * period_ns };
         Ok((header, img.into_raw()))
     }).collect()
+}
+
+/// The .jpg/.jpeg/.png files of `dir`, in name order (possibly none).
+pub fn image_files(dir: &Path) -> Result<Vec<std::path::PathBuf>, String> {
+    let mut names: Vec<_> = std::fs::read_dir(dir).map_err(|e| format!("{}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| matches!(p.extension().and_then(|x| x.to_str()).map(|x| x.to_ascii_lowercase()).as_deref(), Some("jpg" | "jpeg" | "png")))
+        .collect();
+    names.sort();
+    Ok(names)
 }
 
 /// The input of `ppgeo replay` and `ppgeo calib`: an image folder (timestamps `period_ns` apart)

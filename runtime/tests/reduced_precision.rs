@@ -23,7 +23,7 @@ fn check(path: ConvPath) {
     let frames = evaluation_frames(&m, Some(&dashcam)).unwrap();
     assert!(frames.len() >= 8, "too few evaluation frames ({})", frames.len());
     let inputs: Vec<Vec<f32>> = frames.into_iter().map(|(_, x)| x).collect();
-    let acc = compare(&m, Compute { threads: Threads(1), conv: path }, &inputs).unwrap();
+    let acc = compare(&m, &[Compute { threads: Threads(1), conv: path }], &inputs).unwrap()[0];
     eprintln!("{path:?} vs fp32 over {} frames: control {:.2e}, waypoints {:.2e} m, depth median rel {:.2e}, \
                PoseNet motion {:.2e} (bounds {BOUND:?})", acc.frames, acc.control, acc.waypoints_m, acc.depth_median_rel, acc.motion);
     assert!(acc.within(&BOUND), "{path:?} is outside the accuracy bound: {acc:?}");

@@ -176,13 +176,11 @@ pub fn json(rows: &[Row], runs: usize) -> Value {
 /// and the images in `frames` (minus the int8 calibration's).
 pub fn accuracy(m: &Manifest, frames: Option<&Path>) -> Result<Vec<(String, Accuracy)>, String> {
     let inputs: Vec<Vec<f32>> = evaluation_frames(m, frames).map_err(|e| e.to_string())?.into_iter().map(|(_, x)| x).collect();
-    let mut out = vec![];
-    for conv in [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32].into_iter().filter(|p| p.available()) {
-        log::info!("accuracy of conv {} against fp32 on {} frames", conv_name(conv), inputs.len());
-        let acc = compare(m, Compute { threads: Threads(1), conv }, &inputs).map_err(|e| e.to_string())?;
-        out.push((conv_name(conv), acc));
-    }
-    Ok(out)
+    let paths: Vec<ConvPath> = [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32].into_iter().filter(|p| p.available()).collect();
+    log::info!("accuracy of conv {:?} against fp32 on {} frames", paths, inputs.len());
+    let candidates: Vec<Compute> = paths.iter().map(|&conv| Compute { threads: Threads(1), conv }).collect();
+    let acc = compare(m, &candidates, &inputs).map_err(|e| e.to_string())?;
+    Ok(paths.into_iter().map(conv_name).zip(acc).collect())
 }
 
 pub fn accuracy_table(rows: &[(String, Accuracy)]) -> Table {
