@@ -8,6 +8,10 @@ export_untrained_if_missing "$PPGEO_TEST_MODELS"
 # A copy of the models whose CILRS head outputs NaN, for the daemon's fault tests.
 export PPGEO_TEST_NAN_MODELS="$REPO/target-models/nan"
 "$PY" tests/fixtures/nan_models.py --models "$PPGEO_TEST_MODELS" --out "$PPGEO_TEST_NAN_MODELS" >/dev/null
+# ... and one whose PoseNet outputs NaN: the lane's results are invalid, the policy is not.
+export PPGEO_TEST_NAN_LANE_MODELS="$REPO/target-models/nan-lane"
+"$PY" tests/fixtures/nan_models.py --models "$PPGEO_TEST_MODELS" --out "$PPGEO_TEST_NAN_LANE_MODELS" \
+    --file pose.onnx --output axisangle >/dev/null
 # The synthetic sequence with known K, depth and motion, and its torch photometric reference.
 export PPGEO_TEST_SYNTHETIC="$REPO/target-models/synthetic"
 "$PY" -m ppgeo_export.photometric_fixtures --out "$PPGEO_TEST_SYNTHETIC" >/dev/null

@@ -87,9 +87,9 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
         }
     }
     let max = frames.iter().map(|f| f.2.len()).max().unwrap_or(0);
-    let publisher = CameraPublisher::open(&config.camera.iceoryx_prefix, &config.camera.service, max)?;
+    let publisher = CameraPublisher::open(&config.camera.iceoryx_prefix, &config.camera.service, max).map_err(|e| e.to_string())?;
     let session = match args.speed {
-        Some(_) => Some(ppgeo_runtime::bus::open_peer_of(&config.zenoh)?),
+        Some(_) => Some(ppgeo_runtime::bus::open_peer_of(&config.zenoh).map_err(|e| e.to_string())?),
         None => None,
     };
     let vehicle_key = format!("{}/vehicle_state", config.zenoh.prefix);
@@ -121,7 +121,7 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
                 Fault::HugeDims => { header.width = 1 << 20; header.height = 1 << 20; header.stride = 3 << 20; }
             }
         }
-        publisher.publish(&header, payload)?;
+        publisher.publish(&header, payload).map_err(|e| e.to_string())?;
         i += 1;
     }
     log::info!("camera: published {i} frame(s)");

@@ -33,7 +33,7 @@ fn median_p99(v: &[f64]) -> (f64, f64) {
 }
 
 pub fn run(config: &Config, args: Args) -> Result<(), String> {
-    let session = ppgeo_runtime::bus::open_peer_of(&config.zenoh)?;
+    let session = ppgeo_runtime::bus::open_peer_of(&config.zenoh).map_err(|e| e.to_string())?;
     let (tx, rx) = mpsc::channel::<(u64, Vec<u8>)>();
     let key = format!("{}/{}", config.zenoh.prefix, args.topic);
     let _sub = session.declare_subscriber(&key)

@@ -11,6 +11,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use ppgeo_runtime::config::Config;
+use ppgeo_runtime::daemon::RunOptions;
 use ppgeo_runtime::Command as NavCommand;
 
 #[derive(Parser)]
@@ -36,12 +37,15 @@ enum Cmd {
         /// Stop after this many ticks (default: until SIGINT/SIGTERM).
         #[arg(long)]
         ticks: Option<u64>,
+        /// Write a tick log (what every tick consumed) to FILE, for `ppgeo replay --recording FILE`.
+        #[arg(long, value_name = "FILE")]
+        record: Option<PathBuf>,
     },
     /// Publish camera frames into iceoryx2 (and optionally a vehicle state over zenoh).
     Camera(camera_source::Args),
     /// Subscribe to the daemon's outputs and print them as JSON lines.
     Listen(listen::Args),
-    /// Record camera samples from iceoryx2 into a file for replay.
+    /// Record camera samples from iceoryx2 into a file (for replay one frame a tick, or calibration).
     Record {
         #[arg(long)]
         out: PathBuf,
@@ -52,17 +56,22 @@ enum Cmd {
         #[arg(long, default_value_t = 60.0)]
         timeout: f64,
     },
-    /// Run a recording or an image folder on logical time; write every message as a JSON line.
+    /// Replay on logical time, every message as a JSON line: a tick log (`run --record`)
+    /// reproduces the live run; camera frames run one a tick with a constant vehicle state.
     Replay {
+        /// An image folder.
         #[arg(long, conflicts_with = "recording")]
         frames: Option<PathBuf>,
+        /// A tick log (`ppgeo run --record`) or a camera recording (`ppgeo record`).
         #[arg(long)]
         recording: Option<PathBuf>,
         /// Output file (default: stdout).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Vehicle speed for camera frames, m/s (a tick log has its own).
         #[arg(long, default_value_t = 5.0)]
         speed: f32,
+        /// Navigation command for camera frames (a tick log has its own).
         #[arg(long, default_value = "LANE_FOLLOW", value_parser = parse_command)]
         command: NavCommand,
     },
@@ -119,11 +128,15 @@ fn main() -> ExitCode {
     };
     ppgeo_runtime::daemon::install_signal_handlers();
     let result = match cli.command {
-        Cmd::Run { ticks } => ppgeo_runtime::daemon::run(&config, ticks),
+        Cmd::Run { ticks, record } => {
+            ppgeo_runtime::daemon::run(&config, &RunOptions { max_ticks: ticks, record }).map_err(|e| e.to_string())
+        }
         Cmd::Camera(args) => camera_source::run(&config, args),
         Cmd::Listen(args) => listen::run(&config, args),
         Cmd::Record { out, count, timeout } => record(&config, &out, count, timeout),
-        Cmd::Replay { frames, recording, out, speed, command } => replay(&config, frames, recording, out, speed, command),
+        Cmd::Replay { frames, recording, out, speed, command } => {
+            replay(&config, cli.models.as_deref(), frames, recording, out, speed, command)
+        }
         Cmd::Calib(cmd) => calib::run(&config, cmd),
         Cmd::Check => check(&config),
         Cmd::Bench(args) => bench::run(&config, args),
@@ -139,23 +152,19 @@ fn main() -> ExitCode {
 
 fn record(config: &Config, out: &std::path::Path, count: u64, timeout: f64) -> Result<(), String> {
     use ppgeo_runtime::camera::CameraSubscriber;
-    use ppgeo_runtime::replay::RecordingWriter;
-    let sub = CameraSubscriber::open(&config.camera.iceoryx_prefix, &config.camera.service)?;
+    use ppgeo_runtime::record::RecordingWriter;
+    let sub = CameraSubscriber::open(&config.camera.iceoryx_prefix, &config.camera.service).map_err(|e| e.to_string())?;
     let file = std::fs::File::create(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let mut w = RecordingWriter::new(std::io::BufWriter::new(file)).map_err(|e| e.to_string())?;
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout);
     let mut n = 0;
-    let mut last = None;
     let mut last_seq = None;
+    let mut held = None;
     while n < count && std::time::Instant::now() < deadline && !ppgeo_runtime::daemon::stop_requested() {
-        let mut held = None;
-        sub.drain(&mut held, &mut last_seq)?;
-        if let Some(s) = held {
-            if last != Some(s.user_header().sequence) {
-                last = Some(s.user_header().sequence);
-                w.write(s.user_header(), s.payload()).map_err(|e| e.to_string())?;
-                n += 1;
-            }
+        let drained = sub.drain(&mut held, &mut last_seq).map_err(|e| e.to_string())?;
+        if let (true, Some(s)) = (drained.received, &held) {
+            w.write(s.user_header(), s.payload()).map_err(|e| e.to_string())?;
+            n += 1;
         }
         std::thread::sleep(std::time::Duration::from_millis(2));
     }
@@ -167,17 +176,28 @@ fn record(config: &Config, out: &std::path::Path, count: u64, timeout: f64) -> R
     Ok(())
 }
 
-fn replay(config: &Config, frames: Option<PathBuf>, recording: Option<PathBuf>, out: Option<PathBuf>,
-          speed: f32, command: NavCommand) -> Result<(), String> {
+fn replay(config: &Config, models: Option<&std::path::Path>, frames: Option<PathBuf>, recording: Option<PathBuf>,
+          out: Option<PathBuf>, speed: f32, command: NavCommand) -> Result<(), String> {
+    use ppgeo_runtime::record::{self, Recording};
     use ppgeo_runtime::replay;
-    let data = replay::load_frames(frames.as_deref(), recording.as_deref(), config.period_ns())?;
+    let input = match (&frames, &recording) {
+        (Some(dir), None) => Recording::Camera(replay::frames_from_dir(dir, config.period_ns())?),
+        (None, Some(file)) => record::read(file).map_err(|e| e.to_string())?,
+        _ => return Err("give --frames DIR or --recording FILE".into()),
+    };
     let mut sink: Box<dyn std::io::Write> = match &out {
         Some(p) => Box::new(std::io::BufWriter::new(std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?)),
         None => Box::new(std::io::stdout().lock()),
     };
-    let n = replay::replay(config, &data, speed, command, &mut *sink)?;
+    let n = match &input {
+        Recording::Camera(frames) => replay::replay_frames(config, frames, speed, command, &mut *sink),
+        Recording::Ticks(log) => {
+            log::info!("a tick log: replaying with its own config, vehicle state and convolution path ({:?})", log.header.conv);
+            replay::replay_log(log, models, &mut *sink)
+        }
+    }.map_err(|e| e.to_string())?;
     sink.flush().map_err(|e| e.to_string())?;
-    log::info!("replayed {n} frames");
+    log::info!("replayed {n} ticks");
     Ok(())
 }
 

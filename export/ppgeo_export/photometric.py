@@ -1,5 +1,5 @@
 """PPGeo/monodepth2 view synthesis and photometric error in torch: the reference the Rust
-photometric check (issue 6) is compared against.
+photometric check is compared against.
 
 Owns, as in PPGeo's layers.py / loss.py / model.py (which copy monodepth2's), unbatched, float32,
 CPU:

@@ -12,12 +12,16 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
 
 import numpy as np
 import onnx
 from onnx import numpy_helper
 
 from . import preprocess
+from .accuracy import BOUND, within_bound
+from .checkpoints import sha256_file
+from .ort import ort_session
 
 SCHEME = ("onnxruntime quantize_static, QDQ, MinMax calibration; activations int8 symmetric per "
           "tensor, weights int8 symmetric per output channel; Conv only")
@@ -87,19 +91,33 @@ def conv_input_scales(int8_path: str) -> dict[str, float]:
     return scales
 
 
-# The accuracy bound a reduced-precision path must meet against fp32 (issue 7; the runtime's
-# accuracy.rs holds the same numbers).
-BOUND = {"control": 0.02, "waypoints_m": 0.1, "depth_median_rel": 0.02}
+def calibrate_int8(out_dir: str, files: dict, frames: list[tuple[str, np.ndarray]], log=print) -> None:
+    """Add each conv network's int8 calibration to its manifest entry, and its onnxruntime QDQ
+    copy as a file entry of its own (precision int8)."""
+    for file in list(files):
+        inputs = calibration_inputs(file, frames)
+        if inputs is None:
+            continue
+        t = time.monotonic()
+        ref = file[:-len(".onnx")] + ".int8.onnx"
+        scales = quantize(os.path.join(out_dir, file), os.path.join(out_dir, ref), inputs)
+        files[file]["int8"] = {"reference": ref, "scheme": SCHEME,
+                               "calibration_frames": [n for n, _ in frames], "activation_scales": scales}
+        files[ref] = {**{k: files[file][k] for k in ("inputs", "outputs", "weights")},
+                      "sha256": sha256_file(os.path.join(out_dir, ref)),
+                      "bytes": os.path.getsize(os.path.join(out_dir, ref)),
+                      "precision": "int8", "quantized_from": file}
+        log(f"int8: {file} -> {ref}, {len(scales)} convolutions calibrated on {len(frames)} frames "
+            f"({time.monotonic() - t:.1f} s)")
 
 
 def evaluate(out_dir: str, frames: list[tuple[str, np.ndarray]]) -> dict:
     """onnxruntime int8 copies against fp32 on `frames` (frames the calibration did not see):
     the policy's control and waypoints with the int8 encoder, DepthNet's median relative depth
     error, PoseNet's motion. The runtime's "auto" picks int8 only if this is within BOUND."""
-    from .exporter import ort_session  # here: the exporter imports this module
-
-    s = {f: ort_session(os.path.join(out_dir, f)) for f in ("encoder.onnx", "encoder.int8.onnx", "cilrs.onnx", "planner.onnx",
-                                  "depth.onnx", "depth.int8.onnx", "pose.onnx", "pose.int8.onnx")}
+    s = {f: ort_session(os.path.join(out_dir, f))
+         for f in ("encoder.onnx", "encoder.int8.onnx", "cilrs.onnx", "planner.onnx",
+                   "depth.onnx", "depth.int8.onnx", "pose.onnx", "pose.int8.onnx")}
     worst = {"control": 0.0, "waypoints_m": 0.0, "depth_median_rel": 0.0, "motion": 0.0}
     xs = [preprocess.to_tensor(rgb) for _, rgb in frames]
     for i, x in enumerate(xs):
@@ -121,6 +139,6 @@ def evaluate(out_dir: str, frames: list[tuple[str, np.ndarray]]) -> dict:
         m32 = s["pose.onnx"].run(["axisangle", "translation"], pair)
         m8 = s["pose.int8.onnx"].run(["axisangle", "translation"], pair)
         worst["motion"] = max(worst["motion"], *(float(np.abs(a - b).max()) for a, b in zip(m32, m8)))
-    within = all(worst[k] <= v for k, v in BOUND.items())
+    within = within_bound(worst)
     return {"frames": [n for n, _ in frames], "reference": "onnxruntime int8 copies vs fp32",
-            "bound": BOUND, "worst": worst, "within_bound": within}
+            "bound": dict(BOUND), "worst": worst, "within_bound": within}

@@ -1,6 +1,6 @@
 """Synthetic calibration sequence: a textured box ray-cast from three known camera poses.
 
-Owns the ground truth for the photometric self-calibration check (issue 6): intrinsics K, the
+Owns the ground truth for the photometric self-calibration check: intrinsics K, the
 target frame's z-depth and the relative poses T, in monodepth2/PPGeo conventions:
   * camera axes x right, y down, z forward; pixel (x, y) is the centre of column x, row y
     (x in 0..W-1, y in 0..H-1), the grid monodepth2's BackprojectDepth uses;

@@ -32,7 +32,7 @@ def torchvision_resnet(n: int, in_ch: int = 3, seed: int = 0) -> dict:
         for m in net.modules():
             if isinstance(m, models.resnet.BasicBlock):
                 m.bn2.weight.mul_(0.5)
-    return net.state_dict()  # includes fc.weight / fc.bias, as the real checkpoints do  # includes fc.weight / fc.bias, as the real checkpoints do
+    return net.state_dict()  # includes fc.weight / fc.bias, as the real checkpoints do
 
 
 def depth_decoder(g) -> dict:

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ppgeo_export.checkpoints import CheckpointError, load_checkpoint
-from ppgeo_export.exporter import build_networks
+from ppgeo_export.networks import build_networks
 
 import layouts
 

@@ -8,7 +8,11 @@ import pytest
 import torch
 
 from ppgeo_export import preprocess
-from ppgeo_export.exporter import TOLERANCE, build_networks, max_difference, run_torch, sha256_file
+from ppgeo_export.accuracy import BOUND
+from ppgeo_export.checkpoints import sha256_file
+from ppgeo_export.frames import synthetic_frames
+from ppgeo_export.networks import build_networks
+from ppgeo_export.parity import TOLERANCE, run_torch, scaled_difference
 
 EXPECTED = {
     "encoder.onnx": ({"image": [1, 3, 160, 320]}, {"feature": [1, 512], "feature_map": [1, 512, 5, 10]}),
@@ -44,6 +48,14 @@ def test_files_names_shapes_and_hashes(untrained_models):
     assert manifest["files"]["encoder.onnx"]["feature_source"] == "untrained"
 
 
+def test_manifest_holds_the_accuracy_bound_without_calibration(untrained_models):
+    out, manifest = untrained_models
+    on_disk = json.load(open(os.path.join(out, "manifest.json")))
+    assert "int8" not in on_disk
+    assert on_disk["accuracy_bound"] == {"control": 0.02, "waypoints_m": 0.1, "depth_median_rel": 0.02}
+    assert on_disk["accuracy_bound"] == BOUND
+
+
 def test_onnx_matches_torch_on_fresh_inputs(untrained_models):
     """Re-run every file in onnxruntime against torch on inputs the export never saw."""
     out, _ = untrained_models
@@ -61,13 +73,12 @@ def test_onnx_matches_torch_on_fresh_inputs(untrained_models):
         ref = run_torch(net, ins)
         got = dict(zip(net.outputs, session(os.path.join(out, net.file)).run(net.outputs, ins)))
         for k in net.outputs:
-            assert max_difference(ref[k], got[k]) <= TOLERANCE, (net.file, k)
+            assert scaled_difference(ref[k], got[k]) <= TOLERANCE, (net.file, k)
 
 
 def test_untrained_outputs_are_finite_and_not_saturated(untrained_models):
     out, _ = untrained_models
-    x = preprocess.to_tensor(np.asarray(
-        __import__("ppgeo_export.exporter", fromlist=["x"]).synthetic_frames()[0][1]))
+    x = preprocess.to_tensor(synthetic_frames()[0][1])
     feat = session(os.path.join(out, "encoder.onnx")).run(None, {"image": x})
     assert all(np.isfinite(a).all() for a in feat)
     assert 0.05 < feat[0].std() < 10

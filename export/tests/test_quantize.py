@@ -7,9 +7,11 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-from ppgeo_export import preprocess, quantize
+from ppgeo_export import quantize
+from ppgeo_export.accuracy import BOUND
 from ppgeo_export.checkpoints import sha256_file
-from ppgeo_export.exporter import calibrate_int8, load_calibration_frames, load_frames
+from ppgeo_export.frames import load_calibration_frames, load_frames
+from ppgeo_export.quantize import calibrate_int8
 
 from conftest import frames_dir
 
@@ -90,14 +92,15 @@ def test_held_out_check_measures_a_real_difference(calibrated):
     r = quantize.evaluate(out, held_out)
     assert r["frames"] == [n for n, _ in held_out]
     w = r["worst"]
-    assert 0 < w["control"] <= quantize.BOUND["control"], w
-    assert 0 < w["depth_median_rel"] <= quantize.BOUND["depth_median_rel"], w
+    assert 0 < w["control"] <= BOUND["control"], w
+    assert 0 < w["depth_median_rel"] <= BOUND["depth_median_rel"], w
     assert r["within_bound"] is True
+    assert r["bound"] == BOUND
 
 
 def test_too_few_calibration_frames_is_a_clear_error(tmp_path):
     from PIL import Image
-    from ppgeo_export.exporter import ExportError
+    from ppgeo_export.errors import ExportError
     for i in range(3):
         Image.fromarray(np.zeros((180, 320, 3), np.uint8)).save(tmp_path / f"f{i}.png")
     with pytest.raises(ExportError, match="fewer than 4 frames"):

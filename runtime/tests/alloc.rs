@@ -84,12 +84,15 @@ fn our_code_allocates_nothing_per_tick() {
     assert_eq!(tick, tract, "our code allocated {} times in a tick", tick as isize - tract as isize);
 }
 
-/// The daemon's tick path: the engine's decision, and the encoding of every message it publishes
-/// into the fixed buffer. Only tract's own run allocations remain.
+/// The daemon's tick path: the tick driver (the engine's decision, counters, finish), and the
+/// encoding of every message it publishes into the fixed buffer. Only tract's own run allocations
+/// remain.
 #[test]
 fn the_daemons_tick_path_allocates_only_inside_tract() {
     use ppgeo_runtime::config::Config;
+    use ppgeo_runtime::driver::{CameraCounts, Driver, TickInput};
     use ppgeo_runtime::engine::{Engine, FrameInput, VehicleInput};
+    use ppgeo_runtime::lane::InlineLane;
     use ppgeo_runtime::messages::{encode, MAX_MESSAGE_BYTES};
     use ppgeo_runtime::Policy;
     let dir = common::models_dir();
@@ -99,26 +102,33 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
     let rgb = index.read_frame(&fx.frame).unwrap();
     let frame = || FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8).unwrap();
     let config = Config::embedded_default();
-    let mut engine = Engine::new(&config, Preprocessor::new(&m.preprocessing), Policy::load(&m, Threads(1)).unwrap(), true);
+    let engine = Engine::new(&config, Preprocessor::new(&m.preprocessing), Policy::load(&m, Threads(1)).unwrap(), true);
+    let mut driver: Driver<InlineLane> = Driver::new(engine, None, 0);
     let mut buf = [0u8; MAX_MESSAGE_BYTES];
     let clock = || 0u64;
-    let mut tick = |engine: &mut Engine, i: u64| {
-        let input = FrameInput::Frame { view: frame(), sequence: i, capture_ns: 1_000 * i };
-        let vehicle = Some(VehicleInput { speed_mps: 5.0, command: Command::LaneFollow, received_ns: 1_000 * i });
-        let msgs = engine.tick(i, 1_000 * i, input, vehicle, &clock);
+    let mut tick = |driver: &mut Driver<InlineLane>, i: u64| {
+        let input = TickInput {
+            now_ns: 1_000 * i,
+            frame: FrameInput::Frame { view: frame(), sequence: i, capture_ns: 1_000 * i },
+            camera: CameraCounts { received: true, superseded: 1, drops: 0 },
+            vehicle: Some(VehicleInput { speed_mps: 5.0, command: Command::LaneFollow, received_ns: 1_000 * i }),
+            vehicle_malformed: 0,
+        };
+        let mut msgs = driver.tick(input, &clock);
         assert!(msgs.policy_ran && !msgs.control.failsafe);
+        driver.finish(&mut msgs, None, 0);
         let mut n = encode(&msgs.control, &mut buf).len();
         n += msgs.trajectory.as_ref().map_or(0, |t| encode(t, &mut buf).len());
         n += msgs.ego_motion.as_ref().map_or(0, |e| encode(e, &mut buf).len());
         n + encode(&msgs.health, &mut buf).len()
     };
     for i in 0..3 {
-        tick(&mut engine, i);
+        tick(&mut driver, i);
     }
-    let (total, bytes) = count(|| tick(&mut engine, 3));
+    let (total, bytes) = count(|| tick(&mut driver, 3));
     assert!(bytes > 200);
     let tract = tract_allocations(&dir, &frame(), false);
-    eprintln!("allocations per daemon tick (engine + encoding): {total}, of which tract: {tract}, ours: {}", total - tract);
+    eprintln!("allocations per daemon tick (driver + encoding): {total}, of which tract: {tract}, ours: {}", total - tract);
     assert_eq!(total, tract, "our tick path allocated {} times", total as isize - tract as isize);
 }
 

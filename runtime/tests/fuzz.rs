@@ -21,7 +21,7 @@ use proptest::test_runner::{Config as PtConfig, RngAlgorithm, TestCaseError, Tes
 use ppgeo_runtime::camera::{frame_from, CameraHeader, MAGIC, VERSION};
 use ppgeo_runtime::config::Config;
 use ppgeo_runtime::preprocess::MAX_FRAME_SIDE;
-use ppgeo_runtime::replay::header_from_bytes;
+use ppgeo_runtime::camera::header_from_bytes;
 use ppgeo_runtime::{Manifest, Preprocessor};
 
 fn corpus(target: &str) -> Vec<Vec<u8>> {

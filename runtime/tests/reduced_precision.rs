@@ -8,7 +8,7 @@ mod common;
 
 use std::path::PathBuf;
 
-use ppgeo_runtime::accuracy::{compare, evaluation_frames, BOUND};
+use ppgeo_runtime::accuracy::{compare, evaluation_frames};
 use ppgeo_runtime::{Compute, ConvPath, Manifest, Threads};
 
 fn check(path: ConvPath) {
@@ -24,9 +24,10 @@ fn check(path: ConvPath) {
     assert!(frames.len() >= 8, "too few evaluation frames ({})", frames.len());
     let inputs: Vec<Vec<f32>> = frames.into_iter().map(|(_, x)| x).collect();
     let acc = compare(&m, &[Compute { threads: Threads(1), conv: path }], &inputs).unwrap()[0];
+    let bound = m.accuracy_bound().unwrap();
     eprintln!("{path:?} vs fp32 over {} frames: control {:.2e}, waypoints {:.2e} m, depth median rel {:.2e}, \
-               PoseNet motion {:.2e} (bounds {BOUND:?})", acc.frames, acc.control, acc.waypoints_m, acc.depth_median_rel, acc.motion);
-    assert!(acc.within(&BOUND), "{path:?} is outside the accuracy bound: {acc:?}");
+               PoseNet motion {:.2e} (bounds {bound:?})", acc.frames, acc.control, acc.waypoints_m, acc.depth_median_rel, acc.motion);
+    assert!(acc.within(&bound), "{path:?} is outside the accuracy bound: {acc:?}");
     // The path really is a different computation (the test would pass trivially otherwise).
     assert!(acc.control > 0.0 || acc.waypoints_m > 0.0, "{path:?} gave exactly the fp32 outputs: is it running?");
 }

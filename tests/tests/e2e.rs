@@ -1,5 +1,5 @@
 //! End-to-end over the real transports: `ppgeo camera` -> iceoryx2 -> `ppgeo run` -> zenoh ->
-//! subscriber, with real processes, plus the fault cases of the daemon issue.
+//! subscriber, with real processes, plus the fault cases of docs/faults.md.
 
 use std::time::Duration;
 
@@ -187,11 +187,17 @@ fn stale_vehicle_state_gives_failsafe() {
     let _camera = env.spawn("camera", &["camera", "--rate", "10"]); // frames only
     listener.wait_for("vehicle_state_absent", 40 * SEC, |m| m.iter().any(|(_, v)| v["reason"] == "vehicle_state_absent"));
     let key = format!("{}/vehicle_state", env.prefix);
+    // Refused messages are counted, not taken: unparsable, an unknown field, a non-finite speed.
+    for bad in ["{not json", r#"{"speed_mps": 3.0, "command": "RIGHT", "extra": 1}"#, r#"{"speed_mps": 1e999, "command": "LEFT"}"#] {
+        listener.session.put(&key, bad).wait().unwrap();
+    }
     for _ in 0..30 {
         listener.session.put(&key, r#"{"speed_mps": 3.0, "command": "RIGHT"}"#).wait().unwrap();
         std::thread::sleep(Duration::from_millis(100));
     }
     assert!(listener.of_type("control").iter().any(|c| is_policy_control(c) && c["command"] == "RIGHT"), "policy ran with the state");
+    let refused = listener.of_type("health").last().unwrap()["counters"]["vehicle_state_malformed"].as_u64().unwrap();
+    assert_eq!(refused, 3, "each refused vehicle_state is counted once");
     let stopped = listener.count();
     listener.wait_for("vehicle_state_stale", 10 * SEC, |m| m[stopped..].iter().any(|(_, v)| v["type"] == "control" && v["reason"] == "vehicle_state_stale"));
     assert_health_contract(&listener, 250.0, 500.0);
@@ -307,4 +313,72 @@ fn photometric_check_with_a_known_k_becomes_perception_health() {
     assert_eq!(c["failsafe"], false, "{c}");
     assert_health_contract(&listener, 1000.0, 500.0);
     let _ = std::fs::remove_file(&calib);
+}
+
+/// A live run over iceoryx2 + zenoh with a tick log, replayed twice: the replays are
+/// byte-identical, and every message the daemon published equals its replayed twin in every field
+/// but the wall-clock ones (`publish_ns`, `latency`). With the lane on, and with faults: a policy
+/// head producing NaN, and PoseNet producing NaN (the lane's output invalid).
+#[test]
+fn a_recorded_live_run_replays_field_by_field() {
+    let _g = serial();
+    let models = |var: &str| std::env::var(var).unwrap_or_else(|_| panic!("{var}: run bash scripts/test.sh (it makes the fault models)"));
+    let cases = [
+        ("plain", models_dir().display().to_string(), 17480),
+        ("nan-policy", models("PPGEO_TEST_NAN_MODELS"), 17481),
+        ("nan-lane", models("PPGEO_TEST_NAN_LANE_MODELS"), 17482),
+    ];
+    for (name, dir, port) in cases {
+        let env = TestEnv::new(&format!("relive-{name}"), port, &[("rate_hz", "5.0"), ("lane_every", "2"),
+            ("max_frame_age_ms", "1000"), ("dir", &format!("{dir:?}"))]);
+        let listener = env.listener();
+        let log = env.dir.join("ticks.bin");
+        let _camera = env.spawn("camera", &["camera", "--rate", "7", "--speed", "4.5", "--command", "RIGHT"]);
+        let mut daemon = env.spawn("daemon", &["run", "--ticks", "30", "--record", log.to_str().unwrap()]);
+        let status = wait_exit(&mut daemon, 90 * SEC).expect("the daemon stops after --ticks");
+        assert!(status.success(), "{name}: daemon failed: {}", daemon.log_text());
+        std::thread::sleep(Duration::from_millis(300)); // the last messages in flight
+
+        let replay = |out: &str| {
+            let o = env.dir.join(out);
+            let s = env.ppgeo(&["replay", "--recording", log.to_str().unwrap(), "--out", o.to_str().unwrap()]).status().unwrap();
+            assert!(s.success(), "{name}: replay failed");
+            read(&o)
+        };
+        let a = replay("a.jsonl");
+        assert_eq!(a, replay("b.jsonl"), "{name}: replay is not byte-identical");
+
+        // Messages by (type, tick, ego-motion source); wall-clock fields removed.
+        let key = |v: &serde_json::Value| (v["type"].as_str().unwrap().to_string(), v["tick"].as_u64().unwrap(),
+                                           v["source"].as_str().unwrap_or("").to_string());
+        let strip = |mut v: serde_json::Value| {
+            let o = v.as_object_mut().unwrap();
+            o.remove("publish_ns");
+            o.remove("latency");
+            v
+        };
+        let replayed: std::collections::HashMap<_, _> = String::from_utf8(a).unwrap().lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).map(|v| (key(&v), strip(v))).collect();
+        let live: Vec<serde_json::Value> = listener.messages.lock().unwrap().iter().map(|(_, v)| v.clone()).collect();
+        let live_ticks: std::collections::BTreeSet<u64> = live.iter().map(|v| v["tick"].as_u64().unwrap()).collect();
+        assert!(live_ticks.len() >= 25, "{name}: the listener heard only ticks {live_ticks:?}");
+        for v in live {
+            let k = key(&v);
+            let twin = replayed.get(&k).unwrap_or_else(|| panic!("{name}: replay has no {k:?}"));
+            assert_eq!(&strip(v), twin, "{name}: live and replay differ at {k:?}");
+        }
+        let health: Vec<_> = replayed.values().filter(|v| v["type"] == "health").collect();
+        let reasons: std::collections::BTreeSet<&str> = health.iter().map(|h| h["reason"].as_str().unwrap()).collect();
+        let lane_runs = health.iter().map(|h| h["counters"]["lane_runs"].as_u64().unwrap()).max().unwrap();
+        match name {
+            "plain" => {
+                assert!(lane_runs > 0 && replayed.keys().any(|k| k.2 == "PoseNet"), "{name}: the lane ran: {reasons:?}");
+            }
+            "nan-policy" => assert!(reasons.contains("policy_output_invalid"), "{name}: {reasons:?}"),
+            _ => {
+                assert!(lane_runs > 0 && reasons.contains("lane_output_invalid"), "{name}: lane faults are health: {reasons:?}");
+                assert!(!replayed.keys().any(|k| k.2 == "PoseNet"), "{name}: no PoseNet ego-motion from NaN");
+            }
+        }
+    }
 }

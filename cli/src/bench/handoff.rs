@@ -27,12 +27,12 @@ pub struct Handoff {
 
 /// Subscriber side: (sequence, receive ns) of each new sample until `stop`.
 fn poll(prefix: &str, service: &str, ready: mpsc::Sender<()>, stop: &AtomicBool) -> Result<Vec<(u64, u64)>, String> {
-    let sub = CameraSubscriber::open(prefix, service)?;
+    let sub = CameraSubscriber::open(prefix, service).map_err(|e| e.to_string())?;
     let _ = ready.send(());
     let (mut held, mut last_seq, mut seen) = (None, None, None);
     let mut received = vec![];
     while !stop.load(Ordering::Relaxed) {
-        sub.drain(&mut held, &mut last_seq)?;
+        sub.drain(&mut held, &mut last_seq).map_err(|e| e.to_string())?;
         if let Some(s) = &held {
             let now = monotonic_ns();
             let seq = s.user_header().sequence;
@@ -61,7 +61,7 @@ pub fn measure(frames: u64) -> Result<Handoff, String> {
         return Err(format!("hand-off subscriber: {}", join(subscriber).err().unwrap_or_default()));
     }
     let published = (|| {
-        let publisher = CameraPublisher::open(&prefix, &service, pixels.len())?;
+        let publisher = CameraPublisher::open(&prefix, &service, pixels.len()).map_err(|e| e.to_string())?;
         let mut sent = vec![]; // (stamp, publish() returned), ns, by sequence
         let start = monotonic_ns() + PERIOD_NS;
         for seq in 0..frames {
@@ -69,7 +69,7 @@ pub fn measure(frames: u64) -> Result<Handoff, String> {
             let t = monotonic_ns();
             let header = CameraHeader { magic: MAGIC, version: 1, format: 0, width: WIDTH, height: HEIGHT, stride: WIDTH * 3,
                                         reserved: 0, sequence: seq, timestamp_ns: t };
-            publisher.publish(&header, &pixels)?;
+            publisher.publish(&header, &pixels).map_err(|e| e.to_string())?;
             sent.push((t, monotonic_ns()));
         }
         sleep_until_ns(monotonic_ns() + 50_000_000);

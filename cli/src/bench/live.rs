@@ -154,7 +154,7 @@ pub fn run(config: &Config, opts: &Options) -> Result<Live, String> {
     std::fs::write(dir.join("config.toml"), text).map_err(|e| format!("{}: {e}", dir.display()))?;
 
     let mut daemon = Proc::spawn("daemon", &dir, &["run"])?;
-    let session = ppgeo_runtime::bus::open_peer_of(&cfg.zenoh)?;
+    let session = ppgeo_runtime::bus::open_peer_of(&cfg.zenoh).map_err(|e| e.to_string())?;
     let (tx, rx) = mpsc::channel::<(u64, Vec<u8>)>();
     let subscribe = |topic: &str| {
         let tx = tx.clone();

@@ -1,7 +1,7 @@
 //! The daemon's output messages (schema 1, JSON, `application/json`), serialised with
 //! serde-json-core into a caller's fixed buffer: no allocation. Every message carries `type`, the
 //! tick sequence, the source frame sequence, and capture/publish times (CLOCK_MONOTONIC ns).
-//! docs/messages.md documents each field.
+//! docs/interfaces.md documents each field.
 
 use serde::Serialize;
 
@@ -106,6 +106,10 @@ pub struct Counters {
     pub failsafe_ticks: u64,
     pub lane_runs: u64,
     pub lane_skipped: u64,
+    /// vehicle_state messages refused (unparsable, unknown fields, non-finite speed).
+    pub vehicle_state_malformed: u64,
+    /// Output messages the transport refused to send (counted up to the previous health message).
+    pub publish_failures: u64,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Default, Serialize)]

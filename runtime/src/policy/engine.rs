@@ -5,7 +5,7 @@
 use crate::camera::HeaderError;
 use crate::config::{Config, FailsafeConfig};
 use crate::messages::*;
-use crate::outputs::{Command, EgoMotion};
+use crate::outputs::{Command, EgoMotion, WAYPOINT_DT_S};
 use crate::photometric::PhotometricReport;
 use crate::pipeline::{LaneOutput, Policy};
 use crate::preprocess::{FrameView, Preprocessor};
@@ -19,7 +19,7 @@ pub enum FrameInput<'a> {
     Frame { view: FrameView<'a>, sequence: u64, capture_ns: u64 },
 }
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct VehicleInput {
     pub speed_mps: f32,
     pub command: Command,
@@ -32,8 +32,13 @@ pub struct TickMessages {
     pub trajectory: Option<TrajectoryMsg>,
     pub ego_motion: Option<EgoMotionMsg>,
     pub health: HealthMsg,
+    /// PoseNet's ego-motion from a lane result that came back this tick (stamped with the tick
+    /// whose frames it ran on).
+    pub lane_ego_motion: Option<EgoMotionMsg>,
     /// The policy ran on this tick's frame (its input tensor is valid for the lane).
     pub policy_ran: bool,
+    /// A lane result came back in this tick.
+    pub lane_arrived: bool,
     pub preprocess_ns: u64,
     pub inference_ns: u64,
 }
@@ -136,7 +141,7 @@ impl Engine {
                         inference_ns = clock() - t1;
                         policy_ran = true;
                         match out.trajectory {
-                            Ok(t) => trajectory = Some(TrajectoryMsg { kind: "trajectory", schema: SCHEMA, stamp, dt_s: 0.5,
+                            Ok(t) => trajectory = Some(TrajectoryMsg { kind: "trajectory", schema: SCHEMA, stamp, dt_s: WAYPOINT_DT_S,
                                 waypoints: t.waypoints, untrained: self.untrained }),
                             Err(e) => { state = HealthState::Degraded; reason = Reason::TrajectoryInvalid; text = detail(e); }
                         }
@@ -179,7 +184,7 @@ impl Engine {
             vehicle_state_age_ms: vehicle_age_ns.map(|a| a as f32 / 1e6),
             counters: self.counters, latency: None, photometric: self.photometric, untrained: self.untrained,
         };
-        TickMessages { control, trajectory, ego_motion, health, policy_ran, preprocess_ns, inference_ns }
+        TickMessages { control, trajectory, ego_motion, lane_ego_motion: None, health, policy_ran, lane_arrived: false, preprocess_ns, inference_ns }
     }
 
     pub fn ego_msg(&self, stamp: Stamp, m: &EgoMotion, lane: Option<&LaneOutput>) -> EgoMotionMsg {
@@ -211,5 +216,18 @@ impl Engine {
         msgs.health.reason = Reason::DeadlineOverrun;
         msgs.health.detail = detail(format_args!("tick finished {lateness_ms:.1} ms after its deadline"));
         msgs.health.counters = self.counters;
+    }
+
+    /// The last messages of a run at tick `tick`: the failsafe control and a health message
+    /// saying the daemon stops.
+    pub fn shutdown(&self, tick: u64, now_ns: u64) -> (ControlMsg, HealthMsg) {
+        let stamp = Stamp { tick, frame_seq: None, capture_ns: None, publish_ns: now_ns };
+        let control = self.failsafe_control(stamp, Command::default(), Reason::Shutdown);
+        let health = HealthMsg {
+            kind: "health", schema: SCHEMA, stamp, state: HealthState::Failsafe, reason: Reason::Shutdown,
+            detail: detail("daemon stopping"), frame_age_ms: None, vehicle_state_age_ms: None, counters: self.counters,
+            latency: None, photometric: None, untrained: self.untrained,
+        };
+        (control, health)
     }
 }

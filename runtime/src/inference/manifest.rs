@@ -23,6 +23,10 @@ pub struct Manifest {
     /// The export's check of its int8 copies against fp32 on held-out frames, if it calibrated.
     #[serde(default)]
     pub int8: Option<Int8Check>,
+    /// The accuracy bound every reduced-precision path must meet against fp32 (written once, by
+    /// the export).
+    #[serde(default)]
+    pub accuracy_bound: Option<crate::accuracy::Bound>,
     #[serde(skip)]
     pub dir: PathBuf,
 }
@@ -116,6 +120,14 @@ impl Manifest {
         let calibrated = ["encoder.onnx", "depth.onnx", "pose.onnx"].iter()
             .all(|f| self.files.get(*f).is_some_and(|e| e.int8.is_some()));
         calibrated && self.int8.as_ref().is_some_and(|c| c.within_bound)
+    }
+
+    /// The accuracy bound of reduced precision; an export too old to write it is refused.
+    pub fn accuracy_bound(&self) -> Result<crate::accuracy::Bound> {
+        self.accuracy_bound.ok_or_else(|| Error::Manifest {
+            path: self.dir.join("manifest.json"),
+            msg: "no accuracy_bound (written by exports of this version)".into(),
+        })
     }
 
     /// Parse `dir/manifest.json` and check it is internally consistent.

@@ -2,14 +2,13 @@
 //! daemon's zero-copy subscriber, and a publisher (used by `ppgeo camera` and the tests).
 //!
 //! Service: publish-subscribe, payload `[u8]` (type name "u8", dynamic), user header
-//! [`CameraHeader`] (type name "CameraHeader"). See docs/camera.md for driver authors.
+//! [`CameraHeader`] (type name "CameraHeader"). See docs/interfaces.md for driver authors.
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
-use iceoryx2::service::port_factory::PortFactory as _;
 
 use crate::error::FrameError;
 use crate::preprocess::{FrameView, PixelFormat};
@@ -60,20 +59,67 @@ pub fn frame_from<'a>(h: &CameraHeader, payload: &'a [u8]) -> Result<FrameView<'
     Ok(FrameView::new(payload, h.width, h.height, h.stride, format)?)
 }
 
+/// The header's wire bytes (little-endian, the `repr(C)` layout), as recordings store it.
+pub fn header_bytes(h: &CameraHeader) -> [u8; 40] {
+    let mut b = [0u8; 40];
+    b[0..4].copy_from_slice(&h.magic.to_le_bytes());
+    b[4..6].copy_from_slice(&h.version.to_le_bytes());
+    b[6..8].copy_from_slice(&h.format.to_le_bytes());
+    b[8..12].copy_from_slice(&h.width.to_le_bytes());
+    b[12..16].copy_from_slice(&h.height.to_le_bytes());
+    b[16..20].copy_from_slice(&h.stride.to_le_bytes());
+    b[20..24].copy_from_slice(&h.reserved.to_le_bytes());
+    b[24..32].copy_from_slice(&h.sequence.to_le_bytes());
+    b[32..40].copy_from_slice(&h.timestamp_ns.to_le_bytes());
+    b
+}
+
+/// The inverse of [`header_bytes`].
+pub fn header_from_bytes(b: &[u8; 40]) -> CameraHeader {
+    let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap());
+    let u16_at = |i: usize| u16::from_le_bytes(b[i..i + 2].try_into().unwrap());
+    let u64_at = |i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap());
+    CameraHeader { magic: u32_at(0), version: u16_at(4), format: u16_at(6), width: u32_at(8), height: u32_at(12),
+                   stride: u32_at(16), reserved: u32_at(20), sequence: u64_at(24), timestamp_ns: u64_at(32) }
+}
+
 pub type CameraSample = Sample<ipc::Service, [u8], CameraHeader>;
 
-fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>, String> {
+/// Why the camera transport failed, with what to check.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    #[error("{what} {value:?} is not a valid iceoryx2 name: {reason}")]
+    BadName { what: &'static str, value: String, reason: String },
+    #[error("cannot create the iceoryx2 node {node:?} (prefix {prefix:?}): {reason} (check that /dev/shm is writable and not \
+             full, and that files under this prefix are not another user's)")]
+    Node { node: String, prefix: String, reason: String },
+    #[error("cannot open the iceoryx2 camera service {service:?}: {reason} (a camera driver created it with another \
+             payload or header type, or smaller limits: restart the driver; see docs/interfaces.md)")]
+    Service { service: String, reason: String },
+    #[error("cannot create the camera {port} on {service:?}: {reason} (too many ports: a driver or daemon with the same \
+             service is already running?)")]
+    Port { port: &'static str, service: String, reason: String },
+    #[error("camera receive failed: {0}")]
+    Receive(String),
+    #[error("camera publish failed: {0} (is the frame larger than the publisher's maximum?)")]
+    Publish(String),
+}
+
+fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>, CameraError> {
     // iceoryx2 logs to stdout/stderr on its own; keep only its errors (ours go through `log`).
     set_log_level(LogLevel::Error);
     let mut cfg = Config::global_config().clone();
-    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| format!("iceoryx prefix {prefix:?}: {e:?}"))?;
-    let node_name = NodeName::new(name).map_err(|e| format!("node name: {e:?}"))?;
+    cfg.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| CameraError::BadName { what: "camera.iceoryx_prefix", value: prefix.into(), reason: format!("{e:?}") })?;
+    let node_name = NodeName::new(name)
+        .map_err(|e| CameraError::BadName { what: "node name", value: name.into(), reason: format!("{e:?}") })?;
     NodeBuilder::new().name(&node_name).config(&cfg).create::<ipc::Service>()
-        .map_err(|e| format!("cannot create iceoryx2 node: {e:?}"))
+        .map_err(|e| CameraError::Node { node: name.into(), prefix: prefix.into(), reason: format!("{e:?}") })
 }
 
-fn service(node: &Node<ipc::Service>, service: &str) -> Result<PortFactory<ipc::Service, [u8], CameraHeader>, String> {
-    let name = ServiceName::new(service).map_err(|e| format!("camera.service {service:?}: {e:?}"))?;
+fn service(node: &Node<ipc::Service>, service: &str) -> Result<PortFactory<ipc::Service, [u8], CameraHeader>, CameraError> {
+    let name = ServiceName::new(service)
+        .map_err(|e| CameraError::BadName { what: "camera.service", value: service.into(), reason: format!("{e:?}") })?;
     // Published settings are minima when opening: a driver that created the service with at
     // least these is compatible.
     node.service_builder(&name)
@@ -85,14 +131,13 @@ fn service(node: &Node<ipc::Service>, service: &str) -> Result<PortFactory<ipc::
         .subscriber_max_borrowed_samples(3)
         .history_size(0)
         .open_or_create()
-        .map_err(|e| format!("cannot open iceoryx2 service {service:?}: {e:?} (a driver that created it with an \
-            incompatible type or smaller limits must be restarted)"))
+        .map_err(|e| CameraError::Service { service: service.into(), reason: format!("{e:?}") })
 }
 
 /// The daemon's side: receives the newest frame, holding at most one sample.
 pub struct CameraSubscriber {
-    node: Node<ipc::Service>,
-    port: PortFactory<ipc::Service, [u8], CameraHeader>,
+    _node: Node<ipc::Service>,
+    _port: PortFactory<ipc::Service, [u8], CameraHeader>,
     subscriber: Subscriber<ipc::Service, [u8], CameraHeader>,
 }
 
@@ -104,19 +149,21 @@ pub struct Drained {
     /// Sequence numbers skipped between consecutive received samples: frames lost before they
     /// reached this subscriber (a restarted camera starting lower is not a loss).
     pub drops: u64,
+    /// A new sample is held (not the one of an earlier drain).
+    pub received: bool,
 }
 
 impl CameraSubscriber {
-    pub fn open(prefix: &str, service_name: &str) -> Result<Self, String> {
+    pub fn open(prefix: &str, service_name: &str) -> Result<Self, CameraError> {
         let node = node(prefix, "ppgeo_daemon")?;
         let port = service(&node, service_name)?;
         let subscriber = port.subscriber_builder().buffer_size(4).create()
-            .map_err(|e| format!("cannot create camera subscriber: {e:?}"))?;
-        Ok(CameraSubscriber { node, port, subscriber })
+            .map_err(|e| CameraError::Port { port: "subscriber", service: service_name.into(), reason: format!("{e:?}") })?;
+        Ok(CameraSubscriber { _node: node, _port: port, subscriber })
     }
 
     /// Take every waiting sample, keep only the newest (replacing `held`), release the rest.
-    pub fn drain(&self, held: &mut Option<CameraSample>, last_seq: &mut Option<u64>) -> Result<Drained, String> {
+    pub fn drain(&self, held: &mut Option<CameraSample>, last_seq: &mut Option<u64>) -> Result<Drained, CameraError> {
         let mut d = Drained::default();
         let mut received = false; // the held sample is this drain's (not the previous tick's)
         loop {
@@ -133,19 +180,14 @@ impl CameraSubscriber {
                         d.superseded += 1;
                     }
                     received = true;
+                    d.received = true;
                     *held = None; // release the older one before holding the next
                     *held = Some(s);
                 }
                 Ok(None) => return Ok(d),
-                Err(e) => return Err(format!("camera receive failed: {e:?}")),
+                Err(e) => return Err(CameraError::Receive(format!("{e:?}"))),
             }
         }
-    }
-
-    /// Number of live camera publishers (after reclaiming those of dead processes).
-    pub fn publishers(&self) -> usize {
-        let _ = self.node.try_cleanup_dead_nodes();
-        self.port.dynamic_config().number_of_publishers()
     }
 }
 
@@ -157,23 +199,24 @@ pub struct CameraPublisher {
 }
 
 impl CameraPublisher {
-    pub fn open(prefix: &str, service_name: &str, max_frame_bytes: usize) -> Result<Self, String> {
+    pub fn open(prefix: &str, service_name: &str, max_frame_bytes: usize) -> Result<Self, CameraError> {
         let node = node(prefix, "ppgeo_camera")?;
         let port = service(&node, service_name)?;
         let publisher = port.publisher_builder()
             .initial_max_slice_len(max_frame_bytes)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
-            .map_err(|e| format!("cannot create camera publisher: {e:?}"))?;
+            .map_err(|e| CameraError::Port { port: "publisher", service: service_name.into(), reason: format!("{e:?}") })?;
         Ok(CameraPublisher { _node: node, _port: port, publisher })
     }
 
     /// Publish `payload` (stride * height bytes, or anything for fault tests) with `header`.
-    pub fn publish(&self, header: &CameraHeader, payload: &[u8]) -> Result<(), String> {
-        let mut sample = self.publisher.loan_slice_uninit(payload.len()).map_err(|e| format!("loan failed: {e:?}"))?;
+    pub fn publish(&self, header: &CameraHeader, payload: &[u8]) -> Result<(), CameraError> {
+        let mut sample = self.publisher.loan_slice_uninit(payload.len())
+            .map_err(|e| CameraError::Publish(format!("loan of {} bytes: {e:?}", payload.len())))?;
         *sample.user_header_mut() = *header;
         let sample = sample.write_from_slice(payload);
-        sample.send().map_err(|e| format!("send failed: {e:?}"))?;
+        sample.send().map_err(|e| CameraError::Publish(format!("send: {e:?}")))?;
         Ok(())
     }
 }

@@ -2,7 +2,7 @@
 //! convolutions, which match onnxruntime to 1e-4), on the same frames: the export's golden
 //! frames plus real camera frames the int8 calibration did not see.
 //!
-//! The bound (issue 7): |steer|, throttle and brake within 0.02, waypoints within 0.1 m, DepthNet
+//! The bound (written by the export into the manifest): |steer|, throttle and brake within 0.02, waypoints within 0.1 m, DepthNet
 //! depth within 2 % median relative error. runtime/tests/reduced_precision.rs holds every path to
 //! it and `ppgeo bench` reports it beside the timings.
 
@@ -13,15 +13,15 @@ use crate::golden::Index;
 use crate::{Command, Compute, Control, EgoMotion, FrameView, GeometryLane, Manifest, PixelFormat, Policy, Preprocessor, Threads,
             Trajectory};
 
-/// The largest differences a path may show against fp32.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+/// The largest differences a path may show against fp32, as the export wrote them into the
+/// manifest (`accuracy_bound`; [`Manifest::accuracy_bound`]).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Bound {
     pub control: f32,
     pub waypoints_m: f32,
     pub depth_median_rel: f32,
 }
-
-pub const BOUND: Bound = Bound { control: 0.02, waypoints_m: 0.1, depth_median_rel: 0.02 };
 
 /// Worst differences over the frames compared.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]

@@ -7,7 +7,7 @@ use crate::fastconv::ConvPath;
 use crate::manifest::Manifest;
 use crate::model::{Compute, Threads};
 
-pub const DEFAULT_TOML: &str = include_str!("../../config/default.toml");
+pub const DEFAULT_TOML: &str = include_str!("../../../config/default.toml");
 
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]

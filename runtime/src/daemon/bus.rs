@@ -12,26 +12,42 @@ use crate::config::ZenohConfig;
 use crate::engine::VehicleInput;
 use crate::messages::VehicleStateMsg;
 
-pub fn open_session(c: &ZenohConfig) -> Result<Session, String> {
+/// Why the zenoh side failed, with what to check.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("zenoh.config_file {path}: {reason} (see config/zenoh/ for examples)")]
+    ConfigFile { path: String, reason: String },
+    #[error("zenoh setting {key} = {value}: {reason} (check the [zenoh] section)")]
+    Setting { key: String, value: String, reason: String },
+    #[error("cannot open the zenoh session (listen {listen:?}, connect {connect:?}): {reason} (is another daemon \
+             already listening on that port? change zenoh.listen, or stop it)")]
+    Open { listen: Vec<String>, connect: Vec<String>, reason: String },
+    #[error("cannot declare {what} on {key}: {reason}")]
+    Declare { what: &'static str, key: String, reason: String },
+}
+
+pub fn open_session(c: &ZenohConfig) -> Result<Session, BusError> {
     let mut cfg = if c.config_file.is_empty() {
         zenoh::Config::default()
     } else {
-        zenoh::Config::from_file(&c.config_file).map_err(|e| format!("zenoh.config_file {}: {e}", c.config_file))?
+        zenoh::Config::from_file(&c.config_file)
+            .map_err(|e| BusError::ConfigFile { path: c.config_file.clone(), reason: e.to_string() })?
     };
     let json = |v: &Vec<String>| serde_json::to_string(v).expect("strings serialise");
     let set = |cfg: &mut zenoh::Config, k: &str, v: String| {
-        cfg.insert_json5(k, &v).map_err(|e| format!("zenoh config {k} = {v}: {e}"))
+        cfg.insert_json5(k, &v).map_err(|e| BusError::Setting { key: k.into(), value: v.clone(), reason: e.to_string() })
     };
     set(&mut cfg, "mode", format!("{:?}", c.mode))?;
     set(&mut cfg, "listen/endpoints", json(&c.listen))?;
     set(&mut cfg, "connect/endpoints", json(&c.connect))?;
     // Loopback/explicit endpoints only: no multicast discovery on the vehicle network.
     set(&mut cfg, "scouting/multicast/enabled", "false".into())?;
-    zenoh::open(cfg).wait().map_err(|e| format!("cannot open zenoh session: {e}"))
+    zenoh::open(cfg).wait()
+        .map_err(|e| BusError::Open { listen: c.listen.clone(), connect: c.connect.clone(), reason: e.to_string() })
 }
 
 /// A session for tools (camera source, listener): connects to the daemon's endpoints, listens on none.
-pub fn open_peer_of(c: &ZenohConfig) -> Result<Session, String> {
+pub fn open_peer_of(c: &ZenohConfig) -> Result<Session, BusError> {
     let mut peer = c.clone();
     peer.connect = c.listen.iter().chain(&c.connect).cloned().collect();
     peer.listen = vec![];
@@ -46,15 +62,16 @@ pub struct Outputs {
 }
 
 impl Outputs {
-    pub fn declare(session: &Session, prefix: &str) -> Result<Self, String> {
+    pub fn declare(session: &Session, prefix: &str) -> Result<Self, BusError> {
         let p = |topic: &str, priority: Priority| {
-            session.declare_publisher(format!("{prefix}/{topic}"))
+            let key = format!("{prefix}/{topic}");
+            session.declare_publisher(key.clone())
                 .congestion_control(CongestionControl::Drop)
                 .priority(priority)
                 .encoding(Encoding::APPLICATION_JSON)
                 .express(true)
                 .wait()
-                .map_err(|e| format!("cannot declare {prefix}/{topic}: {e}"))
+                .map_err(|e| BusError::Declare { what: "a publisher", key, reason: e.to_string() })
         };
         Ok(Outputs {
             control: p("control", Priority::RealTime)?,
@@ -65,7 +82,9 @@ impl Outputs {
     }
 }
 
-/// Publish without letting a transport error stop the loop (it is counted by the caller).
+/// Publish without letting a transport error stop the loop: false when it failed, for the
+/// caller to count (health's `publish_failures`).
+#[must_use]
 pub fn put(publisher: &zenoh::pubsub::Publisher<'static>, bytes: &[u8]) -> bool {
     publisher.put(bytes).wait().is_ok()
 }
@@ -74,13 +93,17 @@ pub fn put(publisher: &zenoh::pubsub::Publisher<'static>, bytes: &[u8]) -> bool 
 #[derive(Default)]
 pub struct VehicleState {
     pub latest: Option<VehicleInput>,
+    /// Messages refused (unparsable, unknown fields, non-finite speed): health's
+    /// `vehicle_state_malformed`.
     pub malformed: u64,
 }
 
-pub fn subscribe_vehicle_state(session: &Session, prefix: &str) -> Result<(Arc<Mutex<VehicleState>>, zenoh::pubsub::Subscriber<()>), String> {
+pub fn subscribe_vehicle_state(session: &Session, prefix: &str)
+    -> Result<(Arc<Mutex<VehicleState>>, zenoh::pubsub::Subscriber<()>), BusError> {
     let state = Arc::new(Mutex::new(VehicleState::default()));
     let s = state.clone();
-    let sub = session.declare_subscriber(format!("{prefix}/vehicle_state"))
+    let key = format!("{prefix}/vehicle_state");
+    let sub = session.declare_subscriber(key.clone())
         .callback(move |sample| {
             let parsed = serde_json::from_slice::<VehicleStateMsg>(&sample.payload().to_bytes());
             let mut st = s.lock().unwrap_or_else(|p| p.into_inner());
@@ -92,6 +115,6 @@ pub fn subscribe_vehicle_state(session: &Session, prefix: &str) -> Result<(Arc<M
             }
         })
         .wait()
-        .map_err(|e| format!("cannot subscribe to {prefix}/vehicle_state: {e}"))?;
+        .map_err(|e| BusError::Declare { what: "the vehicle_state subscriber", key, reason: e.to_string() })?;
     Ok((state, sub))
 }
