@@ -9,6 +9,7 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/ppgeo-rt/target}"
 export PATH="$PPGEO_VENV/bin:$PATH"
 PY="$PPGEO_VENV/bin/python"
 PPGEO="$CARGO_TARGET_DIR/release/ppgeo"
+PPGEO_BENCH="$CARGO_TARGET_DIR/release/ppgeo-bench"
 
 log() { echo "[ppgeo-rt] $*" >&2; }
 

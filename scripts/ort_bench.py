@@ -1,4 +1,4 @@
-"""onnxruntime latency on the exported models and their golden inputs, for `ppgeo bench`.
+"""onnxruntime latency on the exported models and their golden inputs, for `ppgeo-bench`.
 
 Prints JSON: {file: {"1": {"median_ms", "p99_ms"}, "2": {...}}, "policy": {...}} on stdout. When the
 export wrote int8 copies (`<net>.int8.onnx`, onnxruntime QDQ), they are timed too, under their own

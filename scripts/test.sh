@@ -20,7 +20,7 @@ build_rust
 log "Rust tests (unit, parity, determinism, allocation, end-to-end over iceoryx2 + zenoh)"
 cargo test --release --workspace --locked
 log "Bench, short mode: per network vs onnxruntime, end to end, 60 s soak (fails on a deadline miss or memory growth)"
-"$PPGEO" --models "$PPGEO_TEST_MODELS" bench --short --check --accuracy-frames "$PPGEO_TEST_DASHCAM" \
+"$PPGEO_BENCH" --models "$PPGEO_TEST_MODELS" --ppgeo "$PPGEO" --short --check --accuracy-frames "$PPGEO_TEST_DASHCAM" \
     --out "$REPO/target-models/bench-report"
 log "Python tests (export; Python peers, security and calibration against the daemon)"
 export PPGEO_BIN="$PPGEO"

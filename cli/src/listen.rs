@@ -27,9 +27,14 @@ pub struct Args {
     quiet: bool,
 }
 
-/// (median, p99) as the bench computes them; NaN without values.
+/// (median, p99 by nearest rank) of the finite values, as ppgeo-bench computes them; NaN without values.
 fn median_p99(v: &[f64]) -> (f64, f64) {
-    crate::bench::stats(v).map_or((f64::NAN, f64::NAN), |s| (s.median, s.p99))
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if s.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    s.sort_by(f64::total_cmp);
+    (s[s.len() / 2], s[((s.len() - 1) as f64 * 0.99).round() as usize])
 }
 
 pub fn run(config: &Config, args: Args) -> Result<(), String> {

@@ -1,7 +1,6 @@
 //! `ppgeo`: the ppgeo-rt command line. One subcommand per job; logs go to stderr, data to stdout.
 //! Exit status: 0 success, 1 runtime failure, 2 invalid arguments or config.
 
-mod bench;
 mod calib;
 mod camera_source;
 mod listen;
@@ -71,8 +70,6 @@ enum Cmd {
     Calib(calib::Cmd),
     /// Validate the config and the models (hashes, shapes, a warm-up run); non-zero exit on failure.
     Check,
-    /// Benchmark: tract vs onnxruntime per network, live end-to-end latency per stage, soak; report in --out.
-    Bench(bench::Args),
 }
 
 pub fn parse_command(s: &str) -> Result<NavCommand, String> {
@@ -126,7 +123,6 @@ fn main() -> ExitCode {
         Cmd::Replay { frames, recording, out, speed, command } => replay(&config, frames, recording, out, speed, command),
         Cmd::Calib(cmd) => calib::run(&config, cmd),
         Cmd::Check => check(&config),
-        Cmd::Bench(args) => bench::run(&config, args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

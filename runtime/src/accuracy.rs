@@ -4,7 +4,7 @@
 //!
 //! The bound (issue 7): |steer|, throttle and brake within 0.02, waypoints within 0.1 m, DepthNet
 //! depth within 2 % median relative error. runtime/tests/reduced_precision.rs holds every path to
-//! it and `ppgeo bench` reports it beside the timings.
+//! it and `ppgeo-bench` reports it beside the timings.
 
 use std::path::Path;
 

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde_json::{json, Value};
 
-use super::stats;
+use crate::stats;
 
 pub struct Table {
     pub title: String,

@@ -1,9 +1,11 @@
-//! `ppgeo bench`: one run that measures, on this machine, (1) per-network latency of tract against
+//! `ppgeo-bench`: the developer's benchmark of ppgeo-rt, kept out of the `ppgeo` binary that goes to
+//! a vehicle. One run that measures, on this machine, (1) per-network latency of tract against
 //! onnxruntime on the same files, (2) the end-to-end latency of a live daemon over iceoryx2 and
 //! zenoh split per stage, plus the bare iceoryx2 hand-off in-process, and (3) a soak at the
 //! configured rate (deadline misses, drops, missing messages, memory growth). Tables on stdout;
 //! report.json, report.md and two SVG plots in --out. This file owns the arguments, the order of
 //! the parts, the verdicts and the exit status. docs/performance.md explains every figure.
+//! Exit status: 0 success, 1 a failed run or check, 2 invalid arguments or config.
 
 mod e2e;
 mod handoff;
@@ -13,11 +15,30 @@ mod report;
 mod svg;
 
 use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 use std::time::Instant;
 
+use clap::Parser;
 use ppgeo_runtime::config::Config;
 use ppgeo_runtime::Manifest;
 use serde_json::{json, Value};
+
+#[derive(Parser)]
+#[command(name = "ppgeo-bench", version,
+          about = "Benchmark of ppgeo-rt: tract vs onnxruntime per network, live end-to-end latency per stage, soak; report in --out")]
+struct Cli {
+    /// TOML config of the daemon under test (default: the embedded config/default.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override models.dir from the config.
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Log level on stderr: error, warn, info, debug.
+    #[arg(long, default_value = "info")]
+    log: log::LevelFilter,
+    #[command(flatten)]
+    args: Args,
+}
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -53,6 +74,13 @@ pub struct Args {
     /// Python with onnxruntime (default: $PPGEO_VENV/bin/python or .venv/bin/python).
     #[arg(long)]
     python: Option<PathBuf>,
+    /// The onnxruntime side of part 1 [default: scripts/ort_bench.py of the checkout this bench was built from].
+    #[arg(long)]
+    ort_script: Option<PathBuf>,
+    /// The `ppgeo` binary whose `run` and `camera` the live run starts [default: $PPGEO_BIN, else
+    /// `ppgeo` next to this executable].
+    #[arg(long)]
+    ppgeo: Option<PathBuf>,
 }
 
 const HANDOFF_FRAMES: u64 = 400;
@@ -81,6 +109,36 @@ pub fn stats_json(v: &[f64]) -> Value {
         Some(s) => json!({"n": s.n, "median": s.median, "p99": s.p99, "max": s.max}),
         None => json!({"n": 0}),
     }
+}
+
+/// The ppgeo binary for the live run: --ppgeo, $PPGEO_BIN, or `ppgeo` beside this executable
+/// (cargo puts both in target/release).
+fn ppgeo_binary(args: &Args) -> Result<PathBuf, String> {
+    let (path, from) = match (&args.ppgeo, std::env::var_os("PPGEO_BIN")) {
+        (Some(p), _) => (p.clone(), "--ppgeo"),
+        (None, Some(p)) => (PathBuf::from(p), "$PPGEO_BIN"),
+        (None, None) => {
+            let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
+            (exe.with_file_name("ppgeo"), "the directory of ppgeo-bench")
+        }
+    };
+    if !path.is_file() {
+        return Err(format!("no ppgeo binary at {} ({from}), needed for the live run: build it with \
+                            `cargo build --release -p ppgeo-cli`, or name it with --ppgeo PATH or $PPGEO_BIN", path.display()));
+    }
+    Ok(path)
+}
+
+/// The onnxruntime script: --ort-script, or the repository's, located at build time (a developer
+/// harness, run from the checkout it was built in).
+fn ort_script(args: &Args) -> Result<PathBuf, String> {
+    let path = args.ort_script.clone()
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/ort_bench.py"));
+    if !path.is_file() {
+        return Err(format!("no onnxruntime bench script at {} (needed for part 1): give --ort-script PATH, \
+                            or --soak-only", path.display()));
+    }
+    Ok(path)
 }
 
 fn python(args: &Args) -> PathBuf {
@@ -114,8 +172,10 @@ fn verdicts(s: &e2e::Soak, conv: &str, accuracy: &[(String, ppgeo_runtime::accur
     ]
 }
 
-pub fn run(config: &Config, args: Args) -> Result<(), String> {
+fn run(config: &Config, args: Args) -> Result<(), String> {
     let began = Instant::now();
+    let ppgeo = ppgeo_binary(&args)?;
+    let ort_script = if args.soak_only { None } else { Some(ort_script(&args)?) };
     let runs = args.runs.unwrap_or(if args.short { 10 } else { 20 });
     let soak_secs = args.soak_secs.unwrap_or(if args.short { 60 } else { 600 });
     let models = Path::new(&config.models.dir);
@@ -123,18 +183,19 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let machine = report::machine();
     let r = &config.rate;
-    let heading = format!("ppgeo bench: {} ({} CPUs, kernel {}), models {}{}; {} Hz, lane every {} ticks, {} policy thread(s), conv {}",
+    let heading = format!("ppgeo-bench: {} ({} CPUs, kernel {}), models {}{}; {} Hz, lane every {} ticks, {} policy thread(s), conv {}",
         machine["cpu"].as_str().unwrap_or(""), machine["nproc"], machine["kernel"].as_str().unwrap_or(""), models.display(),
         if manifest.untrained { " (UNTRAINED weights)" } else { "" }, r.rate_hz, r.lane_every, config.models.threads,
         networks::conv_name(config.compute(1, &manifest).conv));
     println!("{heading}");
 
-    let (nets, accuracy) = if args.soak_only {
-        (vec![], vec![])
-    } else {
-        log::info!("part 1: per-network latency, onnxruntime then tract ({runs} timed runs each)");
-        (networks::measure(config, &manifest, models, runs, &python(&args))?,
-         networks::accuracy(&manifest, args.accuracy_frames.as_deref())?)
+    let (nets, accuracy) = match &ort_script {
+        None => (vec![], vec![]),
+        Some(script) => {
+            log::info!("part 1: per-network latency, onnxruntime then tract ({runs} timed runs each)");
+            (networks::measure(config, &manifest, models, runs, &python(&args), script)?,
+             networks::accuracy(&manifest, args.accuracy_frames.as_deref())?)
+        }
     };
     let net_table = networks::table(&nets, runs);
     let accuracy_table = networks::accuracy_table(&accuracy);
@@ -145,7 +206,7 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
     log::info!("part 2: iceoryx2 hand-off in-process ({HANDOFF_FRAMES} frames)");
     let handoff = handoff::measure(HANDOFF_FRAMES)?;
     log::info!("parts 2 and 3: live daemon and camera, {soak_secs} s soak at {} Hz", r.rate_hz);
-    let live = live::run(config, &live::Options { port: args.port, frames: args.frames.clone(), soak_secs })?;
+    let live = live::run(config, &live::Options { ppgeo, port: args.port, frames: args.frames.clone(), soak_secs })?;
     let split = e2e::split(&live);
     let soak = e2e::soak(&live, config.period_ns() as f64 / 1e6, soak_secs);
     let tables = [net_table, accuracy_table, e2e::split_table(&split), handoff::table(&handoff), e2e::soak_table(&soak)];
@@ -181,7 +242,7 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
         "problems": problems,
         "wall_s": wall_s,
     });
-    let mut md = format!("# ppgeo bench report\n\n{heading}\n\n");
+    let mut md = format!("# ppgeo-bench report\n\n{heading}\n\n");
     tables.iter().for_each(|t| md += &t.markdown());
     md += &format!("### Verdicts\n\n{}\n", verdict_lines.iter().chain(problems.iter()).map(|l| format!("- {l}\n")).collect::<String>());
     md += "\n![latency histogram](latency_hist.svg)\n\n![tick latency over the soak](tick_latency.svg)\n";
@@ -201,4 +262,54 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
         return Err(format!("--check failed: {}", failed.join(", ")));
     }
     Ok(())
+}
+
+struct StderrLogger;
+
+impl log::Log for StderrLogger {
+    fn enabled(&self, m: &log::Metadata) -> bool {
+        m.target().starts_with("ppgeo")
+    }
+    fn log(&self, r: &log::Record) {
+        if self.enabled(r.metadata()) {
+            eprintln!("[ppgeo-bench {}] {}", r.level().as_str().to_lowercase(), r.args());
+        }
+    }
+    fn flush(&self) {}
+}
+
+static LOGGER: StderrLogger = StderrLogger;
+
+/// The config as `ppgeo` loads it: --config or the embedded default, then --models.
+fn load_config(cli: &Cli) -> Result<Config, String> {
+    let mut c = match &cli.config {
+        Some(p) => Config::load(p).map_err(|e| e.to_string())?,
+        None => Config::embedded_default(),
+    };
+    if let Some(m) = &cli.models {
+        c.models.dir = m.display().to_string();
+    }
+    Ok(c)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let _ = log::set_logger(&LOGGER);
+    log::set_max_level(cli.log);
+    let config = match load_config(&cli) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("ppgeo-bench: invalid config: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    // A Ctrl-C reaches the children too: the bench sees them exit and still writes its report.
+    ppgeo_runtime::daemon::install_signal_handlers();
+    match run(&config, cli.args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("ppgeo-bench: error: {e}");
+            ExitCode::from(1)
+        }
+    }
 }

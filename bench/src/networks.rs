@@ -1,4 +1,4 @@
-//! Part 1 of `ppgeo bench`: per-network latency of tract at 1 and 2 threads, on the convolution path
+//! Part 1 of `ppgeo-bench`: per-network latency of tract at 1 and 2 threads, on the convolution path
 //! the config resolves to on this CPU (`models.conv`, as the daemon loads it) and on every other
 //! path the CPU has (tract's own, the reference, last), and of onnxruntime on the same ONNX files and golden inputs
 //! measured in the same run (scripts/ort_bench.py), as ratios: against onnxruntime fp32, and against
@@ -16,8 +16,8 @@ use ppgeo_runtime::{Command as NavCommand, Compute, ConvPath, Manifest, Network,
 use serde_json::{json, Value};
 use tract_onnx::prelude::{TVec, TValue};
 
-use super::report::{ms, Table};
-use super::stats;
+use crate::report::{ms, Table};
+use crate::stats;
 
 const NETWORKS: [&str; 6] = ["encoder.onnx", "cilrs.onnx", "planner.onnx", "motion.onnx", "depth.onnx", "pose.onnx"];
 
@@ -103,10 +103,9 @@ fn time_policy(m: &Manifest, index: &Index, compute: Compute, runs: usize) -> Re
     timed(runs, || p.run(5.0, NavCommand::LaneFollow).map(|_| ()).map_err(|e| e.to_string()))
 }
 
-fn ort(python: &Path, models: &Path, runs: usize) -> Result<Value, String> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/ort_bench.py");
+fn ort(python: &Path, script: &Path, models: &Path, runs: usize) -> Result<Value, String> {
     let out = std::process::Command::new(python)
-        .arg(&script).arg("--models").arg(models).arg("--runs").arg(runs.to_string())
+        .arg(script).arg("--models").arg(models).arg("--runs").arg(runs.to_string())
         .output().map_err(|e| format!("cannot run {} (needed for the onnxruntime figures): {e}", python.display()))?;
     if !out.status.success() {
         return Err(format!("onnxruntime bench failed: {}", String::from_utf8_lossy(&out.stderr)));
@@ -115,9 +114,10 @@ fn ort(python: &Path, models: &Path, runs: usize) -> Result<Value, String> {
 }
 
 /// Measure onnxruntime (a Python child), then tract, one network at a time.
-pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python: &Path) -> Result<Vec<Row>, String> {
+pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python: &Path, ort_script: &Path)
+               -> Result<Vec<Row>, String> {
     let index = Index::load(models).map_err(|e| e.to_string())?;
-    let ort = ort(python, models, runs)?;
+    let ort = ort(python, ort_script, models, runs)?;
     let ort_of = |key: &str, threads: usize| -> Option<(f64, f64)> {
         let o = &ort[key][threads.to_string()];
         Some((o["median_ms"].as_f64()?, o["p99_ms"].as_f64()?))

@@ -4,9 +4,9 @@
 
 use serde_json::{json, Value};
 
-use super::live::{Live, Rss};
-use super::report::{stats_row, Table};
-use super::{stats_json, svg};
+use crate::live::{Live, Rss};
+use crate::report::{stats_row, Table};
+use crate::{stats_json, svg};
 
 /// One soak tick with both its control and its health message (and health latency), in ms.
 struct TickTimes {

@@ -1,4 +1,4 @@
-//! Part 2b of `ppgeo bench`: the bare iceoryx2 camera hand-off, in one process. A CameraPublisher
+//! Part 2b of `ppgeo-bench`: the bare iceoryx2 camera hand-off, in one process. A CameraPublisher
 //! and a CameraSubscriber busy-polling `drain()` on a private prefix and service, 1280x720 RGB8
 //! frames; latency = receive time - header timestamp_ns, stamped just before `publish()` (so it
 //! includes the copy of the frame into the loaned sample, as in `ppgeo camera`).
@@ -10,8 +10,8 @@ use ppgeo_runtime::camera::{CameraHeader, CameraPublisher, CameraSubscriber, MAG
 use ppgeo_runtime::clock::{monotonic_ns, sleep_until_ns};
 use serde_json::{json, Value};
 
-use super::report::{stats_row, Table};
-use super::stats_json;
+use crate::report::{stats_row, Table};
+use crate::stats_json;
 
 pub const WIDTH: u32 = 1280;
 pub const HEIGHT: u32 = 720;
@@ -47,7 +47,7 @@ fn poll(prefix: &str, service: &str, ready: mpsc::Sender<()>, stop: &AtomicBool)
 
 /// Publish `frames` frames, one every 5 ms, to a subscriber thread in this process.
 pub fn measure(frames: u64) -> Result<Handoff, String> {
-    let prefix = super::ICEORYX_PREFIX.to_string();
+    let prefix = crate::ICEORYX_PREFIX.to_string();
     let service = format!("ppgeo/bench/{}/handoff", std::process::id());
     let pixels: Vec<u8> = (0..WIDTH * HEIGHT * 3).map(|i| (i % 251) as u8).collect();
     let stop = Arc::new(AtomicBool::new(false));

@@ -1,4 +1,4 @@
-//! Parts 2 and 3 of `ppgeo bench`, the live run: `ppgeo run` and `ppgeo camera` as child processes
+//! Parts 2 and 3 of `ppgeo-bench`, the live run: `ppgeo run` and `ppgeo camera` as child processes
 //! on a bench-private config (camera service, iceoryx2 prefix, zenoh prefix and port), this process
 //! subscribed over zenoh to <prefix>/control and <prefix>/health with the receive time
 //! (CLOCK_MONOTONIC). Warm-up until the first policy control, then the soak clock; the daemon's
@@ -19,6 +19,8 @@ const WARM_UP_LIMIT: Duration = Duration::from_secs(120);
 const EXIT_LIMIT: Duration = Duration::from_secs(15);
 
 pub struct Options {
+    /// The `ppgeo` binary to start.
+    pub ppgeo: PathBuf,
     pub port: u16,
     pub frames: Option<PathBuf>,
     pub soak_secs: u64,
@@ -61,13 +63,12 @@ struct Proc {
 }
 
 impl Proc {
-    fn spawn(name: &'static str, dir: &Path, args: &[&str]) -> Result<Proc, String> {
-        let exe = std::env::current_exe().map_err(|e| format!("cannot find the ppgeo executable: {e}"))?;
+    fn spawn(name: &'static str, exe: &Path, dir: &Path, args: &[&str]) -> Result<Proc, String> {
         let log = dir.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).map_err(|e| format!("{}: {e}", log.display()))?;
         let child = std::process::Command::new(exe).arg("--config").arg(dir.join("config.toml")).args(args)
             .stdin(Stdio::null()).stdout(Stdio::null()).stderr(file)
-            .spawn().map_err(|e| format!("cannot start ppgeo {name}: {e}"))?;
+            .spawn().map_err(|e| format!("cannot start {} ({name}): {e}", exe.display()))?;
         Ok(Proc { name, child, log })
     }
 
@@ -114,7 +115,7 @@ fn private_config(config: &Config, port: u16) -> Result<Config, String> {
     c.models.dir = std::path::absolute(&c.models.dir).map_err(|e| format!("models.dir {}: {e}", c.models.dir))?
         .display().to_string();
     c.camera.service = format!("ppgeo/bench/{pid}/camera");
-    c.camera.iceoryx_prefix = super::ICEORYX_PREFIX.into();
+    c.camera.iceoryx_prefix = crate::ICEORYX_PREFIX.into();
     c.zenoh.prefix = format!("ppgeo/bench/{pid}");
     c.zenoh.mode = "peer".into();
     c.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
@@ -153,7 +154,7 @@ pub fn run(config: &Config, opts: &Options) -> Result<Live, String> {
     let text = toml::to_string(&cfg).map_err(|e| format!("cannot write the bench config: {e}"))?;
     std::fs::write(dir.join("config.toml"), text).map_err(|e| format!("{}: {e}", dir.display()))?;
 
-    let mut daemon = Proc::spawn("daemon", &dir, &["run"])?;
+    let mut daemon = Proc::spawn("daemon", &opts.ppgeo, &dir, &["run"])?;
     let session = ppgeo_runtime::bus::open_peer_of(&cfg.zenoh)?;
     let (tx, rx) = mpsc::channel::<(u64, Vec<u8>)>();
     let subscribe = |topic: &str| {
@@ -169,7 +170,7 @@ pub fn run(config: &Config, opts: &Options) -> Result<Live, String> {
         Some(d) => camera_args.extend(["--frames".into(), d.display().to_string()]),
         None => camera_args.extend(["--width", "1280", "--height", "720"].map(String::from)),
     }
-    let mut camera = Proc::spawn("camera", &dir, &camera_args.iter().map(String::as_str).collect::<Vec<_>>())?;
+    let mut camera = Proc::spawn("camera", &opts.ppgeo, &dir, &camera_args.iter().map(String::as_str).collect::<Vec<_>>())?;
 
     let mut live = Live::default();
     let alive = |live: &mut Live, daemon: &mut Proc, camera: &mut Proc, when: &str| {
