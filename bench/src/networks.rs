@@ -1,4 +1,4 @@
-//! Part 1 of `ppgeo bench`: per-network latency of tract at 1 and 2 threads, on the convolution path
+//! Part 1 of `ppgeo-bench`: per-network latency of tract at 1 and 2 threads, on the convolution path
 //! the config resolves to on this CPU (`models.conv`, as the daemon loads it) and on every other
 //! path the CPU has (tract's own, the reference, last), and of onnxruntime on the same ONNX files and golden inputs
 //! measured in the same run (scripts/ort_bench.py), as ratios: against onnxruntime fp32, and against
@@ -8,7 +8,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use ppgeo_runtime::accuracy::{compare, evaluation_frames, Accuracy, BOUND};
+use ppgeo_runtime::accuracy::{compare, evaluation_frames, Accuracy, Bound};
 use ppgeo_runtime::golden::Index;
 use ppgeo_runtime::model::InputTensor;
 use ppgeo_runtime::config::Config;
@@ -16,8 +16,8 @@ use ppgeo_runtime::{Command as NavCommand, Compute, ConvPath, Manifest, Network,
 use serde_json::{json, Value};
 use tract_onnx::prelude::{TVec, TValue};
 
-use super::report::{ms, Table};
-use super::stats;
+use crate::report::{ms, Table};
+use crate::stats;
 
 const NETWORKS: [&str; 6] = ["encoder.onnx", "cilrs.onnx", "planner.onnx", "motion.onnx", "depth.onnx", "pose.onnx"];
 
@@ -103,10 +103,9 @@ fn time_policy(m: &Manifest, index: &Index, compute: Compute, runs: usize) -> Re
     timed(runs, || p.run(5.0, NavCommand::LaneFollow).map(|_| ()).map_err(|e| e.to_string()))
 }
 
-fn ort(python: &Path, models: &Path, runs: usize) -> Result<Value, String> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/ort_bench.py");
+fn ort(python: &Path, script: &Path, models: &Path, runs: usize) -> Result<Value, String> {
     let out = std::process::Command::new(python)
-        .arg(&script).arg("--models").arg(models).arg("--runs").arg(runs.to_string())
+        .arg(script).arg("--models").arg(models).arg("--runs").arg(runs.to_string())
         .output().map_err(|e| format!("cannot run {} (needed for the onnxruntime figures): {e}", python.display()))?;
     if !out.status.success() {
         return Err(format!("onnxruntime bench failed: {}", String::from_utf8_lossy(&out.stderr)));
@@ -115,9 +114,10 @@ fn ort(python: &Path, models: &Path, runs: usize) -> Result<Value, String> {
 }
 
 /// Measure onnxruntime (a Python child), then tract, one network at a time.
-pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python: &Path) -> Result<Vec<Row>, String> {
+pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python: &Path, ort_script: &Path)
+               -> Result<Vec<Row>, String> {
     let index = Index::load(models).map_err(|e| e.to_string())?;
-    let ort = ort(python, models, runs)?;
+    let ort = ort(python, ort_script, models, runs)?;
     let ort_of = |key: &str, threads: usize| -> Option<(f64, f64)> {
         let o = &ort[key][threads.to_string()];
         Some((o["median_ms"].as_f64()?, o["p99_ms"].as_f64()?))
@@ -183,21 +183,20 @@ pub fn accuracy(m: &Manifest, frames: Option<&Path>) -> Result<Vec<(String, Accu
     Ok(paths.into_iter().map(conv_name).zip(acc).collect())
 }
 
-pub fn accuracy_table(rows: &[(String, Accuracy)]) -> Table {
-    let b = BOUND;
+pub fn accuracy_table(rows: &[(String, Accuracy)], b: &Bound) -> Table {
     Table {
         title: "Accuracy against fp32 (tract's own convolutions)".into(),
         header: ["conv", "frames", "control max abs diff", "waypoints max abs diff m", "depth median rel", "PoseNet motion max abs diff", "within bound"]
             .map(String::from).to_vec(),
         rows: rows.iter().map(|(name, a)| vec![name.clone(), a.frames.to_string(), format!("{:.2e}", a.control),
             format!("{:.2e}", a.waypoints_m), format!("{:.2e}", a.depth_median_rel), format!("{:.2e}", a.motion),
-            if a.within(&b) { "yes" } else { "NO" }.into()]).collect(),
+            if a.within(b) { "yes" } else { "NO" }.into()]).collect(),
         note: format!("bound: control {}, waypoints {} m, depth {} median relative; frames = golden + --accuracy-frames \
                        images the int8 calibration did not see", b.control, b.waypoints_m, b.depth_median_rel),
     }
 }
 
-pub fn accuracy_json(rows: &[(String, Accuracy)]) -> Value {
-    json!({"bound": BOUND, "paths": rows.iter().map(|(name, a)| json!({"conv": name, "accuracy": a, "within_bound": a.within(&BOUND)}))
+pub fn accuracy_json(rows: &[(String, Accuracy)], b: &Bound) -> Value {
+    json!({"bound": b, "paths": rows.iter().map(|(name, a)| json!({"conv": name, "accuracy": a, "within_bound": a.within(b)}))
         .collect::<Vec<_>>()})
 }
