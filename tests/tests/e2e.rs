@@ -234,6 +234,8 @@ fn replay_twice_gives_identical_bytes() {
     let img = image::RgbImage::from_fn(1280, 720, |x, y| image::Rgb([(x / 5 % 256) as u8, (y / 3 % 256) as u8, 90]));
     img.save(frames.join("frame_001.png")).unwrap();
     std::fs::copy(frames.join("frame_000.png"), frames.join("frame_002.png")).unwrap();
+    // The lane runs on tick 2 (every 2 ticks, from the second frame on); its result is back on tick 3.
+    std::fs::copy(frames.join("frame_001.png"), frames.join("frame_003.png")).unwrap();
     let run = |out: &str| {
         let o = env.dir.join(out);
         let s = env.ppgeo(&["replay", "--frames", frames.to_str().unwrap(), "--out", o.to_str().unwrap()]).status().unwrap();
@@ -244,7 +246,7 @@ fn replay_twice_gives_identical_bytes() {
     let b = run("b.jsonl");
     assert_eq!(a, b, "replay is not byte-identical");
     let text = String::from_utf8(a).unwrap();
-    assert_eq!(text.lines().filter(|l| l.contains(r#""type":"control""#)).count(), 3);
+    assert_eq!(text.lines().filter(|l| l.contains(r#""type":"control""#)).count(), 4);
     assert!(text.contains(r#""source":"PoseNet""#), "the lane ran in replay");
 }
 

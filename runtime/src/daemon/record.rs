@@ -192,7 +192,7 @@ fn encode_header(h: &LogHeader, out: &mut Vec<u8>) {
     }
 }
 
-/// A tick's fixed-size part (everything but the frame's payload) into `out`.
+/// A tick's fixed-size part into `out`; a new frame's payload bytes follow it.
 fn encode_tick(t: &TickRecord, payload_len: usize, out: &mut Vec<u8>) {
     out.extend_from_slice(TICK_MAGIC);
     out.extend_from_slice(&t.tick.to_le_bytes());
@@ -206,7 +206,6 @@ fn encode_tick(t: &TickRecord, payload_len: usize, out: &mut Vec<u8>) {
         FrameRecord::New { header, .. } => {
             out.push(2);
             out.extend_from_slice(&header_bytes(header));
-            out.extend_from_slice(&(payload_len as u32).to_le_bytes());
         }
     }
     match t.vehicle {
@@ -228,6 +227,9 @@ fn encode_tick(t: &TickRecord, payload_len: usize, out: &mut Vec<u8>) {
         }
     }
     out.extend_from_slice(&t.publish_failures.to_le_bytes());
+    if matches!(t.frame, FrameRecord::New { .. }) {
+        out.extend_from_slice(&(payload_len as u32).to_le_bytes()); // the payload bytes follow
+    }
 }
 
 struct Reader<'p, R: BufRead> {
@@ -322,13 +324,11 @@ impl<R: BufRead> Reader<'_, R> {
         let tick = self.u64()?;
         let now_ns = self.u64()?;
         let camera = CameraCounts { received: self.flag("received")?, superseded: self.u64()?, drops: self.u64()? };
-        let frame = match self.u8()? {
-            0 => FrameRecord::Absent,
-            1 => FrameRecord::Held,
-            2 => {
-                let (header, payload) = self.frame()?;
-                FrameRecord::New { header, payload }
-            }
+        // A new frame's payload follows the record's fixed part.
+        let new_frame = match self.u8()? {
+            0 => None,
+            1 => Some(None),
+            2 => Some(Some(header_from_bytes(&self.bytes()?))),
             v => return Err(self.corrupt(format!("tick {tick}: frame kind {v}"))),
         };
         let vehicle = if self.flag("vehicle")? {
@@ -343,6 +343,11 @@ impl<R: BufRead> Reader<'_, R> {
         let lane_arrived = self.flag("lane")?;
         let overrun_ms = if self.flag("overrun")? { Some(self.f32()?) } else { None };
         let publish_failures = self.u64()?;
+        let frame = match new_frame {
+            None => FrameRecord::Absent,
+            Some(None) => FrameRecord::Held,
+            Some(Some(header)) => FrameRecord::New { header, payload: self.payload()? },
+        };
         Ok(TickRecord { tick, now_ns, camera, frame, vehicle, vehicle_malformed, lane_arrived, overrun_ms, publish_failures })
     }
 }
