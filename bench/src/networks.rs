@@ -3,7 +3,7 @@
 //! path the CPU has (tract's own, the reference, last), and of onnxruntime on the same ONNX files and golden inputs
 //! measured in the same run (scripts/ort_bench.py), as ratios: against onnxruntime fp32, and against
 //! onnxruntime int8 (the export's QDQ copies) where the network has one. Also the accuracy of each
-//! reduced-precision path against fp32 (runtime/src/accuracy.rs).
+//! reduced-precision path against fp32 (runtime/src/inference/accuracy.rs).
 
 use std::path::Path;
 use std::time::Instant;

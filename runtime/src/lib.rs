@@ -21,7 +21,9 @@ pub mod inference;
 pub mod policy;
 pub mod vision;
 
-pub use daemon::{bus, camera, clock, config, messages, record, replay};
+#[cfg(feature = "transport")]
+pub use daemon::bus;
+pub use daemon::{camera, clock, config, messages, record, replay};
 pub use inference::{accuracy, fastconv, golden, manifest, model, team};
 pub use policy::{driver, engine, lane, outputs, pipeline};
 pub use vision::{calibration, geometry, photometric, preprocess, resize};

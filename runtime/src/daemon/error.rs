@@ -1,6 +1,7 @@
 //! The daemon's error: what went wrong at which edge (models, config, camera, bus, recordings,
 //! replay), each variant's message saying what to do about it.
 
+#[cfg(feature = "transport")]
 use crate::bus::BusError;
 use crate::camera::CameraError;
 use crate::record::RecordError;
@@ -13,6 +14,7 @@ pub enum DaemonError {
     Config(String),
     #[error(transparent)]
     Camera(#[from] CameraError),
+    #[cfg(feature = "transport")]
     #[error(transparent)]
     Bus(#[from] BusError),
     #[error(transparent)]

@@ -1,6 +1,7 @@
 //! What runs on the vehicle around the policy.
 //! - [`config`]: TOML config, embedded default, validation naming the field
-//! - [`camera`]: the iceoryx2 frame layout, zero-copy subscriber, publisher
+//! - [`camera`]: the camera frame layout and its validation; [`shm`]: its iceoryx2 subscriber and
+//!   publisher
 //! - [`bus`]: zenoh session, output publishers (congestion control Drop), vehicle state in
 //! - [`messages`]: output JSON messages, serialised into fixed buffers
 //! - [`live`]: the fixed-rate loop: clock, camera, vehicle state, publishing
@@ -9,18 +10,26 @@
 //! - [`clock`]: CLOCK_MONOTONIC, absolute-deadline sleep, real-time set-up
 //! - [`signal`]: SIGINT/SIGTERM as a stop request
 //! - [`error`]: the daemon's errors
+//!
+//! The transports (iceoryx2, zenoh: `shm`, `bus`, `live`) come with the `transport` feature (on by
+//! default); without it the crate still reads recordings, replays and validates frames.
 
+#[cfg(feature = "transport")]
 pub mod bus;
 pub mod camera;
 pub mod clock;
 pub mod config;
 pub mod error;
+#[cfg(feature = "transport")]
 pub mod live;
 pub mod messages;
 pub mod record;
 pub mod replay;
+#[cfg(feature = "transport")]
+pub mod shm;
 pub mod signal;
 
 pub use error::DaemonError;
+#[cfg(feature = "transport")]
 pub use live::{run, RunOptions};
 pub use signal::{install_signal_handlers, stop_requested};

@@ -41,7 +41,6 @@ impl From<Threads> for Compute {
 
 pub struct Network {
     pub file: String,
-    plan: Arc<TypedRunnableModel>,
     state: TypedSimpleState,
     input_names: Vec<String>,
     output_names: Vec<String>,
@@ -108,7 +107,7 @@ impl Network {
         }
         let plan = typed.into_runnable_with_options(&threads.run_options()).map_err(|e| Error::tract(file, e))?;
         let state = plan.spawn().map_err(|e| Error::tract(file, e))?;
-        Ok(Network { file: file.to_string(), plan, state, input_names, output_names })
+        Ok(Network { file: file.to_string(), state, input_names, output_names })
     }
 
     /// Position of input `name` in the argument list of `run`.
@@ -144,11 +143,6 @@ impl Network {
             out
         }).map_err(|e| Error::tract(&self.file, e))?;
         Ok(times)
-    }
-
-    /// The optimised plan, one node per line, for performance work.
-    pub fn plan_dump(&self) -> String {
-        format!("{}", self.plan.model())
     }
 }
 
