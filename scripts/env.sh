@@ -7,6 +7,11 @@ REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export PPGEO_VENV="${PPGEO_VENV:-$REPO/.venv}"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/ppgeo-rt/target}"
 export PATH="$PPGEO_VENV/bin:$PATH"
+# The binaries carry no path of the build machine: sources under $HOME (the crates.io registry, the
+# target dir's generated code) are named from "~" in panic messages and debug info. (Our own
+# crates have no debug info in release: theirs would name the checkout's folder.) The same for
+# every clone, so clones share the compiled dependencies.
+export RUSTFLAGS="${RUSTFLAGS:+$RUSTFLAGS }--remap-path-prefix=$HOME=~"
 PY="$PPGEO_VENV/bin/python"
 PPGEO="$CARGO_TARGET_DIR/release/ppgeo"
 PPGEO_BENCH="$CARGO_TARGET_DIR/release/ppgeo-bench"

@@ -47,7 +47,7 @@ pub struct Input {
     /// Folder of .jpg/.png frames, in name order.
     #[arg(long)]
     frames: Option<PathBuf>,
-    /// A recording from `ppgeo record`.
+    /// A camera recording (`ppgeo record`) or a tick log (`ppgeo run --record`): its frames.
     #[arg(long)]
     recording: Option<PathBuf>,
 }
