@@ -47,7 +47,7 @@ pub mod pipeline;
 pub mod preprocess;
 pub mod replay;
 pub mod resize;
-pub mod team;
+pub use fastconv::team;
 
 pub use error::{Error, FrameError, Result};
 pub use manifest::Manifest;

@@ -1,0 +1,275 @@
+//! The matrix kernel of each path (tract-linalg's, chosen by name) and one lowered convolution's
+//! run: pad, pack B in L2-sized chunks, multiply with bias and ReLU fused, split over the team.
+
+use std::fmt;
+use std::sync::{Arc, Barrier, Mutex};
+
+use super::packing::{b_panel_bytes, k_offsets, pack_panel_bf16, pack_panel_f32, pack_panel_i8, pack_weights, pad_input};
+use super::quant::{dequantize_row, quantize_weights};
+use super::team::Team;
+use super::{ConvPath, Geometry};
+
+use tract_linalg::mmm::{AsInputValue, FusedSpec, MMMInputFormat, MMMInputValue, MatMatMul, MmmDispatch, PackedExoticFact,
+                        ScratchSpace};
+use tract_linalg::BinOp;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+
+pub(super) const F32_KERNEL: &str = "avx512_mmm_f32_16x12";
+pub(super) const BF16_KERNEL: &str = "avx512amx_mmm_f32_16x16";
+pub(super) const INT8_KERNEL: &str = "avx512amx_mmm_i32_16x16";
+/// Packed B per chunk and thread: stays in L2 (2 MB per core on the target Xeon) with the weights.
+const CHUNK_BYTES: usize = 256 * 1024;
+
+pub(super) fn cpu_has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw")
+}
+
+pub(super) fn kernel(name: &str) -> Option<Box<dyn MatMatMul>> {
+    MmmDispatch::native().runnable().iter().find(|k| k.name() == name).cloned()
+}
+
+/// A window over packed panels (pointer + panel stride): lets a thread give the kernel panels
+/// i0..i1 of A or B without copying, and lets us write B's panels ourselves.
+#[derive(Clone, Debug, Hash, PartialEq, Eq)]
+struct PanelView {
+    base: usize,
+    panel_bytes: usize,
+    mn: usize,
+    fact: PackedExoticFact,
+}
+
+impl fmt::Display for PanelView {
+    fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        write!(f, "PanelView({} mn={})", self.fact, self.mn)
+    }
+}
+
+impl MMMInputValue for PanelView {
+    fn format(&self) -> &dyn MMMInputFormat {
+        &*self.fact.format
+    }
+    fn scratch_panel_buffer_layout(&self) -> Option<std::alloc::Layout> {
+        None
+    }
+    fn panel_bytes(&self, i: usize, _: Option<*mut u8>) -> TractResult<*const u8> {
+        Ok((self.base + i * self.panel_bytes) as *const u8)
+    }
+    fn mn(&self) -> usize {
+        self.mn
+    }
+    fn k(&self) -> usize {
+        self.fact.k
+    }
+    fn exotic_fact(&self) -> &dyn ExoticFact {
+        &self.fact
+    }
+    fn extract_at_mn_f16(&self, _: usize, _: &mut [f16]) -> TractResult<()> {
+        bail!("PanelView does not unpack")
+    }
+    fn extract_at_mn_f32(&self, _: usize, _: &mut [f32]) -> TractResult<()> {
+        bail!("PanelView does not unpack")
+    }
+}
+
+/// Per-run buffers, kept between runs (the shapes are fixed at load).
+struct Workspace {
+    packed_b: Blob,
+    padded: Vec<f32>,
+    /// Offset in the padded input of im2col row k's first element.
+    k_offsets: Vec<u32>,
+}
+
+/// The arithmetic of one lowered convolution.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) enum Precision {
+    /// `Fp32` or `Bf16`.
+    Float(ConvPath),
+    /// Inputs quantised with `act_scale`; weights per output channel.
+    Int8 { act_scale: f32 },
+}
+
+/// One lowered convolution: packed weights, kernel, geometry, workspace.
+pub struct ConvKernel {
+    pub(super) cin: usize,
+    pub(super) cout: usize,
+    pub(super) g: Geometry,
+    pub(super) relu: bool,
+    pub(super) precision: Precision,
+    /// int8: per output channel, act_scale * weight_scale (i32 accumulator -> f32).
+    dequant: Vec<f32>,
+    team: Option<Arc<Team>>,
+    /// The kernel's scratch space, one per part of the team.
+    scratch: Vec<Mutex<Box<dyn ScratchSpace>>>,
+    k: usize,
+    mmm: Box<dyn MatMatMul>,
+    packing: usize,
+    _a_packed: Box<dyn MMMInputValue>, // owns the packed weights that a_base points into
+    a_base: usize,
+    a_panel_bytes: usize,
+    a_fact: PackedExoticFact,
+    b_fact: PackedExoticFact,
+    b_panel_bytes: usize,
+    bias: Tensor,
+    zero: Tensor,
+    work: Mutex<Workspace>,
+}
+
+// SAFETY: the raw addresses point into `_a_packed`, owned and never mutated after load; the
+// mutable workspace is behind a mutex.
+unsafe impl Sync for ConvKernel {}
+unsafe impl Send for ConvKernel {}
+
+impl ConvKernel {
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn new(w: &[f32], bias: &[f32], cin: usize, cout: usize, g: Geometry, relu: bool, precision: Precision,
+                      team: Option<Arc<Team>>) -> TractResult<Self> {
+        let k = cin * g.kh * g.kw;
+        ensure!(w.len() == cout * k, "conv weights: {} values for {cout}x{k}", w.len());
+        let (mmm, packing) = match precision {
+            Precision::Float(ConvPath::Fp32) => (kernel(F32_KERNEL).context("no f32 kernel")?, 0),
+            Precision::Float(ConvPath::Bf16) => (kernel(BF16_KERNEL).context("no AMX bf16 kernel")?, 1),
+            Precision::Int8 { .. } => (kernel(INT8_KERNEL).context("no AMX int8 kernel")?, 1),
+            Precision::Float(p) => bail!("{p:?} has no ConvKernel"),
+        };
+        let (a_fmt, b_fmt) = &mmm.packings()[packing];
+        let (weights, dequant) = match precision {
+            Precision::Int8 { act_scale } => {
+                let (q, scales) = quantize_weights(w, cout, k);
+                (tensor1(&q).into_shape(&[cout, k])?, scales.iter().map(|s| s * act_scale).collect())
+            }
+            Precision::Float(_) => (tensor1(w).into_shape(&[cout, k])?, vec![]),
+        };
+        let (a_packed, a_base, a_panel_bytes, a_fact) = pack_weights(&**a_fmt, &weights)?;
+        let b_panel_bytes = b_panel_bytes(precision, &*mmm, &**b_fmt, k)?;
+        let b_fact = PackedExoticFact { format: b_fmt.clone(), mn: 0.to_dim(), k };
+        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+        let k_offsets = k_offsets(cin, &g);
+        let parts = team.as_ref().map_or(1, |t| t.size());
+        let scratch = (0..parts).map(|_| Mutex::new(unsafe { mmm.allocate_scratch_space() })).collect();
+        let padded = if g.pad > 0 { vec![0.0; cin * hp * wp] } else { vec![] };
+        Ok(ConvKernel {
+            cin, cout, g, relu, precision, dequant, team, scratch, k, mmm, packing, _a_packed: a_packed, a_base, a_panel_bytes, a_fact, b_fact,
+            b_panel_bytes, bias: tensor1(bias), zero: tensor0(0f32),
+            work: Mutex::new(Workspace { packed_b: unsafe { Blob::new_for_size_and_align(0, 64) }, padded, k_offsets }),
+        })
+    }
+
+    /// `input`: [1, cin, h, w]. Returns [1, cout, ho, wo].
+    pub(super) fn run(&self, input: &[f32]) -> TractResult<Tensor> {
+        let g = self.g;
+        ensure!(input.len() == self.cin * g.h * g.w, "conv input has {} values, expected {}", input.len(), self.cin * g.h * g.w);
+        let (ho, wo) = g.out_hw();
+        let n = ho * wo;
+        let mut guard = self.work.lock().unwrap_or_else(|p| p.into_inner());
+        let Workspace { packed_b, padded, k_offsets } = &mut *guard;
+        let wp = g.w + 2 * g.pad;
+        let src: &[f32] = if g.pad == 0 {
+            input
+        } else {
+            pad_input(input, padded, self.cin, &g);
+            padded
+        };
+        let (mr, nr) = (self.mmm.mr(), self.mmm.nr());
+        let n_panels = n.div_ceil(nr);
+        let m_panels = self.cout.div_ceil(mr);
+        let t = self.scratch.len().min(n_panels.max(m_panels)).max(1);
+        // Few column panels (the last ResNet stage): split the rows instead, over one shared B.
+        let split_m = t > 1 && n_panels < 4 * t && m_panels >= 2 * t;
+        let chunk = if split_m { n_panels } else { (CHUNK_BYTES / self.b_panel_bytes).max(1) };
+        let per_thread = chunk.min(n_panels) * self.b_panel_bytes;
+        let need = if split_m { per_thread } else { per_thread * t };
+        if packed_b.len() < need {
+            *packed_b = unsafe { Blob::new_for_size_and_align(need, 64) };
+        }
+        let ws_base = packed_b.as_mut_ptr() as usize;
+        let out = unsafe { Tensor::uninitialized::<f32>(&[self.cout, n])? };
+        let barrier = Barrier::new(t);
+        let k_offsets: &[u32] = k_offsets;
+        let matmul = |ti: usize, m0: usize, m1: usize, n0: usize, n1: usize, b_base: usize| -> TractResult<()> {
+            let a = PanelView { base: self.a_base + (m0 / mr) * self.a_panel_bytes, panel_bytes: self.a_panel_bytes,
+                                mn: m1 - m0, fact: self.a_fact.clone() };
+            let b = PanelView { base: b_base, panel_bytes: self.b_panel_bytes, mn: n1 - n0, fact: self.b_fact.clone() };
+            let int8 = matches!(self.precision, Precision::Int8 { .. });
+            // SAFETY: [m0, m1) x [n0, n1) lies inside `out` ([cout, n] row-major), and each thread
+            // writes a disjoint block of it.
+            unsafe {
+                let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
+                let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
+                let mut ops: TVec<FusedSpec> = tvec![
+                    FusedSpec::AddMatMul { a: AsInputValue::Borrowed(&a), b: AsInputValue::Borrowed(&b), packing: self.packing },
+                ];
+                // Float: bias and ReLU in the kernel. int8: the kernel stores i32 sums straight into
+                // the f32 output's memory; scale, bias and ReLU follow below, while the block is hot.
+                if !int8 {
+                    ops.push(FusedSpec::BinPerRow(TensorView::offsetting_unchecked(&self.bias, &[m0]), BinOp::Add));
+                    if self.relu {
+                        ops.push(FusedSpec::BinScalar(&self.zero, BinOp::Max));
+                    }
+                }
+                ops.push(FusedSpec::Store(store));
+                let mut s = self.scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
+                self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut **s, &ops)?;
+                if int8 {
+                    let base = out.as_ptr_unchecked::<f32>() as *mut f32;
+                    let bias = self.bias.as_slice_unchecked::<f32>();
+                    for m in m0..m1 {
+                        dequantize_row(base.add(m * n + n0), n1 - n0, self.dequant[m], bias[m], self.relu);
+                    }
+                }
+            }
+            Ok(())
+        };
+        let pack = |pa: usize, pb: usize, b_base: usize| {
+            for pi in pa..pb {
+                let dst = (b_base + (pi - pa) * self.b_panel_bytes) as *mut u8;
+                // SAFETY: dst has b_panel_bytes for this panel; src is the padded input whose
+                // offsets k_offsets/columns were computed for.
+                unsafe {
+                    match self.precision {
+                        Precision::Float(ConvPath::Bf16) => pack_panel_bf16(src, k_offsets, self.k, dst, pi, n, wo, wp, g.stride, nr),
+                        Precision::Int8 { act_scale } => pack_panel_i8(src, k_offsets, self.k, 1.0 / act_scale, dst, pi, n, wo, wp, g.stride, nr),
+                        _ => pack_panel_f32(src, k_offsets, dst, pi, n, wo, wp, g.stride, nr),
+                    }
+                }
+            }
+        };
+        let work = |ti: usize| -> TractResult<()> {
+            let (p0, p1) = (n_panels * ti / t, n_panels * (ti + 1) / t);
+            if split_m {
+                // Every part reaches the barrier, even one whose packing panicked (then reported).
+                let packed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pack(p0, p1, ws_base + p0 * self.b_panel_bytes)));
+                barrier.wait();
+                ensure!(packed.is_ok(), "packing a convolution's input panicked");
+                let (q0, q1) = (m_panels * ti / t, m_panels * (ti + 1) / t);
+                matmul(ti, q0 * mr, (q1 * mr).min(self.cout), 0, n, ws_base)
+            } else {
+                let buf = ws_base + ti * per_thread;
+                let mut pa = p0;
+                while pa < p1 {
+                    let pb = (pa + chunk).min(p1);
+                    pack(pa, pb, buf);
+                    matmul(ti, 0, self.cout, pa * nr, (pb * nr).min(n), buf)?;
+                    pa = pb;
+                }
+                Ok(())
+            }
+        };
+        match &self.team {
+            Some(team) if t > 1 => {
+                let failure: Mutex<Option<TractError>> = Mutex::new(None);
+                let finished = team.run(t, &|ti| {
+                    if let Err(e) = work(ti) {
+                        failure.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
+                    }
+                });
+                if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+                    return Err(e);
+                }
+                ensure!(finished, "a convolution worker panicked");
+            }
+            _ => work(0)?,
+        }
+        out.into_shape(&g.out_shape(self.cout))
+    }
+}

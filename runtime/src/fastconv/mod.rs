@@ -1,0 +1,145 @@
+//! Our lowering of the networks' 2-D convolutions onto tract-linalg's matrix kernels.
+//!
+//! Why: tract's own lowering leaves its fast kernels idle (single-threaded im2col into a generic
+//! packing; its AMX kernels cannot be fed by its im2col). Here, per convolution:
+//! - weights [O, I*KH*KW] are packed once at load with the chosen kernel's own A packer;
+//! - per run, the input is padded once (zeros, or a mirror of itself where a reflect Pad fed the
+//!   convolution: that Pad is absorbed), and im2col is written *directly* into the kernel's
+//!   packed-B panel layout, in L2-sized chunks that the kernel consumes at once;
+//! - the kernel runs with bias and ReLU fused, storing straight into the output;
+//! - work is split by output columns (or rows, when there are few columns) over the network's
+//!   worker [`Team`]. Each output element is one kernel dot product over the full K in a fixed
+//!   order, whatever the split, so results are bit-identical for any thread count.
+//!
+//! Precision: `Fp32` uses the AVX-512 f32 kernel (`avx512_mmm_f32_16x12`, the same arithmetic as
+//! tract's); `Bf16` rounds weights and im2col values to bf16 (round to nearest even) and
+//! accumulates in f32 on AMX (`avx512amx_mmm_f32_16x16`); `Int8` quantises weights per output
+//! channel and the input with the export's calibrated per-tensor scale (symmetric, [-127, 127]),
+//! accumulates in i32 on AMX (`avx512amx_mmm_i32_16x16`) and turns the i32 block into f32 with
+//! scale, bias and ReLU in one pass while it is in cache. tract stays the graph engine and loader:
+//! [`lower_convolutions`] is a model transform on its typed graph, and every convolution it cannot
+//! take (groups, dilation, asymmetric padding, another CPU) stays tract's.
+//!
+//! Files, one job each:
+//! - `rewrite`: the model transform that finds the convolutions we can take and replaces them
+//! - `packing`: input padding, im2col into the kernels' B panels, weight (A) packing
+//! - `kernel`: the tract-linalg kernel per path, and one convolution's run split over the team
+//! - `quant`: int8 quantisation (weights per channel, activations per tensor) and requantisation
+//! - `op`: [`FastConv`], the tract op standing in for a lowered convolution
+//! - [`team`]: the worker threads a network's convolutions are split over
+
+mod kernel;
+mod op;
+mod packing;
+mod quant;
+mod rewrite;
+pub mod team;
+
+#[cfg(test)]
+mod reference;
+#[cfg(test)]
+mod proptest;
+
+pub use kernel::ConvKernel;
+pub use op::FastConv;
+pub use rewrite::lower_convolutions;
+
+use kernel::{cpu_has_avx512, kernel, BF16_KERNEL, F32_KERNEL, INT8_KERNEL};
+use tract_onnx::prelude::*;
+
+/// Which arithmetic the lowered convolutions use.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConvPath {
+    /// tract's own lowering (the reference).
+    #[default]
+    Tract,
+    /// Ours, f32 AVX-512.
+    Fp32,
+    /// Ours, bf16 inputs and weights with f32 accumulation on AMX.
+    Bf16,
+    /// Ours, int8 on AMX: per-output-channel symmetric weights, per-tensor symmetric activations
+    /// with the scale calibrated at export (the manifest's int8 table). A convolution without a
+    /// calibrated scale runs on bf16 (or fp32 where bf16 is not available).
+    Int8,
+}
+
+impl ConvPath {
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "tract" => Some(ConvPath::Tract),
+            "fp32" => Some(ConvPath::Fp32),
+            "bf16" => Some(ConvPath::Bf16),
+            "int8" => Some(ConvPath::Int8),
+            _ => None,
+        }
+    }
+
+    /// The path's name in the config (`models.conv`): the inverse of [`from_name`](Self::from_name).
+    pub fn name(self) -> &'static str {
+        match self {
+            ConvPath::Tract => "tract",
+            ConvPath::Fp32 => "fp32",
+            ConvPath::Bf16 => "bf16",
+            ConvPath::Int8 => "int8",
+        }
+    }
+
+    /// What the CPU needs for the path, for messages ("this CPU has no ..."); empty for tract's,
+    /// which runs anywhere.
+    pub fn requirement(self) -> &'static str {
+        match self {
+            ConvPath::Tract => "",
+            ConvPath::Fp32 => "AVX-512",
+            ConvPath::Bf16 => "AMX bf16",
+            ConvPath::Int8 => "AMX int8",
+        }
+    }
+
+    /// Whether this CPU can run the path (tract's is always available).
+    pub fn available(self) -> bool {
+        match self {
+            ConvPath::Tract => true,
+            ConvPath::Fp32 => cpu_has_avx512() && kernel(F32_KERNEL).is_some(),
+            ConvPath::Bf16 => cpu_has_avx512() && std::arch::is_x86_feature_detected!("avx512bf16")
+                && tract_linalg::x86_64::amx_bf16::has_amx_bf16() && kernel(BF16_KERNEL).is_some(),
+            ConvPath::Int8 => cpu_has_avx512() && tract_linalg::x86_64::amx::has_amx_int8() && kernel(INT8_KERNEL).is_some(),
+        }
+    }
+
+    /// The float path an int8 model uses for its uncalibrated convolutions.
+    fn float_fallback() -> Self {
+        if ConvPath::Bf16.available() { ConvPath::Bf16 } else { ConvPath::Fp32 }
+    }
+}
+
+/// Per-tensor activation scales for the int8 path, by ONNX convolution node name: the input of
+/// convolution `name` is quantised as round(x / scale), clamped to [-127, 127].
+pub type ActivationScales = std::collections::BTreeMap<String, f32>;
+
+/// The shape of one lowered convolution: the unpadded input (h, w), the kernel, one stride and
+/// one padding for both axes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct Geometry {
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    pad: usize,
+    /// NCHW with N = 1 (else CHW).
+    batched: bool,
+    /// The padding mirrors the input (ONNX Pad mode reflect) instead of zeros.
+    reflect: bool,
+}
+
+impl Geometry {
+    fn out_hw(&self) -> (usize, usize) {
+        ((self.h + 2 * self.pad - self.kh) / self.stride + 1, (self.w + 2 * self.pad - self.kw) / self.stride + 1)
+    }
+
+    fn out_shape(&self, cout: usize) -> TVec<usize> {
+        let (ho, wo) = self.out_hw();
+        if self.batched { tvec![1, cout, ho, wo] } else { tvec![cout, ho, wo] }
+    }
+}

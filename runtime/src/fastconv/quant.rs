@@ -1,0 +1,101 @@
+//! int8 quantisation: symmetric weights per output channel (at load), symmetric activations per
+//! tensor with the export's calibrated scale (while packing), and the i32 accumulators back to
+//! f32 with scale, bias and ReLU.
+
+/// 16 activations to int8, each in the low byte of its i32 lane: round_half_even(x * inv_scale)
+/// clamped to [-127, 127].
+#[inline]
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn quantize_lanes(v: std::arch::x86_64::__m512, inv_scale: std::arch::x86_64::__m512)
+                                    -> std::arch::x86_64::__m512i {
+    use std::arch::x86_64::*;
+    let (lo, hi, byte) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0), _mm512_set1_epi32(0xFF));
+    // Clamp in float first: the conversion turns anything past i32 (and +inf) into i32::MIN.
+    // (NaN is not expected here: the network's own outputs are checked for it.)
+    let x = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(v, inv_scale), lo), hi);
+    let q = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
+    _mm512_and_si512(q, byte)
+}
+
+/// `len` i32 accumulators at `p`, in place: f32 = acc * scale + bias, then ReLU if asked.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
+    use std::arch::x86_64::*;
+    let (vs, vb, zero) = (_mm512_set1_ps(scale), _mm512_set1_ps(bias), _mm512_setzero_ps());
+    let mut i = 0;
+    while i < len {
+        let m: u16 = if len - i >= 16 { 0xFFFF } else { ((1u32 << (len - i)) - 1) as u16 };
+        let acc = _mm512_maskz_loadu_epi32(m, p.add(i) as *const i32);
+        let mut y = _mm512_fmadd_ps(_mm512_cvtepi32_ps(acc), vs, vb);
+        if relu {
+            y = _mm512_max_ps(y, zero);
+        }
+        _mm512_mask_storeu_ps(p.add(i), m, y);
+        i += 16;
+    }
+}
+
+/// Symmetric per-output-channel int8 weights: scale = max|w| / 127 (1 for an all-zero channel).
+pub(super) fn quantize_weights(w: &[f32], cout: usize, k: usize) -> (Vec<i8>, Vec<f32>) {
+    let mut q = Vec::with_capacity(w.len());
+    let mut scales = Vec::with_capacity(cout);
+    for row in w.chunks_exact(k).take(cout) {
+        let max = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let s = if max > 0.0 { max / 127.0 } else { 1.0 };
+        q.extend(row.iter().map(|v| (v / s).round_ties_even().clamp(-127.0, 127.0) as i8));
+        scales.push(s);
+    }
+    (q, scales)
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::fastconv::kernel::{ConvKernel, Precision};
+    use crate::fastconv::reference::{case, f32s, geometry, lacks, reference};
+    use crate::fastconv::ConvPath;
+    use super::*;
+
+    #[test]
+    fn int8_matches_integer_arithmetic_exactly() {
+        if lacks(ConvPath::Int8) {
+            return;
+        }
+        let (cin, cout, g) = (5, 19, geometry(false));
+        let (x, w, b) = case(cin, cout, &g, 1, 3.0);
+        let act_scale = 3.0 / 127.0;
+        let k = ConvKernel::new(&w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, None).unwrap();
+        let got = k.run(&x).unwrap();
+        let (qw, sw) = quantize_weights(&w, cout, cin * 9);
+        let inv = 1.0 / act_scale;
+        let want = reference(&x, &w, &b, cin, cout, &g, true, |o, terms| {
+            // The kernel's arithmetic: exact i32 sums of int8 products, then one f32 fma.
+            let acc: i32 = terms.iter().enumerate().map(|(i, &(_, v))| {
+                let qx = (v * inv).round_ties_even().clamp(-127.0, 127.0) as i32;
+                qx * qw[o * cin * 9 + i] as i32
+            }).sum();
+            (acc as f32).mul_add(sw[o] * act_scale, 0.0)
+        });
+        // The reference adds the bias after its own fma(acc, scale, 0); the kernel fuses it into
+        // one fma: equal to within one rounding of the output.
+        for (a, e) in f32s(&got).iter().zip(&want) {
+            assert!((a - e).abs() <= 1e-6 * e.abs().max(1.0), "{a} vs {e}");
+        }
+        // And it is a real int8 approximation of the f32 convolution.
+        let f32_ref = reference(&x, &w, &b, cin, cout, &g, true, |_, t| t.iter().map(|(a, b)| a * b).sum());
+        let worst = f32s(&got).iter().zip(&f32_ref).map(|(a, e)| (a - e).abs()).fold(0f32, f32::max);
+        assert!(worst > 0.0 && worst < 0.25, "int8 vs f32: {worst}");
+    }
+
+    #[test]
+    fn weights_quantise_per_channel_within_half_a_step() {
+        let w = [0.5f32, -1.0, 0.25, 0.0, 0.0, 0.0, 3.0, 1.5, -3.0];
+        let (q, s) = quantize_weights(&w, 3, 3);
+        assert_eq!(s, vec![1.0 / 127.0, 1.0, 3.0 / 127.0]);
+        assert_eq!(&q[..3], &[64, -127, 32]);
+        assert_eq!(&q[3..6], &[0, 0, 0]);
+        assert_eq!(&q[6..], &[127, 64, -127]);
+        for (i, (&v, &qi)) in w.iter().zip(&q).enumerate() {
+            assert!((qi as f32 * s[i / 3] - v).abs() <= s[i / 3] / 2.0);
+        }
+    }
+}
