@@ -234,6 +234,9 @@ mod tests {
     #[test]
     fn simd_and_scalar_horizontal_passes_are_identical() {
         if !std::arch::is_x86_feature_detected!("avx512f") {
+            eprintln!("SKIPPED: AVX-512 horizontal resize pass: this CPU has no AVX-512");
+            // Absent: the resampler takes the scalar pass.
+            assert!(Resampler::new(1280, 720, 320, 180).lanes.is_none());
             return;
         }
         for (w, h, dw, dh) in [(1280usize, 720usize, 320usize, 180usize), (1000, 563, 320, 180), (333, 200, 320, 180), (641, 181, 320, 180)] {

@@ -1,5 +1,5 @@
 //! The same frame sequence through two fresh pipelines gives bit-identical outputs, on every
-//! convolution path this CPU has, for 1 and 2 threads.
+//! convolution path this CPU has, for 1 and 2 threads. A path it lacks gives tract's outputs.
 
 mod common;
 
@@ -23,12 +23,13 @@ fn run(threads: usize, conv: ConvPath) -> Vec<String> {
 
 #[test]
 fn two_runs_are_bit_identical_and_thread_count_does_not_matter() {
+    let tract = run(1, ConvPath::Tract);
     for conv in [ConvPath::Tract, ConvPath::Fp32, ConvPath::Bf16, ConvPath::Int8] {
-        if !conv.available() {
-            eprintln!("{conv:?}: not available on this CPU, not tested here");
+        if common::lacks(conv) {
+            assert_eq!(run(1, conv), tract, "{conv:?} asked for on a CPU without it: not tract's outputs");
             continue;
         }
-        let a = run(1, conv);
+        let a = if conv == ConvPath::Tract { tract.clone() } else { run(1, conv) };
         assert_eq!(a, run(1, conv), "{conv:?}: two runs differ");
         assert_eq!(a, run(2, conv), "{conv:?}: 1 and 2 threads differ");
         assert!(a[1].contains("lane: Some"), "the geometry lane ran from the second frame on");

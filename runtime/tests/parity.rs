@@ -84,9 +84,14 @@ fn tract_matches_onnxruntime_and_threads_agree_bitwise() {
 }
 
 /// Our f32 convolutions are held to the same bound as tract's, and agree bitwise across threads.
+/// On a CPU without them, asking for them gives exactly tract's outputs.
 #[test]
 fn our_fp32_convolutions_match_onnxruntime_and_threads_agree_bitwise() {
-    assert!(ConvPath::Fp32.available(), "this test machine is expected to have AVX-512");
+    if common::lacks(ConvPath::Fp32) {
+        let asked = run_all(Compute { threads: Threads(1), conv: ConvPath::Fp32 });
+        assert!(common::bitwise_equal(&asked, &run_all(Threads(1).into())), "fp32 asked for without AVX-512: not tract's outputs");
+        return;
+    }
     let one = run_all(Compute { threads: Threads(1), conv: ConvPath::Fp32 });
     let two = run_all(Compute { threads: Threads(2), conv: ConvPath::Fp32 });
     for (a, b) in one.iter().zip(&two) {

@@ -9,13 +9,19 @@ mod common;
 use std::path::PathBuf;
 
 use ppgeo_runtime::accuracy::{compare, evaluation_frames, BOUND};
+use ppgeo_runtime::config::Config;
 use ppgeo_runtime::{Compute, ConvPath, Manifest, Threads};
 
 fn check(path: ConvPath) {
     let m = Manifest::load(&common::models_dir()).unwrap();
-    if !path.available() {
-        eprintln!("{path:?}: not available on this CPU; models.conv = \"auto\" resolves to {:?}",
-                  ppgeo_runtime::config::Config::embedded_default().compute(1, &m).conv);
+    if common::lacks(path) {
+        // Absent: neither "auto" nor the path named explicitly resolves to it.
+        let auto = Config::embedded_default();
+        let mut named = auto.clone();
+        named.models.conv = path.name().into();
+        let (auto, named) = (auto.compute(1, &m).conv, named.compute(1, &m).conv);
+        eprintln!("models.conv = \"auto\" resolves to {auto:?}, {:?} to {named:?}", path.name());
+        assert!(auto != path && named != path, "{path:?} resolved on a CPU without it");
         return;
     }
     let dashcam = std::env::var_os("PPGEO_TEST_DASHCAM").map(PathBuf::from)

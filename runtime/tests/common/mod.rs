@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+use ppgeo_runtime::ConvPath;
+
 /// The models the tests run on: $PPGEO_TEST_MODELS (scripts/test.sh exports untrained ones there),
 /// else <repo>/models. Missing models are a test failure with instructions, never a skip.
 pub fn models_dir() -> PathBuf {
@@ -17,6 +19,21 @@ pub fn models_dir() -> PathBuf {
         dir.display()
     );
     dir
+}
+
+/// Whether this CPU lacks convolution path `path`; if so, says so on stderr. The test then checks
+/// only what the path's absence means (asking for it gives tract's convolutions, or a fallback).
+pub fn lacks(path: ConvPath) -> bool {
+    if path.available() {
+        return false;
+    }
+    eprintln!("SKIPPED: {} path: this CPU has no {}", path.name(), path.requirement());
+    true
+}
+
+/// Whether two runs' outputs are bit-identical.
+pub fn bitwise_equal(a: &[Vec<f32>], b: &[Vec<f32>]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.len() == y.len() && x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()))
 }
 
 /// max |got - want| / max(1, |want|): the export step's parity metric.
