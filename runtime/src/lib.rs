@@ -24,7 +24,8 @@ pub mod vision;
 #[cfg(feature = "transport")]
 pub use daemon::bus;
 pub use daemon::{camera, clock, config, messages, record, replay};
-pub use inference::{accuracy, fastconv, golden, manifest, model, team};
+pub use inference::fastconv::team;
+pub use inference::{accuracy, fastconv, golden, manifest, model};
 pub use policy::{driver, engine, lane, outputs, pipeline};
 pub use vision::{calibration, geometry, photometric, preprocess, resize};
 
