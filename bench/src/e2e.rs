@@ -25,20 +25,23 @@ fn f(v: &Value) -> f64 {
 }
 
 fn soak_ticks(live: &Live) -> Vec<TickTimes> {
-    live.controls.range(live.first_tick..).filter_map(|(tick, (rx_ns, c))| {
-        let h = live.health.get(tick)?;
-        let lat = h.get("latency").filter(|l| l.is_object())?;
-        Some(TickTimes {
-            t_s: rx_ns.saturating_sub(live.start_ns) as f64 / 1e9,
-            policy: c["failsafe"] == false,
-            frame_age: f(&h["frame_age_ms"]),
-            preprocess: f(&lat["preprocess_ms"]),
-            inference: f(&lat["inference_ms"]),
-            tick: f(&lat["tick_ms"]),
-            total: c["capture_ns"].as_u64().map(|cap| rx_ns.saturating_sub(cap) as f64 / 1e6),
-            zenoh: c["publish_ns"].as_u64().map_or(f64::NAN, |p| rx_ns.saturating_sub(p) as f64 / 1e6),
+    live.controls
+        .range(live.first_tick..)
+        .filter_map(|(tick, (rx_ns, c))| {
+            let h = live.health.get(tick)?;
+            let lat = h.get("latency").filter(|l| l.is_object())?;
+            Some(TickTimes {
+                t_s: rx_ns.saturating_sub(live.start_ns) as f64 / 1e9,
+                policy: c["failsafe"] == false,
+                frame_age: f(&h["frame_age_ms"]),
+                preprocess: f(&lat["preprocess_ms"]),
+                inference: f(&lat["inference_ms"]),
+                tick: f(&lat["tick_ms"]),
+                total: c["capture_ns"].as_u64().map(|cap| rx_ns.saturating_sub(cap) as f64 / 1e6),
+                zenoh: c["publish_ns"].as_u64().map_or(f64::NAN, |p| rx_ns.saturating_sub(p) as f64 / 1e6),
+            })
         })
-    }).collect()
+        .collect()
 }
 
 /// One stage of capture -> control received: its JSON key, its table label, ms per policy tick.
@@ -68,7 +71,8 @@ pub fn split_table(split: &[Stage]) -> Table {
         title: "End to end over iceoryx2 and zenoh, per policy tick of the soak (ms)".into(),
         header: ["stage", "n", "median", "p99", "max"].map(String::from).to_vec(),
         rows: split.iter().map(|s| stats_row(s.label, &s.ms, 1.0, 3)).collect(),
-        note: "ppgeo camera (30 Hz) -> ppgeo run -> zenoh -> this process; frame age includes the wait for the tick".into(),
+        note: "ppgeo camera (30 Hz) -> ppgeo run -> zenoh -> this process; frame age includes the wait for the tick"
+            .into(),
     }
 }
 
@@ -138,7 +142,11 @@ pub fn soak(live: &Live, period_ms: f64, soak_secs: u64) -> Soak {
 }
 
 pub fn soak_table(s: &Soak) -> Table {
-    let rss = |r: Option<Rss>| r.map_or("-".into(), |r| format!("{} KiB at {:.0} s (private {}, shared memory {})", r.vm, r.t_s, r.anon, r.shmem));
+    let rss = |r: Option<Rss>| {
+        r.map_or("-".into(), |r| {
+            format!("{} KiB at {:.0} s (private {}, shared memory {})", r.vm, r.t_s, r.anon, r.shmem)
+        })
+    };
     let growth = |f: fn(&Rss) -> u64| s.growth_kib(f).map_or("-".into(), |g| format!("{g:+}"));
     let rows: Vec<[String; 2]> = vec![
         ["duration".into(), format!("{:.0} s at period {:.1} ms", s.secs, s.period_ms)],
@@ -146,7 +154,10 @@ pub fn soak_table(s: &Soak) -> Table {
         ["deadline misses (counters.overruns)".into(), s.overruns.to_string()],
         ["ticks with reason deadline_overrun".into(), s.overrun_ticks.to_string()],
         ["max wake-up lateness (latency.lateness_ms)".into(), format!("{:.2} ms", s.max_lateness_ms)],
-        ["max tick_ms vs period".into(), format!("{:.1} ms of {:.1} ms ({:.0} %)", s.max_tick_ms, s.period_ms, 100.0 * s.max_tick_ms / s.period_ms)],
+        [
+            "max tick_ms vs period".into(),
+            format!("{:.1} ms of {:.1} ms ({:.0} %)", s.max_tick_ms, s.period_ms, 100.0 * s.max_tick_ms / s.period_ms),
+        ],
         ["frame drops (counters.frame_drops)".into(), s.frame_drops.to_string()],
         ["frames superseded".into(), s.superseded.to_string()],
         ["failsafe ticks".into(), s.failsafe_ticks.to_string()],
@@ -154,7 +165,10 @@ pub fn soak_table(s: &Soak) -> Table {
         ["control messages missing".into(), s.controls_missing.to_string()],
         ["daemon VmRSS after warm-up".into(), rss(s.rss_start)],
         ["daemon VmRSS at end".into(), rss(s.rss_end)],
-        ["VmRSS growth".into(), format!("{} KiB (private {}, shared memory {})", growth(|r| r.vm), growth(|r| r.anon), growth(|r| r.shmem))],
+        [
+            "VmRSS growth".into(),
+            format!("{} KiB (private {}, shared memory {})", growth(|r| r.vm), growth(|r| r.anon), growth(|r| r.shmem)),
+        ],
         ["exit after SIGTERM".into(), if s.exit.is_empty() { "-".into() } else { s.exit.clone() }],
     ];
     Table {
@@ -185,10 +199,15 @@ pub fn latency_hist(split: &[Stage]) -> String {
     let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
     let (lo, hi) = if lo < hi { (lo, hi) } else { (0.0, 1.0) };
     let (bt, bi) = (svg::histogram(&total, lo, hi, 40), svg::histogram(&inference, lo, hi, 40));
-    svg::chart("Per policy tick of the soak", "ms", "ticks", &[
-        svg::Mark::Bars { label: "inference", color: "#1f77b4", bars: &bi },
-        svg::Mark::Bars { label: "capture -> control received", color: "#d62728", bars: &bt },
-    ])
+    svg::chart(
+        "Per policy tick of the soak",
+        "ms",
+        "ticks",
+        &[
+            svg::Mark::Bars { label: "inference", color: "#1f77b4", bars: &bi },
+            svg::Mark::Bars { label: "capture -> control received", color: "#d62728", bars: &bt },
+        ],
+    )
 }
 
 /// tick_latency.svg: tick_ms and capture -> control received over the soak, with the period.
@@ -196,9 +215,14 @@ pub fn tick_latency(live: &Live, period_ms: f64) -> String {
     let ticks = soak_ticks(live);
     let tick_ms: Vec<(f64, f64)> = ticks.iter().map(|t| (t.t_s, t.tick)).collect();
     let total: Vec<(f64, f64)> = ticks.iter().filter(|t| t.policy).filter_map(|t| Some((t.t_s, t.total?))).collect();
-    svg::chart("Per tick over the soak", "seconds since the soak start", "ms", &[
-        svg::Mark::Line { label: "tick_ms", color: "#1f77b4", points: &tick_ms },
-        svg::Mark::Line { label: "capture -> control received (policy ticks)", color: "#d62728", points: &total },
-        svg::Mark::HLine { label: "period", color: "#2ca02c", y: period_ms },
-    ])
+    svg::chart(
+        "Per tick over the soak",
+        "seconds since the soak start",
+        "ms",
+        &[
+            svg::Mark::Line { label: "tick_ms", color: "#1f77b4", points: &tick_ms },
+            svg::Mark::Line { label: "capture -> control received (policy ticks)", color: "#d62728", points: &total },
+            svg::Mark::HLine { label: "period", color: "#2ca02c", y: period_ms },
+        ],
+    )
 }

@@ -56,7 +56,9 @@ pub fn measure(frames: u64) -> Result<Handoff, String> {
         let (prefix, service, stop) = (prefix.clone(), service.clone(), stop.clone());
         std::thread::spawn(move || poll(&prefix, &service, ready_tx, &stop))
     };
-    let join = |t: std::thread::JoinHandle<Result<Vec<(u64, u64)>, String>>| t.join().map_err(|_| "hand-off subscriber panicked".to_string())?;
+    let join = |t: std::thread::JoinHandle<Result<Vec<(u64, u64)>, String>>| {
+        t.join().map_err(|_| "hand-off subscriber panicked".to_string())?
+    };
     if ready_rx.recv().is_err() {
         return Err(format!("hand-off subscriber: {}", join(subscriber).err().unwrap_or_default()));
     }
@@ -67,8 +69,17 @@ pub fn measure(frames: u64) -> Result<Handoff, String> {
         for seq in 0..frames {
             sleep_until_ns(start + seq * PERIOD_NS);
             let t = monotonic_ns();
-            let header = CameraHeader { magic: MAGIC, version: 1, format: 0, width: WIDTH, height: HEIGHT, stride: WIDTH * 3,
-                                        reserved: 0, sequence: seq, timestamp_ns: t };
+            let header = CameraHeader {
+                magic: MAGIC,
+                version: 1,
+                format: 0,
+                width: WIDTH,
+                height: HEIGHT,
+                stride: WIDTH * 3,
+                reserved: 0,
+                sequence: seq,
+                timestamp_ns: t,
+            };
             publisher.publish(&header, &pixels).map_err(|e| e.to_string())?;
             sent.push((t, monotonic_ns()));
         }
@@ -88,8 +99,11 @@ pub fn measure(frames: u64) -> Result<Handoff, String> {
 }
 
 pub fn table(h: &Handoff) -> Table {
-    let rows = [("stamp -> received", &h.latency_ms), ("publish() call: loan + copy into shared memory + send", &h.publish_ms),
-                ("received - publish() return (negative: before it returned)", &h.after_return_ms)];
+    let rows = [
+        ("stamp -> received", &h.latency_ms),
+        ("publish() call: loan + copy into shared memory + send", &h.publish_ms),
+        ("received - publish() return (negative: before it returned)", &h.after_return_ms),
+    ];
     Table {
         title: format!("iceoryx2 camera hand-off in-process, {WIDTH}x{HEIGHT} RGB8 (us)"),
         header: ["stage", "n", "median", "p99", "max"].map(String::from).to_vec(),

@@ -66,9 +66,15 @@ impl Proc {
     fn spawn(name: &'static str, exe: &Path, dir: &Path, args: &[&str]) -> Result<Proc, String> {
         let log = dir.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).map_err(|e| format!("{}: {e}", log.display()))?;
-        let child = std::process::Command::new(exe).arg("--config").arg(dir.join("config.toml")).args(args)
-            .stdin(Stdio::null()).stdout(Stdio::null()).stderr(file)
-            .spawn().map_err(|e| format!("cannot start {} ({name}): {e}", exe.display()))?;
+        let child = std::process::Command::new(exe)
+            .arg("--config")
+            .arg(dir.join("config.toml"))
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(file)
+            .spawn()
+            .map_err(|e| format!("cannot start {} ({name}): {e}", exe.display()))?;
         Ok(Proc { name, child, log })
     }
 
@@ -93,8 +99,11 @@ impl Proc {
     fn died(&self, status: ExitStatus, when: &str) -> String {
         let log = std::fs::read_to_string(&self.log).unwrap_or_default();
         let tail: Vec<&str> = log.lines().rev().take(5).collect();
-        format!("ppgeo {} exited {when} ({status}); last log lines: {}", self.name,
-                tail.into_iter().rev().collect::<Vec<_>>().join(" | "))
+        format!(
+            "ppgeo {} exited {when} ({status}); last log lines: {}",
+            self.name,
+            tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
+        )
     }
 }
 
@@ -112,8 +121,10 @@ impl Drop for Proc {
 fn private_config(config: &Config, port: u16) -> Result<Config, String> {
     let pid = std::process::id();
     let mut c = config.clone();
-    c.models.dir = std::path::absolute(&c.models.dir).map_err(|e| format!("models.dir {}: {e}", c.models.dir))?
-        .display().to_string();
+    c.models.dir = std::path::absolute(&c.models.dir)
+        .map_err(|e| format!("models.dir {}: {e}", c.models.dir))?
+        .display()
+        .to_string();
     c.camera.service = format!("ppgeo/bench/{pid}/camera");
     c.camera.iceoryx_prefix = crate::ICEORYX_PREFIX.into();
     c.zenoh.prefix = format!("ppgeo/bench/{pid}");
@@ -138,8 +149,12 @@ impl Live {
             return;
         }
         match v["type"].as_str() {
-            Some("control") => { self.controls.insert(tick, (rx_ns, v)); }
-            Some("health") => { self.health.insert(tick, v); }
+            Some("control") => {
+                self.controls.insert(tick, (rx_ns, v));
+            }
+            Some("health") => {
+                self.health.insert(tick, v);
+            }
             _ => {}
         }
     }
@@ -160,9 +175,13 @@ pub fn run(config: &Config, opts: &Options) -> Result<Live, String> {
     let subscribe = |topic: &str| {
         let tx = tx.clone();
         let key = format!("{}/{topic}", cfg.zenoh.prefix);
-        session.declare_subscriber(&key)
-            .callback(move |s| { let _ = tx.send((monotonic_ns(), s.payload().to_bytes().into_owned())); })
-            .wait().map_err(|e| format!("subscribe {key}: {e}"))
+        session
+            .declare_subscriber(&key)
+            .callback(move |s| {
+                let _ = tx.send((monotonic_ns(), s.payload().to_bytes().into_owned()));
+            })
+            .wait()
+            .map_err(|e| format!("subscribe {key}: {e}"))
     };
     let (_control_sub, _health_sub) = (subscribe("control")?, subscribe("health")?);
     let mut camera_args = vec!["camera".to_string(), "--rate".into(), "30".into(), "--speed".into(), "5".into()];
@@ -170,7 +189,8 @@ pub fn run(config: &Config, opts: &Options) -> Result<Live, String> {
         Some(d) => camera_args.extend(["--frames".into(), d.display().to_string()]),
         None => camera_args.extend(["--width", "1280", "--height", "720"].map(String::from)),
     }
-    let mut camera = Proc::spawn("camera", &opts.ppgeo, &dir, &camera_args.iter().map(String::as_str).collect::<Vec<_>>())?;
+    let mut camera =
+        Proc::spawn("camera", &opts.ppgeo, &dir, &camera_args.iter().map(String::as_str).collect::<Vec<_>>())?;
 
     let mut live = Live::default();
     let alive = |live: &mut Live, daemon: &mut Proc, camera: &mut Proc, when: &str| {

@@ -24,8 +24,11 @@ use ppgeo_runtime::Manifest;
 use serde_json::{json, Value};
 
 #[derive(Parser)]
-#[command(name = "ppgeo-bench", version,
-          about = "Benchmark of ppgeo-rt: tract vs onnxruntime per network, live end-to-end latency per stage, soak; report in --out")]
+#[command(
+    name = "ppgeo-bench",
+    version,
+    about = "Benchmark of ppgeo-rt: tract vs onnxruntime per network, live end-to-end latency per stage, soak; report in --out"
+)]
 struct Cli {
     /// TOML config of the daemon under test (default: the embedded config/default.toml).
     #[arg(long)]
@@ -123,8 +126,11 @@ fn ppgeo_binary(args: &Args) -> Result<PathBuf, String> {
         }
     };
     if !path.is_file() {
-        return Err(format!("no ppgeo binary at {} ({from}), needed for the live run: build it with \
-                            `cargo build --release -p ppgeo-cli`, or name it with --ppgeo PATH or $PPGEO_BIN", path.display()));
+        return Err(format!(
+            "no ppgeo binary at {} ({from}), needed for the live run: build it with \
+                            `cargo build --release -p ppgeo-cli`, or name it with --ppgeo PATH or $PPGEO_BIN",
+            path.display()
+        ));
     }
     Ok(path)
 }
@@ -132,17 +138,23 @@ fn ppgeo_binary(args: &Args) -> Result<PathBuf, String> {
 /// The onnxruntime script: --ort-script, or the repository's, located at build time (a developer
 /// harness, run from the checkout it was built in).
 fn ort_script(args: &Args) -> Result<PathBuf, String> {
-    let path = args.ort_script.clone()
+    let path = args
+        .ort_script
+        .clone()
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/ort_bench.py"));
     if !path.is_file() {
-        return Err(format!("no onnxruntime bench script at {} (needed for part 1): give --ort-script PATH, \
-                            or --soak-only", path.display()));
+        return Err(format!(
+            "no onnxruntime bench script at {} (needed for part 1): give --ort-script PATH, \
+                            or --soak-only",
+            path.display()
+        ));
     }
     Ok(path)
 }
 
 fn python(args: &Args) -> PathBuf {
-    args.python.clone()
+    args.python
+        .clone()
         .or_else(|| std::env::var_os("PPGEO_VENV").map(|v| PathBuf::from(v).join("bin/python")))
         .unwrap_or_else(|| PathBuf::from(".venv/bin/python"))
 }
@@ -153,22 +165,47 @@ struct Verdict {
     figure: String,
 }
 
-fn verdicts(s: &e2e::Soak, conv: &str, accuracy: &[(String, ppgeo_runtime::accuracy::Accuracy)],
-            bound: &ppgeo_runtime::accuracy::Bound) -> Vec<Verdict> {
+fn verdicts(
+    s: &e2e::Soak,
+    conv: &str,
+    accuracy: &[(String, ppgeo_runtime::accuracy::Accuracy)],
+    bound: &ppgeo_runtime::accuracy::Bound,
+) -> Vec<Verdict> {
     // Private memory: VmRSS also counts the camera's shared-memory pages as the daemon first
     // touches them (a bounded step after a stall), which is not a leak.
     let growth = s.growth_kib(|r| r.anon);
     vec![
-        Verdict { name: "deadline misses", pass: s.ticks > 0 && s.deadline_misses() == 0,
-                  figure: format!("{} in {} ticks", s.deadline_misses(), s.ticks) },
-        Verdict { name: "private memory growth (RssAnon)", pass: growth.is_some_and(|g| g < RSS_LIMIT_KIB),
-                  figure: growth.map_or("no memory sample after the warm-up".into(), |g| format!("{g} KiB (limit < {RSS_LIMIT_KIB} KiB)")) },
+        Verdict {
+            name: "deadline misses",
+            pass: s.ticks > 0 && s.deadline_misses() == 0,
+            figure: format!("{} in {} ticks", s.deadline_misses(), s.ticks),
+        },
+        Verdict {
+            name: "private memory growth (RssAnon)",
+            pass: growth.is_some_and(|g| g < RSS_LIMIT_KIB),
+            figure: growth.map_or("no memory sample after the warm-up".into(), |g| {
+                format!("{g} KiB (limit < {RSS_LIMIT_KIB} KiB)")
+            }),
+        },
         // The daemon's path: tract's own is the reference; any other must be within the bound.
         match accuracy.iter().find(|(name, _)| name == conv) {
-            Some((_, a)) => Verdict { name: "accuracy of the configured conv path", pass: a.within(bound),
-                                      figure: format!("{conv}: control {:.1e}, waypoints {:.1e} m, depth {:.1e}", a.control, a.waypoints_m, a.depth_median_rel) },
-            None => Verdict { name: "accuracy of the configured conv path", pass: true,
-                              figure: if accuracy.is_empty() { "not measured (--soak-only)".into() } else { format!("{conv} is the fp32 reference") } },
+            Some((_, a)) => Verdict {
+                name: "accuracy of the configured conv path",
+                pass: a.within(bound),
+                figure: format!(
+                    "{conv}: control {:.1e}, waypoints {:.1e} m, depth {:.1e}",
+                    a.control, a.waypoints_m, a.depth_median_rel
+                ),
+            },
+            None => Verdict {
+                name: "accuracy of the configured conv path",
+                pass: true,
+                figure: if accuracy.is_empty() {
+                    "not measured (--soak-only)".into()
+                } else {
+                    format!("{conv} is the fp32 reference")
+                },
+            },
         },
     ]
 }
@@ -185,18 +222,28 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let machine = report::machine();
     let r = &config.rate;
-    let heading = format!("ppgeo-bench: {} ({} CPUs, kernel {}), models {}{}; {} Hz, lane every {} ticks, {} policy thread(s), conv {}",
-        machine["cpu"].as_str().unwrap_or(""), machine["nproc"], machine["kernel"].as_str().unwrap_or(""), models.display(),
-        if manifest.untrained { " (UNTRAINED weights)" } else { "" }, r.rate_hz, r.lane_every, config.models.threads,
-        networks::conv_name(config.compute(1, &manifest).conv));
+    let heading = format!(
+        "ppgeo-bench: {} ({} CPUs, kernel {}), models {}{}; {} Hz, lane every {} ticks, {} policy thread(s), conv {}",
+        machine["cpu"].as_str().unwrap_or(""),
+        machine["nproc"],
+        machine["kernel"].as_str().unwrap_or(""),
+        models.display(),
+        if manifest.untrained { " (UNTRAINED weights)" } else { "" },
+        r.rate_hz,
+        r.lane_every,
+        config.models.threads,
+        networks::conv_name(config.compute(1, &manifest).conv)
+    );
     println!("{heading}");
 
     let (nets, accuracy) = match &ort_script {
         None => (vec![], vec![]),
         Some(script) => {
             log::info!("part 1: per-network latency, onnxruntime then tract ({runs} timed runs each)");
-            (networks::measure(config, &manifest, models, runs, &python(&args), script)?,
-             networks::accuracy(&manifest, args.accuracy_frames.as_deref())?)
+            (
+                networks::measure(config, &manifest, models, runs, &python(&args), script)?,
+                networks::accuracy(&manifest, args.accuracy_frames.as_deref())?,
+            )
         }
     };
     let net_table = networks::table(&nets, runs);
@@ -211,7 +258,8 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     let live = live::run(config, &live::Options { ppgeo, port: args.port, frames: args.frames.clone(), soak_secs })?;
     let split = e2e::split(&live);
     let soak = e2e::soak(&live, config.period_ns() as f64 / 1e6, soak_secs);
-    let tables = [net_table, accuracy_table, e2e::split_table(&split), handoff::table(&handoff), e2e::soak_table(&soak)];
+    let tables =
+        [net_table, accuracy_table, e2e::split_table(&split), handoff::table(&handoff), e2e::soak_table(&soak)];
     tables[2..].iter().for_each(|t| print!("{}", t.text()));
 
     let mut problems = live.problems.clone();
@@ -219,8 +267,8 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
         problems.push("no ticks arrived from the daemon during the soak".into());
     }
     let verdicts = verdicts(&soak, &networks::conv_name(config.compute(1, &manifest).conv), &accuracy, &bound);
-    let verdict_lines: Vec<String> = verdicts.iter()
-        .map(|v| format!("{} {}: {}", if v.pass { "PASS" } else { "FAIL" }, v.name, v.figure)).collect();
+    let verdict_lines: Vec<String> =
+        verdicts.iter().map(|v| format!("{} {}: {}", if v.pass { "PASS" } else { "FAIL" }, v.name, v.figure)).collect();
     println!();
     verdict_lines.iter().for_each(|l| println!("{l}"));
     if !args.check {
@@ -246,14 +294,20 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     });
     let mut md = format!("# ppgeo-bench report\n\n{heading}\n\n");
     tables.iter().for_each(|t| md += &t.markdown());
-    md += &format!("### Verdicts\n\n{}\n", verdict_lines.iter().chain(problems.iter()).map(|l| format!("- {l}\n")).collect::<String>());
+    md += &format!(
+        "### Verdicts\n\n{}\n",
+        verdict_lines.iter().chain(problems.iter()).map(|l| format!("- {l}\n")).collect::<String>()
+    );
     md += "\n![latency histogram](latency_hist.svg)\n\n![tick latency over the soak](tick_latency.svg)\n";
-    report::write(&args.out, &[
-        ("report.json", serde_json::to_string_pretty(&doc).expect("JSON values serialise") + "\n"),
-        ("report.md", md),
-        ("latency_hist.svg", e2e::latency_hist(&split)),
-        ("tick_latency.svg", e2e::tick_latency(&live, config.period_ns() as f64 / 1e6)),
-    ])?;
+    report::write(
+        &args.out,
+        &[
+            ("report.json", serde_json::to_string_pretty(&doc).expect("JSON values serialise") + "\n"),
+            ("report.md", md),
+            ("latency_hist.svg", e2e::latency_hist(&split)),
+            ("tick_latency.svg", e2e::tick_latency(&live, config.period_ns() as f64 / 1e6)),
+        ],
+    )?;
     log::info!("report in {} ({wall_s:.0} s)", args.out.display());
 
     if !problems.is_empty() {

@@ -9,12 +9,12 @@ use std::path::Path;
 use std::time::Instant;
 
 use ppgeo_runtime::accuracy::{compare, evaluation_frames, Accuracy, Bound};
+use ppgeo_runtime::config::Config;
 use ppgeo_runtime::golden::Index;
 use ppgeo_runtime::model::InputTensor;
-use ppgeo_runtime::config::Config;
 use ppgeo_runtime::{Command as NavCommand, Compute, ConvPath, Manifest, Network, Policy, Threads};
 use serde_json::{json, Value};
-use tract_onnx::prelude::{TVec, TValue};
+use tract_onnx::prelude::{TValue, TVec};
 
 use crate::report::{ms, Table};
 use crate::stats;
@@ -53,11 +53,20 @@ fn inputs(index: &Index, file: &str) -> Result<Vec<(String, Vec<usize>, Vec<f32>
     let e = |x: ppgeo_runtime::Error| x.to_string();
     let enc = &fx.outputs["encoder"];
     Ok(match file {
-        "encoder.onnx" | "depth.onnx" => vec![("image".into(), fx.input.shape.clone(), index.read_f32(&fx.input).map_err(e)?)],
-        "motion.onnx" => vec![("feature_map".into(), enc["feature_map"].shape.clone(), index.read_f32(&enc["feature_map"]).map_err(e)?)],
+        "encoder.onnx" | "depth.onnx" => {
+            vec![("image".into(), fx.input.shape.clone(), index.read_f32(&fx.input).map_err(e)?)]
+        }
+        "motion.onnx" => vec![(
+            "feature_map".into(),
+            enc["feature_map"].shape.clone(),
+            index.read_f32(&enc["feature_map"]).map_err(e)?,
+        )],
         "planner.onnx" => vec![("feature".into(), vec![1, 512], index.read_f32(&enc["feature"]).map_err(e)?)],
-        "cilrs.onnx" => vec![("feature".into(), vec![1, 512], index.read_f32(&enc["feature"]).map_err(e)?),
-                             ("speed".into(), vec![1, 1], vec![5.0]), ("command".into(), vec![1, 4], vec![0.0, 0.0, 0.0, 1.0])],
+        "cilrs.onnx" => vec![
+            ("feature".into(), vec![1, 512], index.read_f32(&enc["feature"]).map_err(e)?),
+            ("speed".into(), vec![1, 1], vec![5.0]),
+            ("command".into(), vec![1, 4], vec![0.0, 0.0, 0.0, 1.0]),
+        ],
         "pose.onnx" => {
             let mut d = index.read_f32(&fx.input).map_err(e)?;
             d.extend(index.read_f32(&index.fixtures[1].input).map_err(e)?);
@@ -105,8 +114,13 @@ fn time_policy(m: &Manifest, index: &Index, compute: Compute, runs: usize) -> Re
 
 fn ort(python: &Path, script: &Path, models: &Path, runs: usize) -> Result<Value, String> {
     let out = std::process::Command::new(python)
-        .arg(script).arg("--models").arg(models).arg("--runs").arg(runs.to_string())
-        .output().map_err(|e| format!("cannot run {} (needed for the onnxruntime figures): {e}", python.display()))?;
+        .arg(script)
+        .arg("--models")
+        .arg(models)
+        .arg("--runs")
+        .arg(runs.to_string())
+        .output()
+        .map_err(|e| format!("cannot run {} (needed for the onnxruntime figures): {e}", python.display()))?;
     if !out.status.success() {
         return Err(format!("onnxruntime bench failed: {}", String::from_utf8_lossy(&out.stderr)));
     }
@@ -114,8 +128,14 @@ fn ort(python: &Path, script: &Path, models: &Path, runs: usize) -> Result<Value
 }
 
 /// Measure onnxruntime (a Python child), then tract, one network at a time.
-pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python: &Path, ort_script: &Path)
-               -> Result<Vec<Row>, String> {
+pub fn measure(
+    config: &Config,
+    m: &Manifest,
+    models: &Path,
+    runs: usize,
+    python: &Path,
+    ort_script: &Path,
+) -> Result<Vec<Row>, String> {
     let index = Index::load(models).map_err(|e| e.to_string())?;
     let ort = ort(python, ort_script, models, runs)?;
     let ort_of = |key: &str, threads: usize| -> Option<(f64, f64)> {
@@ -125,20 +145,30 @@ pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python
     let ort_fp32 = |key: &str, threads: usize| {
         ort_of(key, threads).ok_or_else(|| format!("onnxruntime bench output has no {key} at {threads} threads"))
     };
-    let int8_key = |key: &str| key.strip_suffix(".onnx").map_or(format!("{key}.int8"), |stem| format!("{stem}.int8.onnx"));
+    let int8_key =
+        |key: &str| key.strip_suffix(".onnx").map_or(format!("{key}.int8"), |stem| format!("{stem}.int8.onnx"));
     // The path the daemon runs first, then every other one this CPU has (tract's own last).
     let configured = config.compute(1, m).conv;
     let mut paths = vec![configured];
-    paths.extend([ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract].into_iter()
-        .filter(|p| *p != configured && p.available()));
+    paths.extend(
+        [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract]
+            .into_iter()
+            .filter(|p| *p != configured && p.available()),
+    );
     let mut rows = vec![];
     for conv in paths {
         let name = conv_name(conv);
         for threads in [1, 2] {
             let compute = Compute { threads: Threads(threads), conv };
             let row = |network: &str, key: &str, tract| -> Result<Row, String> {
-                Ok(Row { network: network.into(), threads, conv: name.clone(), tract, ort: ort_fp32(key, threads)?,
-                         ort_int8: ort_of(&int8_key(key), threads) })
+                Ok(Row {
+                    network: network.into(),
+                    threads,
+                    conv: name.clone(),
+                    tract,
+                    ort: ort_fp32(key, threads)?,
+                    ort_int8: ort_of(&int8_key(key), threads),
+                })
             };
             for file in NETWORKS {
                 log::info!("tract {file}, {threads} thread(s), conv {name}");
@@ -153,15 +183,41 @@ pub fn measure(config: &Config, m: &Manifest, models: &Path, runs: usize, python
 pub fn table(rows: &[Row], runs: usize) -> Table {
     Table {
         title: format!("Per network ({runs} timed runs each, ms)"),
-        header: ["network", "threads", "conv", "tract median", "tract p99", "ort median", "ort p99", "tract/ort",
-                 "ort int8 median", "tract/ort int8"].map(String::from).to_vec(),
-        rows: rows.iter().map(|r| vec![r.network.clone(), r.threads.to_string(), r.conv.clone(), ms(r.tract.0), ms(r.tract.1),
-                                       ms(r.ort.0), ms(r.ort.1), format!("{:.2}", r.ratio()),
-                                       r.ort_int8.map_or("-".into(), |o| ms(o.0)),
-                                       r.ratio_int8().map_or("-".into(), |x| format!("{x:.2}"))]).collect(),
+        header: [
+            "network",
+            "threads",
+            "conv",
+            "tract median",
+            "tract p99",
+            "ort median",
+            "ort p99",
+            "tract/ort",
+            "ort int8 median",
+            "tract/ort int8",
+        ]
+        .map(String::from)
+        .to_vec(),
+        rows: rows
+            .iter()
+            .map(|r| {
+                vec![
+                    r.network.clone(),
+                    r.threads.to_string(),
+                    r.conv.clone(),
+                    ms(r.tract.0),
+                    ms(r.tract.1),
+                    ms(r.ort.0),
+                    ms(r.ort.1),
+                    format!("{:.2}", r.ratio()),
+                    r.ort_int8.map_or("-".into(), |o| ms(o.0)),
+                    r.ratio_int8().map_or("-".into(), |x| format!("{x:.2}")),
+                ]
+            })
+            .collect(),
         note: "policy tick = encoder + cilrs + planner + motion (one encoder pass); conv = the convolution path \
                (models.conv as resolved on this CPU first, then the others); tract/ort = ratio of medians against \
-               onnxruntime fp32; ort int8 = onnxruntime on the export's int8 QDQ copy (policy tick: int8 encoder)".into(),
+               onnxruntime fp32; ort int8 = onnxruntime on the export's int8 QDQ copy (policy tick: int8 encoder)"
+            .into(),
     }
 }
 
@@ -175,8 +231,10 @@ pub fn json(rows: &[Row], runs: usize) -> Value {
 /// The accuracy of every reduced-precision path this CPU has against fp32, on the golden frames
 /// and the images in `frames` (minus the int8 calibration's).
 pub fn accuracy(m: &Manifest, frames: Option<&Path>) -> Result<Vec<(String, Accuracy)>, String> {
-    let inputs: Vec<Vec<f32>> = evaluation_frames(m, frames).map_err(|e| e.to_string())?.into_iter().map(|(_, x)| x).collect();
-    let paths: Vec<ConvPath> = [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32].into_iter().filter(|p| p.available()).collect();
+    let inputs: Vec<Vec<f32>> =
+        evaluation_frames(m, frames).map_err(|e| e.to_string())?.into_iter().map(|(_, x)| x).collect();
+    let paths: Vec<ConvPath> =
+        [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32].into_iter().filter(|p| p.available()).collect();
     log::info!("accuracy of conv {:?} against fp32 on {} frames", paths, inputs.len());
     let candidates: Vec<Compute> = paths.iter().map(|&conv| Compute { threads: Threads(1), conv }).collect();
     let acc = compare(m, &candidates, &inputs).map_err(|e| e.to_string())?;
@@ -186,13 +244,36 @@ pub fn accuracy(m: &Manifest, frames: Option<&Path>) -> Result<Vec<(String, Accu
 pub fn accuracy_table(rows: &[(String, Accuracy)], b: &Bound) -> Table {
     Table {
         title: "Accuracy against fp32 (tract's own convolutions)".into(),
-        header: ["conv", "frames", "control max abs diff", "waypoints max abs diff m", "depth median rel", "PoseNet motion max abs diff", "within bound"]
-            .map(String::from).to_vec(),
-        rows: rows.iter().map(|(name, a)| vec![name.clone(), a.frames.to_string(), format!("{:.2e}", a.control),
-            format!("{:.2e}", a.waypoints_m), format!("{:.2e}", a.depth_median_rel), format!("{:.2e}", a.motion),
-            if a.within(b) { "yes" } else { "NO" }.into()]).collect(),
-        note: format!("bound: control {}, waypoints {} m, depth {} median relative; frames = golden + --accuracy-frames \
-                       images the int8 calibration did not see", b.control, b.waypoints_m, b.depth_median_rel),
+        header: [
+            "conv",
+            "frames",
+            "control max abs diff",
+            "waypoints max abs diff m",
+            "depth median rel",
+            "PoseNet motion max abs diff",
+            "within bound",
+        ]
+        .map(String::from)
+        .to_vec(),
+        rows: rows
+            .iter()
+            .map(|(name, a)| {
+                vec![
+                    name.clone(),
+                    a.frames.to_string(),
+                    format!("{:.2e}", a.control),
+                    format!("{:.2e}", a.waypoints_m),
+                    format!("{:.2e}", a.depth_median_rel),
+                    format!("{:.2e}", a.motion),
+                    if a.within(b) { "yes" } else { "NO" }.into(),
+                ]
+            })
+            .collect(),
+        note: format!(
+            "bound: control {}, waypoints {} m, depth {} median relative; frames = golden + --accuracy-frames \
+                       images the int8 calibration did not see",
+            b.control, b.waypoints_m, b.depth_median_rel
+        ),
     }
 }
 

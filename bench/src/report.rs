@@ -21,8 +21,12 @@ impl Table {
             .map(|c| std::iter::once(&self.header).chain(&self.rows).map(|r| r[c].len()).max().unwrap_or(0))
             .collect();
         let line = |r: &[String]| {
-            let cells: Vec<String> = r.iter().zip(&widths).enumerate()
-                .map(|(c, (s, w))| if c == 0 { format!("{s:<w$}") } else { format!("{s:>w$}") }).collect();
+            let cells: Vec<String> = r
+                .iter()
+                .zip(&widths)
+                .enumerate()
+                .map(|(c, (s, w))| if c == 0 { format!("{s:<w$}") } else { format!("{s:>w$}") })
+                .collect();
             cells.join("  ") + "\n"
         };
         let mut s = format!("\n{}\n{}", self.title, line(&self.header));
@@ -35,7 +39,8 @@ impl Table {
 
     pub fn markdown(&self) -> String {
         let line = |r: &[String]| format!("| {} |\n", r.join(" | "));
-        let align: Vec<String> = (0..self.header.len()).map(|c| if c == 0 { "---".into() } else { "---:".into() }).collect();
+        let align: Vec<String> =
+            (0..self.header.len()).map(|c| if c == 0 { "---".into() } else { "---:".into() }).collect();
         let mut s = format!("### {}\n\n{}{}", self.title, line(&self.header), line(&align));
         self.rows.iter().for_each(|r| s += &line(r));
         if !self.note.is_empty() {
@@ -47,7 +52,11 @@ impl Table {
 
 /// Milliseconds with two decimals ("-" when not a number).
 pub fn ms(v: f64) -> String {
-    if v.is_finite() { format!("{v:.2}") } else { "-".into() }
+    if v.is_finite() {
+        format!("{v:.2}")
+    } else {
+        "-".into()
+    }
 }
 
 /// A table row: name, n, then median, p99 and max of `v` times `scale` with `decimals` decimals.
@@ -63,8 +72,11 @@ pub fn stats_row(name: &str, v: &[f64], scale: f64, decimals: usize) -> Vec<Stri
 }
 
 fn first_value(path: &str, key: &str) -> String {
-    std::fs::read_to_string(path).ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with(key)).and_then(|l| l.split(':').nth(1)).map(|v| v.trim().to_string()))
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with(key)).and_then(|l| l.split(':').nth(1)).map(|v| v.trim().to_string())
+        })
         .unwrap_or_default()
 }
 

@@ -5,10 +5,22 @@
 use std::fmt::Write;
 
 pub enum Mark<'a> {
-    Line { label: &'a str, color: &'a str, points: &'a [(f64, f64)] },
+    Line {
+        label: &'a str,
+        color: &'a str,
+        points: &'a [(f64, f64)],
+    },
     /// (x from, x to, height) per bar.
-    Bars { label: &'a str, color: &'a str, bars: &'a [(f64, f64, f64)] },
-    HLine { label: &'a str, color: &'a str, y: f64 },
+    Bars {
+        label: &'a str,
+        color: &'a str,
+        bars: &'a [(f64, f64, f64)],
+    },
+    HLine {
+        label: &'a str,
+        color: &'a str,
+        y: f64,
+    },
 }
 
 const W: f64 = 960.0;
@@ -54,7 +66,9 @@ fn data_range(marks: &[Mark]) -> (f64, f64, f64) {
             Mark::Line { points, .. } => points.iter().filter(|p| p.1.is_finite()).for_each(|&(x, y)| {
                 (x0, x1, y1) = (x0.min(x), x1.max(x), y1.max(y));
             }),
-            Mark::Bars { bars, .. } => bars.iter().for_each(|&(a, b, h)| (x0, x1, y1) = (x0.min(a), x1.max(b), y1.max(h))),
+            Mark::Bars { bars, .. } => {
+                bars.iter().for_each(|&(a, b, h)| (x0, x1, y1) = (x0.min(a), x1.max(b), y1.max(h)))
+            }
             Mark::HLine { y, .. } => y1 = y1.max(*y),
         }
     }
@@ -73,34 +87,67 @@ pub fn chart(title: &str, x_label: &str, y_label: &str, marks: &[Mark]) -> Strin
     let px = |x: f64| LEFT + (x - x0) / (x1 - x0) * pw;
     let py = |y: f64| TOP + ph - y / y1 * ph;
     let mut s = String::new();
-    let _ = write!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" font-family="sans-serif" font-size="13">"#);
-    let _ = write!(s, r#"<rect width="{W}" height="{H}" fill="white"/><text x="{}" y="24" text-anchor="middle" font-size="17" font-weight="bold">{}</text>"#,
-                   W / 2.0, escape(title));
+    let _ = write!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" font-family="sans-serif" font-size="13">"#
+    );
+    let _ = write!(
+        s,
+        r#"<rect width="{W}" height="{H}" fill="white"/><text x="{}" y="24" text-anchor="middle" font-size="17" font-weight="bold">{}</text>"#,
+        W / 2.0,
+        escape(title)
+    );
     let (ys, yt) = ticks(0.0, y1);
     for y in yt {
         let (right, yy, tx) = (LEFT + pw, py(y), LEFT - 8.0);
-        let _ = write!(s, r##"<line x1="{LEFT}" x2="{right}" y1="{yy:.1}" y2="{yy:.1}" stroke="#ddd"/><text x="{tx}" y="{:.1}" text-anchor="end">{}</text>"##,
-                       yy + 4.0, label(y, ys));
+        let _ = write!(
+            s,
+            r##"<line x1="{LEFT}" x2="{right}" y1="{yy:.1}" y2="{yy:.1}" stroke="#ddd"/><text x="{tx}" y="{:.1}" text-anchor="end">{}</text>"##,
+            yy + 4.0,
+            label(y, ys)
+        );
     }
     let (xs, xt) = ticks(x0, x1);
     for x in xt {
         let (xx, bottom) = (px(x), TOP + ph);
-        let _ = write!(s, r##"<line x1="{xx:.1}" x2="{xx:.1}" y1="{TOP}" y2="{bottom}" stroke="#eee"/><line x1="{xx:.1}" x2="{xx:.1}" y1="{bottom}" y2="{}" stroke="#333"/><text x="{xx:.1}" y="{}" text-anchor="middle">{}</text>"##,
-                       bottom + 5.0, bottom + 20.0, label(x, xs));
+        let _ = write!(
+            s,
+            r##"<line x1="{xx:.1}" x2="{xx:.1}" y1="{TOP}" y2="{bottom}" stroke="#eee"/><line x1="{xx:.1}" x2="{xx:.1}" y1="{bottom}" y2="{}" stroke="#333"/><text x="{xx:.1}" y="{}" text-anchor="middle">{}</text>"##,
+            bottom + 5.0,
+            bottom + 20.0,
+            label(x, xs)
+        );
     }
     for m in marks {
         match m {
             Mark::Bars { color, bars, .. } => bars.iter().filter(|b| b.2 > 0.0).for_each(|&(a, b, h)| {
-                let _ = write!(s, r#"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="{color}" fill-opacity="0.55"/>"#,
-                               px(a), py(h), (px(b) - px(a)).max(1.0), py(0.0) - py(h));
+                let _ = write!(
+                    s,
+                    r#"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="{color}" fill-opacity="0.55"/>"#,
+                    px(a),
+                    py(h),
+                    (px(b) - px(a)).max(1.0),
+                    py(0.0) - py(h)
+                );
             }),
             Mark::Line { color, points, .. } => {
-                let pts: Vec<String> = points.iter().filter(|p| p.1.is_finite()).map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y))).collect();
-                let _ = write!(s, r#"<polyline points="{}" fill="none" stroke="{color}" stroke-width="1.3"/>"#, pts.join(" "));
+                let pts: Vec<String> = points
+                    .iter()
+                    .filter(|p| p.1.is_finite())
+                    .map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y)))
+                    .collect();
+                let _ = write!(
+                    s,
+                    r#"<polyline points="{}" fill="none" stroke="{color}" stroke-width="1.3"/>"#,
+                    pts.join(" ")
+                );
             }
             Mark::HLine { color, y, .. } => {
                 let (right, yy) = (LEFT + pw, py(*y));
-                let _ = write!(s, r#"<line x1="{LEFT}" x2="{right}" y1="{yy:.1}" y2="{yy:.1}" stroke="{color}" stroke-width="2" stroke-dasharray="8 5"/>"#);
+                let _ = write!(
+                    s,
+                    r#"<line x1="{LEFT}" x2="{right}" y1="{yy:.1}" y2="{yy:.1}" stroke="{color}" stroke-width="2" stroke-dasharray="8 5"/>"#
+                );
             }
         }
     }
@@ -108,10 +155,21 @@ pub fn chart(title: &str, x_label: &str, y_label: &str, marks: &[Mark]) -> Strin
     let mut lx = LEFT;
     for m in marks {
         let (Mark::Line { label, color, .. } | Mark::Bars { label, color, .. } | Mark::HLine { label, color, .. }) = m;
-        let _ = write!(s, r#"<rect x="{lx}" y="37" width="14" height="14" fill="{color}"/><text x="{}" y="49">{}</text>"#, lx + 20.0, escape(label));
+        let _ = write!(
+            s,
+            r#"<rect x="{lx}" y="37" width="14" height="14" fill="{color}"/><text x="{}" y="49">{}</text>"#,
+            lx + 20.0,
+            escape(label)
+        );
         lx += 44.0 + 7.0 * label.len() as f64;
     }
-    let _ = write!(s, r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#, LEFT + pw / 2.0, H - 14.0, escape(x_label));
-    let _ = write!(s, r#"<text transform="translate(20 {}) rotate(-90)" text-anchor="middle">{}</text></svg>"#, TOP + ph / 2.0, escape(y_label));
+    let _ =
+        write!(s, r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#, LEFT + pw / 2.0, H - 14.0, escape(x_label));
+    let _ = write!(
+        s,
+        r#"<text transform="translate(20 {}) rotate(-90)" text-anchor="middle">{}</text></svg>"#,
+        TOP + ph / 2.0,
+        escape(y_label)
+    );
     s + "\n"
 }

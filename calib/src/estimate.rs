@@ -25,7 +25,12 @@ pub fn estimate(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)], opts: &Estimat
         return Err("stride must be at least 1".into());
     }
     if frames.len() <= opts.stride {
-        return Err(format!("{} frame(s) give no pair at stride {}: give at least {}", frames.len(), opts.stride, opts.stride + 1));
+        return Err(format!(
+            "{} frame(s) give no pair at stride {}: give at least {}",
+            frames.len(),
+            opts.stride,
+            opts.stride + 1
+        ));
     }
     let (inputs, (width, height)) = crate::network_inputs(m, frames)?;
     let mut lane = GeometryLane::load(m, opts.threads).map_err(|e| e.to_string())?;

@@ -28,8 +28,10 @@ pub fn network_inputs(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)]) -> Resul
     let mut out = Vec::with_capacity(frames.len());
     for (i, (h, payload)) in frames.iter().enumerate() {
         if (h.width, h.height) != (first.width, first.height) {
-            return Err(format!("frame {i} is {}x{}, frame 0 is {}x{}: calibrate one camera at one resolution",
-                               h.width, h.height, first.width, first.height));
+            return Err(format!(
+                "frame {i} is {}x{}, frame 0 is {}x{}: calibrate one camera at one resolution",
+                h.width, h.height, first.width, first.height
+            ));
         }
         let view = frame_from(h, payload).map_err(|e| format!("frame {i}: {e}"))?;
         let mut t = vec![0.0f32; pre.output_len()];

@@ -13,7 +13,11 @@ pub fn median(values: &mut [f32]) -> f32 {
     assert!(!values.is_empty());
     values.sort_by(|a, b| a.total_cmp(b));
     let n = values.len();
-    if n % 2 == 1 { values[n / 2] } else { (values[n / 2 - 1] + values[n / 2]) / 2.0 }
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        (values[n / 2 - 1] + values[n / 2]) / 2.0
+    }
 }
 
 /// Median absolute deviation from `centre`.
@@ -49,7 +53,9 @@ pub fn robust_intrinsics(samples: &[Intrinsics]) -> Result<RobustIntrinsics, Str
         // A floor keeps identical estimates (MAD 0) from rejecting a last-bit difference.
         sigma[p] = (MAD_TO_SIGMA * mad(&c, centre[p])).max(1e-6 * centre[p].abs() + 1e-9);
     }
-    let inliers: Vec<&Intrinsics> = finite.iter().copied()
+    let inliers: Vec<&Intrinsics> = finite
+        .iter()
+        .copied()
         .filter(|k| (0..4).all(|p| (params(k)[p] - centre[p]).abs() <= REJECT_SIGMAS * sigma[p]))
         .collect();
     let mut value = [0.0f32; 4];
@@ -61,7 +67,9 @@ pub fn robust_intrinsics(samples: &[Intrinsics]) -> Result<RobustIntrinsics, Str
     }
     Ok(RobustIntrinsics {
         k: Intrinsics { fx: value[0], fy: value[1], cx: value[2], cy: value[3] },
-        spread, used: inliers.len(), total: samples.len(),
+        spread,
+        used: inliers.len(),
+        total: samples.len(),
     })
 }
 
@@ -101,10 +109,19 @@ mod tests {
             if i % 10 < 3 {
                 // Outliers: anywhere from a tenth to three times the truth, independently per parameter.
                 let mut s = || 0.1 + 2.9 * rng.next();
-                samples.push(Intrinsics { fx: truth.fx * s(), fy: truth.fy * s(), cx: truth.cx * s(), cy: truth.cy * s() });
+                samples.push(Intrinsics {
+                    fx: truth.fx * s(),
+                    fy: truth.fy * s(),
+                    cx: truth.cx * s(),
+                    cy: truth.cy * s(),
+                });
             } else {
-                samples.push(Intrinsics { fx: truth.fx + 8.0 * rng.normal(), fy: truth.fy + 8.0 * rng.normal(),
-                                          cx: truth.cx + 4.0 * rng.normal(), cy: truth.cy + 4.0 * rng.normal() });
+                samples.push(Intrinsics {
+                    fx: truth.fx + 8.0 * rng.normal(),
+                    fy: truth.fy + 8.0 * rng.normal(),
+                    cx: truth.cx + 4.0 * rng.normal(),
+                    cy: truth.cy + 4.0 * rng.normal(),
+                });
             }
         }
         samples.push(Intrinsics { fx: f32::NAN, ..truth });

@@ -37,8 +37,12 @@ pub struct VerifyReport {
     pub pngs: Vec<String>,
 }
 
-pub fn verify(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)], calib: &CalibrationFile, opts: &VerifyOptions)
-              -> Result<VerifyReport, String> {
+pub fn verify(
+    m: &Manifest,
+    frames: &[(CameraHeader, Vec<u8>)],
+    calib: &CalibrationFile,
+    opts: &VerifyOptions,
+) -> Result<VerifyReport, String> {
     let (inputs, (width, height)) = crate::network_inputs(m, frames)?;
     if inputs.len() < 3 {
         return Err(format!("{} frame(s): the check needs at least 3 (a target and both neighbours)", inputs.len()));
@@ -55,8 +59,13 @@ pub fn verify(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)], calib: &Calibrat
     let mut check = PhotometricCheck::new(w, h);
     let targets: Vec<usize> = (1..inputs.len() - 1).step_by(opts.every.max(1)).collect();
     let mut progress = Progress::new("photometric check", targets.len());
-    let mut out = VerifyReport { k_network: k, untrained: m.untrained, targets: vec![], pngs: vec![],
-        mean: PhotometricReport { min_error: 0.0, identity: 0.0, reprojection: 0.0, automask_fraction: 0.0 } };
+    let mut out = VerifyReport {
+        k_network: k,
+        untrained: m.untrained,
+        targets: vec![],
+        pngs: vec![],
+        mean: PhotometricReport { min_error: 0.0, identity: 0.0, reprojection: 0.0, automask_fraction: 0.0 },
+    };
     for &t in &targets {
         let e = |x: ppgeo_runtime::DecodeError| format!("frame {t}: {x}");
         lane.depth(&inputs[t]).map_err(|x| x.to_string())?.map_err(e)?;
@@ -65,8 +74,18 @@ pub fn verify(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)], calib: &Calibrat
         let (fwd, _) = lane.pose(&inputs[t], &inputs[t + 1]).map_err(|x| x.to_string())?;
         let (back, fwd) = (back.map_err(e)?, fwd.map_err(e)?);
         let sources = [
-            Source { image: &inputs[t - 1], t_target_to_source: transformation_from_parameters(back.axisangle.into(), back.translation.into(), true) },
-            Source { image: &inputs[t + 1], t_target_to_source: transformation_from_parameters(fwd.axisangle.into(), fwd.translation.into(), false) },
+            Source {
+                image: &inputs[t - 1],
+                t_target_to_source: transformation_from_parameters(
+                    back.axisangle.into(),
+                    back.translation.into(),
+                    true,
+                ),
+            },
+            Source {
+                image: &inputs[t + 1],
+                t_target_to_source: transformation_from_parameters(fwd.axisangle.into(), fwd.translation.into(), false),
+            },
         ];
         let report = check.run(&inputs[t], lane.depth_map(), &k, &sources);
         if let (Some(dir), true) = (opts.png_dir, out.pngs.is_empty()) {
@@ -79,8 +98,12 @@ pub fn verify(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)], calib: &Calibrat
     }
     let n = out.targets.len() as f32;
     let mean = |f: fn(&PhotometricReport) -> f32| out.targets.iter().map(|t| f(&t.report)).sum::<f32>() / n;
-    out.mean = PhotometricReport { min_error: mean(|r| r.min_error), identity: mean(|r| r.identity),
-        reprojection: mean(|r| r.reprojection), automask_fraction: mean(|r| r.automask_fraction) };
+    out.mean = PhotometricReport {
+        min_error: mean(|r| r.min_error),
+        identity: mean(|r| r.identity),
+        reprojection: mean(|r| r.reprojection),
+        automask_fraction: mean(|r| r.automask_fraction),
+    };
     Ok(out)
 }
 

@@ -69,7 +69,9 @@ pub fn run(config: &Config, cmd: Cmd) -> Result<(), String> {
             log::info!("estimating intrinsics from {} frames (stride {stride})", frames.len());
             let e = estimate(&m, &frames, &EstimateOptions { stride, threads })?;
             let info = e.file.estimate.as_ref().expect("estimate sets it");
-            let mut text = String::from("# Camera intrinsics from `ppgeo calib estimate` (pixels at camera.width x camera.height).\n");
+            let mut text = String::from(
+                "# Camera intrinsics from `ppgeo calib estimate` (pixels at camera.width x camera.height).\n",
+            );
             if info.untrained {
                 text += &format!("# {UNTRAINED}.\n");
             }
@@ -101,12 +103,21 @@ pub fn run(config: &Config, cmd: Cmd) -> Result<(), String> {
             println!("{:>7} {:>12} {:>12} {:>12} {:>9}", "frame", "min error", "reprojection", "identity", "automask");
             for t in &r.targets {
                 let p = &t.report;
-                println!("{:>7} {:>12.4} {:>12.4} {:>12.4} {:>9.3}", t.frame, p.min_error, p.reprojection, p.identity, p.automask_fraction);
+                println!(
+                    "{:>7} {:>12.4} {:>12.4} {:>12.4} {:>9.3}",
+                    t.frame, p.min_error, p.reprojection, p.identity, p.automask_fraction
+                );
             }
             let p = &r.mean;
-            println!("{:>7} {:>12.4} {:>12.4} {:>12.4} {:>9.3}", "mean", p.min_error, p.reprojection, p.identity, p.automask_fraction);
-            println!("reprojection / identity = {:.3} (near 0: depth, motion and K explain the images; near 1 or above: \
-                      no better than a static camera)", p.ratio());
+            println!(
+                "{:>7} {:>12.4} {:>12.4} {:>12.4} {:>9.3}",
+                "mean", p.min_error, p.reprojection, p.identity, p.automask_fraction
+            );
+            println!(
+                "reprojection / identity = {:.3} (near 0: depth, motion and K explain the images; near 1 or above: \
+                      no better than a static camera)",
+                p.ratio()
+            );
             if r.untrained {
                 println!("{UNTRAINED}");
             }
@@ -115,10 +126,13 @@ pub fn run(config: &Config, cmd: Cmd) -> Result<(), String> {
             }
             if let Some(d) = &out {
                 let path = d.join("report.json");
-                std::fs::write(&path, serde_json::to_string_pretty(&r).expect("serialises")).map_err(|e| format!("{}: {e}", path.display()))?;
+                std::fs::write(&path, serde_json::to_string_pretty(&r).expect("serialises"))
+                    .map_err(|e| format!("{}: {e}", path.display()))?;
             }
             match max_error {
-                Some(limit) if p.reprojection > limit => Err(format!("mean reprojection error {:.4} is above --max-error {limit}", p.reprojection)),
+                Some(limit) if p.reprojection > limit => {
+                    Err(format!("mean reprojection error {:.4} is above --max-error {limit}", p.reprojection))
+                }
                 _ => Ok(()),
             }
         }

@@ -75,7 +75,10 @@ fn synthetic(width: u32, height: u32, t: u32) -> Vec<u8> {
 fn load_frames(args: &Args) -> Result<Vec<(u32, u32, Vec<u8>)>, String> {
     match &args.frames {
         None => Ok((0..8).map(|t| (args.width, args.height, synthetic(args.width, args.height, t))).collect()),
-        Some(dir) => Ok(ppgeo_runtime::replay::frames_from_dir(dir, 1)?.into_iter().map(|(h, p)| (h.width, h.height, p)).collect()),
+        Some(dir) => Ok(ppgeo_runtime::replay::frames_from_dir(dir, 1)?
+            .into_iter()
+            .map(|(h, p)| (h.width, h.height, p))
+            .collect()),
     }
 }
 
@@ -87,14 +90,22 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
         }
     }
     let max = frames.iter().map(|f| f.2.len()).max().unwrap_or(0);
-    let publisher = CameraPublisher::open(&config.camera.iceoryx_prefix, &config.camera.service, max).map_err(|e| e.to_string())?;
+    let publisher =
+        CameraPublisher::open(&config.camera.iceoryx_prefix, &config.camera.service, max).map_err(|e| e.to_string())?;
     let session = match args.speed {
         Some(_) => Some(ppgeo_runtime::bus::open_peer_of(&config.zenoh).map_err(|e| e.to_string())?),
         None => None,
     };
     let vehicle_key = format!("{}/vehicle_state", config.zenoh.prefix);
-    log::info!("camera: {} frame(s) {}x{} at {} Hz into {:?}{}", frames.len(), frames[0].0, frames[0].1, args.rate,
-        config.camera.service, if session.is_some() { " (+ vehicle_state)" } else { "" });
+    log::info!(
+        "camera: {} frame(s) {}x{} at {} Hz into {:?}{}",
+        frames.len(),
+        frames[0].0,
+        frames[0].1,
+        args.rate,
+        config.camera.service,
+        if session.is_some() { " (+ vehicle_state)" } else { "" }
+    );
     let period = (1e9 / args.rate) as u64;
     let start = monotonic_ns();
     let mut i = 0u64;
@@ -109,8 +120,17 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
             continue;
         }
         let (w, h, pixels) = &frames[(i % frames.len() as u64) as usize];
-        let mut header = CameraHeader { magic: MAGIC, version: 1, format: args.bgr as u16, width: *w, height: *h,
-            stride: w * 3, reserved: 0, sequence: args.start_seq + i, timestamp_ns: monotonic_ns() };
+        let mut header = CameraHeader {
+            magic: MAGIC,
+            version: 1,
+            format: args.bgr as u16,
+            width: *w,
+            height: *h,
+            stride: w * 3,
+            reserved: 0,
+            sequence: args.start_seq + i,
+            timestamp_ns: monotonic_ns(),
+        };
         let mut payload: &[u8] = pixels;
         if let Some(f) = args.fault.filter(|_| i >= args.fault_after && i - args.fault_after < args.fault_count) {
             match f {
@@ -118,7 +138,11 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
                 Fault::BadVersion => header.version = 9,
                 Fault::BadFormat => header.format = 7,
                 Fault::ShortPayload => payload = &pixels[..pixels.len() / 2],
-                Fault::HugeDims => { header.width = 1 << 20; header.height = 1 << 20; header.stride = 3 << 20; }
+                Fault::HugeDims => {
+                    header.width = 1 << 20;
+                    header.height = 1 << 20;
+                    header.stride = 3 << 20;
+                }
             }
         }
         publisher.publish(&header, payload).map_err(|e| e.to_string())?;

@@ -41,9 +41,13 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
     let session = ppgeo_runtime::bus::open_peer_of(&config.zenoh).map_err(|e| e.to_string())?;
     let (tx, rx) = mpsc::channel::<(u64, Vec<u8>)>();
     let key = format!("{}/{}", config.zenoh.prefix, args.topic);
-    let _sub = session.declare_subscriber(&key)
-        .callback(move |s| { let _ = tx.send((monotonic_ns(), s.payload().to_bytes().into_owned())); })
-        .wait().map_err(|e| format!("subscribe {key}: {e}"))?;
+    let _sub = session
+        .declare_subscriber(&key)
+        .callback(move |s| {
+            let _ = tx.send((monotonic_ns(), s.payload().to_bytes().into_owned()));
+        })
+        .wait()
+        .map_err(|e| format!("subscribe {key}: {e}"))?;
     log::info!("listening on {key}");
     let end = args.duration.map(|d| Instant::now() + Duration::from_secs_f64(d));
     let (mut controls, mut failsafe) = (0u64, 0u64);
@@ -51,7 +55,10 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
     let mut last_health = None;
     let mut out = std::io::stdout().lock();
     loop {
-        if ppgeo_runtime::daemon::stop_requested() || end.is_some_and(|e| Instant::now() >= e) || args.count.is_some_and(|c| controls >= c) {
+        if ppgeo_runtime::daemon::stop_requested()
+            || end.is_some_and(|e| Instant::now() >= e)
+            || args.count.is_some_and(|c| controls >= c)
+        {
             break;
         }
         let Ok((rx_ns, bytes)) = rx.recv_timeout(Duration::from_millis(50)) else { continue };
@@ -84,7 +91,10 @@ pub fn run(config: &Config, args: Args) -> Result<(), String> {
         let (median, p99) = median_p99(&publish_to_rx);
         eprintln!("zenoh publish -> received: median {median:.0} us, p99 {p99:.0} us");
         if let Some(h) = last_health {
-            eprintln!("last health: {} ({}), latency {}, counters {}", h["state"], h["reason"], h["latency"], h["counters"]);
+            eprintln!(
+                "last health: {} ({}), latency {}, counters {}",
+                h["state"], h["reason"], h["latency"], h["counters"]
+            );
         }
     }
     Ok(())

@@ -14,7 +14,11 @@ use ppgeo_runtime::daemon::RunOptions;
 use ppgeo_runtime::Command as NavCommand;
 
 #[derive(Parser)]
-#[command(name = "ppgeo", version, about = "PPGeo driving-policy runtime: camera frames in (iceoryx2), controls out (zenoh)")]
+#[command(
+    name = "ppgeo",
+    version,
+    about = "PPGeo driving-policy runtime: camera frames in (iceoryx2), controls out (zenoh)"
+)]
 struct Cli {
     /// TOML config (default: the embedded config/default.toml).
     #[arg(long, global = true)]
@@ -149,7 +153,8 @@ fn main() -> ExitCode {
 fn record(config: &Config, out: &std::path::Path, count: u64, timeout: f64) -> Result<(), String> {
     use ppgeo_runtime::camera::CameraSubscriber;
     use ppgeo_runtime::record::RecordingWriter;
-    let sub = CameraSubscriber::open(&config.camera.iceoryx_prefix, &config.camera.service).map_err(|e| e.to_string())?;
+    let sub =
+        CameraSubscriber::open(&config.camera.iceoryx_prefix, &config.camera.service).map_err(|e| e.to_string())?;
     let file = std::fs::File::create(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let mut w = RecordingWriter::new(std::io::BufWriter::new(file)).map_err(|e| e.to_string())?;
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout);
@@ -172,8 +177,15 @@ fn record(config: &Config, out: &std::path::Path, count: u64, timeout: f64) -> R
     Ok(())
 }
 
-fn replay(config: &Config, models: Option<&std::path::Path>, frames: Option<PathBuf>, recording: Option<PathBuf>,
-          out: Option<PathBuf>, speed: f32, command: NavCommand) -> Result<(), String> {
+fn replay(
+    config: &Config,
+    models: Option<&std::path::Path>,
+    frames: Option<PathBuf>,
+    recording: Option<PathBuf>,
+    out: Option<PathBuf>,
+    speed: f32,
+    command: NavCommand,
+) -> Result<(), String> {
     use ppgeo_runtime::record::{self, Recording};
     use ppgeo_runtime::replay;
     let input = match (&frames, &recording) {
@@ -182,16 +194,22 @@ fn replay(config: &Config, models: Option<&std::path::Path>, frames: Option<Path
         _ => return Err("give --frames DIR or --recording FILE".into()),
     };
     let mut sink: Box<dyn std::io::Write> = match &out {
-        Some(p) => Box::new(std::io::BufWriter::new(std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?)),
+        Some(p) => {
+            Box::new(std::io::BufWriter::new(std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?))
+        }
         None => Box::new(std::io::stdout().lock()),
     };
     let n = match &input {
         Recording::Camera(frames) => replay::replay_frames(config, frames, speed, command, &mut *sink),
         Recording::Ticks(log) => {
-            log::info!("a tick log: replaying with its own config, vehicle state and convolution path ({:?})", log.header.conv);
+            log::info!(
+                "a tick log: replaying with its own config, vehicle state and convolution path ({:?})",
+                log.header.conv
+            );
             replay::replay_log(log, models, &mut *sink)
         }
-    }.map_err(|e| e.to_string())?;
+    }
+    .map_err(|e| e.to_string())?;
     sink.flush().map_err(|e| e.to_string())?;
     log::info!("replayed {n} ticks");
     Ok(())
@@ -209,14 +227,29 @@ fn check(config: &Config) -> Result<(), String> {
     let mut policy = Policy::load(&m, compute).map_err(|e| e.to_string())?;
     let out = policy.run(0.0, NavCommand::LaneFollow).map_err(|e| e.to_string())?;
     GeometryLane::load(&m, config.compute(1, &m)).map_err(|e| e.to_string())?;
-    println!("config: ok (rate {} Hz, camera {:?}, outputs {}/*)", config.rate.rate_hz, config.camera.service, config.zenoh.prefix);
-    println!("models: ok ({} files in {}, hashes verified{})", m.files.len(), dir.display(),
-             if m.untrained { ", UNTRAINED weights" } else { "" });
-    println!("compute: {} thread(s), convolutions {:?} (models.conv = {:?}{})", compute.threads.0, compute.conv, config.models.conv,
-             match &m.int8 {
-                 Some(c) => format!("; the export's int8 check: {} the accuracy bound", if c.within_bound { "within" } else { "OUTSIDE" }),
-                 None => "; no int8 calibration in the manifest".into(),
-             });
+    println!(
+        "config: ok (rate {} Hz, camera {:?}, outputs {}/*)",
+        config.rate.rate_hz, config.camera.service, config.zenoh.prefix
+    );
+    println!(
+        "models: ok ({} files in {}, hashes verified{})",
+        m.files.len(),
+        dir.display(),
+        if m.untrained { ", UNTRAINED weights" } else { "" }
+    );
+    println!(
+        "compute: {} thread(s), convolutions {:?} (models.conv = {:?}{})",
+        compute.threads.0,
+        compute.conv,
+        config.models.conv,
+        match &m.int8 {
+            Some(c) => format!(
+                "; the export's int8 check: {} the accuracy bound",
+                if c.within_bound { "within" } else { "OUTSIDE" }
+            ),
+            None => "; no int8 calibration in the manifest".into(),
+        }
+    );
     println!("warm-up: control {:?}", out.control.map(|c| (c.steer, c.throttle, c.brake)));
     Ok(())
 }

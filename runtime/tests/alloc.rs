@@ -72,7 +72,9 @@ fn our_code_allocates_nothing_per_tick() {
     assert_eq!(n, 0, "decoding allocated {n} times");
 
     // Whole tick vs tract's own runs: the difference is ours and must be zero.
-    let mut p = Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(1)), geometry_lane: true, ..Default::default() }).unwrap();
+    let mut p =
+        Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(1)), geometry_lane: true, ..Default::default() })
+            .unwrap();
     for _ in 0..3 {
         p.tick(&frame, 5.0, Command::LaneFollow).unwrap();
     }
@@ -100,7 +102,8 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
     let m = Manifest::load(&dir).unwrap();
     let fx = &index.fixtures[0];
     let rgb = index.read_frame(&fx.frame).unwrap();
-    let frame = || FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8).unwrap();
+    let frame =
+        || FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8).unwrap();
     let config = Config::embedded_default();
     let engine = Engine::new(&config, Preprocessor::new(&m.preprocessing), Policy::load(&m, Threads(1)).unwrap(), true);
     let mut driver: Driver<InlineLane> = Driver::new(engine, None, 0);
@@ -128,7 +131,10 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
     let (total, bytes) = count(|| tick(&mut driver, 3));
     assert!(bytes > 200);
     let tract = tract_allocations(&dir, &frame(), false);
-    eprintln!("allocations per daemon tick (driver + encoding): {total}, of which tract: {tract}, ours: {}", total - tract);
+    eprintln!(
+        "allocations per daemon tick (driver + encoding): {total}, of which tract: {tract}, ours: {}",
+        total - tract
+    );
     assert_eq!(total, tract, "our tick path allocated {} times", total as isize - tract as isize);
 }
 
@@ -158,8 +164,11 @@ fn tract_allocations(dir: &std::path::Path, frame: &FrameView, lane: bool) -> us
     use tract_onnx::prelude::tvec;
     let m = Manifest::load(dir).unwrap();
     let t = Threads(1);
-    let mut nets: Vec<Network> = ["encoder.onnx", "motion.onnx", "cilrs.onnx", "planner.onnx", "pose.onnx", "depth.onnx"]
-        .iter().map(|f| Network::load(&m, f, t).unwrap()).collect();
+    let mut nets: Vec<Network> =
+        ["encoder.onnx", "motion.onnx", "cilrs.onnx", "planner.onnx", "pose.onnx", "depth.onnx"]
+            .iter()
+            .map(|f| Network::load(&m, f, t).unwrap())
+            .collect();
     let mut pre = Preprocessor::new(&m.preprocessing);
     let mut image = InputTensor::zeros(&[1, 3, 160, 320]);
     pre.run(frame, image.as_mut_slice()).unwrap();

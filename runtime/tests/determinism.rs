@@ -9,7 +9,8 @@ use ppgeo_runtime::{Command, ConvPath, FrameView, Pipeline, PipelineOptions, Pix
 fn run(threads: usize, conv: ConvPath) -> Vec<String> {
     let dir = common::models_dir();
     let index = Index::load(&dir).unwrap();
-    let mut p = Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(threads)), geometry_lane: true, conv }).unwrap();
+    let mut p =
+        Pipeline::load(&dir, PipelineOptions { threads: Some(Threads(threads)), geometry_lane: true, conv }).unwrap();
     let mut out = vec![];
     for (i, fx) in index.fixtures.iter().enumerate() {
         let rgb = index.read_frame(&fx.frame).unwrap();

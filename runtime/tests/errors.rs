@@ -85,7 +85,9 @@ fn invalid_manifest_names_the_field() {
     edit_manifest(&dir, |v| v["files"]["cilrs.onnx"]["sha256"] = serde_json::json!("xyz"));
     let e = Manifest::load(&dir).unwrap_err();
     assert!(e.to_string().contains("files.cilrs.onnx.sha256"), "{e}");
-    edit_manifest(&dir, |v| { v.as_object_mut().unwrap().remove("preprocessing"); });
+    edit_manifest(&dir, |v| {
+        v.as_object_mut().unwrap().remove("preprocessing");
+    });
     let e = Manifest::load(&dir).unwrap_err();
     assert!(e.to_string().contains("preprocessing"), "{e}");
 }

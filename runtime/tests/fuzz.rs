@@ -18,16 +18,18 @@ use std::time::{Duration, Instant};
 use proptest::prelude::*;
 use proptest::test_runner::{Config as PtConfig, RngAlgorithm, TestCaseError, TestRng, TestRunner};
 
+use ppgeo_runtime::camera::header_from_bytes;
 use ppgeo_runtime::camera::{frame_from, CameraHeader, MAGIC, VERSION};
 use ppgeo_runtime::config::Config;
 use ppgeo_runtime::preprocess::MAX_FRAME_SIDE;
-use ppgeo_runtime::camera::header_from_bytes;
 use ppgeo_runtime::{Manifest, Preprocessor};
 
 fn corpus(target: &str) -> Vec<Vec<u8>> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus").join(target);
-    let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .map(|e| e.unwrap().path()).collect();
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .collect();
     files.sort();
     let seeds: Vec<_> = files.iter().map(|p| std::fs::read(p).unwrap()).collect();
     assert!(!seeds.is_empty(), "empty corpus {}", dir.display());
@@ -46,8 +48,22 @@ enum Mutation {
 }
 
 /// Edge cases for integer and float fields: type limits, off-by-one around them, specials.
-const NUMBERS: [&str; 14] = ["0", "1", "-1", "255", "65535", "2147483647", "4294967295", "4294967296",
-    "18446744073709551615", "18446744073709551616", "1e308", "-0.0", "nan", "inf"];
+const NUMBERS: [&str; 14] = [
+    "0",
+    "1",
+    "-1",
+    "255",
+    "65535",
+    "2147483647",
+    "4294967295",
+    "4294967296",
+    "18446744073709551615",
+    "18446744073709551616",
+    "1e308",
+    "-0.0",
+    "nan",
+    "inf",
+];
 
 fn mutation() -> impl Strategy<Value = Mutation> {
     prop_oneof![
@@ -126,7 +142,9 @@ fn budget() -> Duration {
 
 /// Run `check` on values of `strategy` in seeded batches of 256 until the budget is spent.
 fn fuzz<S: Strategy>(name: &str, strategy: S, check: impl Fn(S::Value) -> Result<(), TestCaseError>)
-where S::Value: std::fmt::Debug {
+where
+    S::Value: std::fmt::Debug,
+{
     let end = Instant::now() + budget();
     let mut cases = 0u64;
     let mut batch = 0u64;
@@ -153,11 +171,24 @@ fn fuzz_frame_header_and_payload() {
         b.resize(40, 0);
         header_from_bytes(&b[..40].try_into().unwrap())
     });
-    let structured = (prop_oneof![Just(MAGIC), any::<u32>()], prop_oneof![Just(VERSION), any::<u16>()], 0u16..4,
-                      0u32..1400, 0u32..800, 0u32..4400)
+    let structured = (
+        prop_oneof![Just(MAGIC), any::<u32>()],
+        prop_oneof![Just(VERSION), any::<u16>()],
+        0u16..4,
+        0u32..1400,
+        0u32..800,
+        0u32..4400,
+    )
         .prop_map(|(magic, version, format, width, height, extra)| CameraHeader {
-            magic, version, format, width, height, stride: width.saturating_mul(3).saturating_add(extra % 64),
-            reserved: 0, sequence: 0, timestamp_ns: 0,
+            magic,
+            version,
+            format,
+            width,
+            height,
+            stride: width.saturating_mul(3).saturating_add(extra % 64),
+            reserved: 0,
+            sequence: 0,
+            timestamp_ns: 0,
         });
     let headers = prop_oneof![from_corpus, structured];
     let pre = std::cell::RefCell::new(None::<Preprocessor>);

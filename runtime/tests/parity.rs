@@ -7,7 +7,7 @@ use ppgeo_runtime::golden::{Index, TensorFile};
 use ppgeo_runtime::model::{as_f32, InputTensor};
 use ppgeo_runtime::{Command, Compute, ConvPath, FrameView, Manifest, Network, PixelFormat, Preprocessor, Threads};
 use std::collections::BTreeMap;
-use tract_onnx::prelude::{TVec, TValue};
+use tract_onnx::prelude::{TValue, TVec};
 
 struct In<'a> {
     name: &'a str,
@@ -20,8 +20,14 @@ fn from_file<'a>(index: &Index, name: &'a str, t: &TensorFile) -> In<'a> {
 }
 
 /// Runs `file` on named inputs and checks every output against the golden file.
-fn check_network(m: &Manifest, index: &Index, file: &str, threads: Compute, inputs: Vec<In>,
-                 outputs: &BTreeMap<String, TensorFile>) -> Vec<Vec<f32>> {
+fn check_network(
+    m: &Manifest,
+    index: &Index,
+    file: &str,
+    threads: Compute,
+    inputs: Vec<In>,
+    outputs: &BTreeMap<String, TensorFile>,
+) -> Vec<Vec<f32>> {
     let mut net = Network::load(m, file, threads).unwrap();
     let mut args: Vec<Option<TValue>> = vec![None; inputs.len()];
     for i in &inputs {
@@ -52,23 +58,48 @@ fn run_all(threads: Compute) -> Vec<Vec<f32>> {
         let enc = &o["encoder"];
         let image = || from_file(&index, "image", &fx.input);
         results.extend(check_network(&m, &index, "encoder.onnx", threads, vec![image()], enc));
-        results.extend(check_network(&m, &index, "motion.onnx", threads,
-            vec![from_file(&index, "feature_map", &enc["feature_map"])], &o["motion"]));
-        results.extend(check_network(&m, &index, "planner.onnx", threads,
-            vec![from_file(&index, "feature", &enc["feature"])], &o["planner"]));
+        results.extend(check_network(
+            &m,
+            &index,
+            "motion.onnx",
+            threads,
+            vec![from_file(&index, "feature_map", &enc["feature_map"])],
+            &o["motion"],
+        ));
+        results.extend(check_network(
+            &m,
+            &index,
+            "planner.onnx",
+            threads,
+            vec![from_file(&index, "feature", &enc["feature"])],
+            &o["planner"],
+        ));
         results.extend(check_network(&m, &index, "depth.onnx", threads, vec![image()], &o["depth"]));
         let cmd = Command::from_name(&fx.cilrs_inputs.command).unwrap();
-        results.extend(check_network(&m, &index, "cilrs.onnx", threads, vec![
-            from_file(&index, "feature", &enc["feature"]),
-            In { name: "speed", data: vec![fx.cilrs_inputs.speed], shape: vec![1, 1] },
-            In { name: "command", data: cmd.one_hot().to_vec(), shape: vec![1, 4] },
-        ], &o["cilrs"]));
+        results.extend(check_network(
+            &m,
+            &index,
+            "cilrs.onnx",
+            threads,
+            vec![
+                from_file(&index, "feature", &enc["feature"]),
+                In { name: "speed", data: vec![fx.cilrs_inputs.speed], shape: vec![1, 1] },
+                In { name: "command", data: cmd.one_hot().to_vec(), shape: vec![1, 4] },
+            ],
+            &o["cilrs"],
+        ));
     }
     for pair in &index.pairs {
         let mut data = index.read_f32(&index.fixture(&pair.prev).unwrap().input).unwrap();
         data.extend(index.read_f32(&index.fixture(&pair.cur).unwrap().input).unwrap());
-        results.extend(check_network(&m, &index, "pose.onnx", threads,
-            vec![In { name: "image_pair", data, shape: vec![1, 6, 160, 320] }], &pair.outputs["pose"]));
+        results.extend(check_network(
+            &m,
+            &index,
+            "pose.onnx",
+            threads,
+            vec![In { name: "image_pair", data, shape: vec![1, 6, 160, 320] }],
+            &pair.outputs["pose"],
+        ));
     }
     results
 }
@@ -89,7 +120,10 @@ fn tract_matches_onnxruntime_and_threads_agree_bitwise() {
 fn our_fp32_convolutions_match_onnxruntime_and_threads_agree_bitwise() {
     if common::lacks(ConvPath::Fp32) {
         let asked = run_all(Compute { threads: Threads(1), conv: ConvPath::Fp32 });
-        assert!(common::bitwise_equal(&asked, &run_all(Threads(1).into())), "fp32 asked for without AVX-512: not tract's outputs");
+        assert!(
+            common::bitwise_equal(&asked, &run_all(Threads(1).into())),
+            "fp32 asked for without AVX-512: not tract's outputs"
+        );
         return;
     }
     let one = run_all(Compute { threads: Threads(1), conv: ConvPath::Fp32 });
@@ -111,7 +145,7 @@ fn preprocessing_matches_the_python_reference() {
     for fx in &index.fixtures {
         let rgb = index.read_frame(&fx.frame).unwrap();
         let frame = FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8);
-        match frame.and_then(|f| { pre.run(&f, &mut out).map(|_| f) }) {
+        match frame.and_then(|f| pre.run(&f, &mut out).map(|_| f)) {
             Ok(_) => {}
             Err(ppgeo_runtime::FrameError::TooSmall { .. }) => continue, // odd-size fixture below 320x180
             Err(e) => panic!("{}: {e}", fx.name),

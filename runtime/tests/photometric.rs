@@ -12,10 +12,14 @@ use ppgeo_runtime::photometric::*;
 use serde_json::Value;
 
 fn dir() -> PathBuf {
-    let d = std::env::var_os("PPGEO_TEST_SYNTHETIC").map(PathBuf::from)
+    let d = std::env::var_os("PPGEO_TEST_SYNTHETIC")
+        .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target-models/synthetic"));
-    assert!(d.join("reference/index.json").is_file(),
-        "no synthetic sequence at {}: run bash scripts/test.sh (python -m ppgeo_export.photometric_fixtures)", d.display());
+    assert!(
+        d.join("reference/index.json").is_file(),
+        "no synthetic sequence at {}: run bash scripts/test.sh (python -m ppgeo_export.photometric_fixtures)",
+        d.display()
+    );
     d
 }
 
@@ -30,14 +34,24 @@ fn json(path: PathBuf) -> Value {
 
 fn reference(name: &str) -> (Vec<f32>, f32) {
     let index = json(dir().join("reference/index.json"));
-    let entry = index["files"].as_array().unwrap().iter().find(|f| f["name"] == name).unwrap_or_else(|| panic!("{name} not in index"));
+    let entry = index["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| f["name"] == name)
+        .unwrap_or_else(|| panic!("{name} not in index"));
     (read_f32(dir().join("reference").join(name)), entry["tolerance_abs"].as_f64().unwrap() as f32)
 }
 
 fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
     assert_eq!(got.len(), want.len(), "{what}: length");
-    let (i, d) = got.iter().zip(want).map(|(a, b)| (a - b).abs()).enumerate()
-        .fold((0, 0.0f32), |m, (i, d)| if d > m.1 { (i, d) } else { m });
+    let (i, d) = got.iter().zip(want).map(|(a, b)| (a - b).abs()).enumerate().fold((0, 0.0f32), |m, (i, d)| {
+        if d > m.1 {
+            (i, d)
+        } else {
+            m
+        }
+    });
     eprintln!("{what}: max |rust - torch| = {d:.2e} (tolerance {tol:.0e})");
     assert!(d <= tol, "{what}: max difference {d} at {i} (rust {}, torch {})", got[i], want[i]);
 }
@@ -126,31 +140,64 @@ fn true_geometry_is_near_zero_and_a_wrong_k_is_clearly_worse() {
     let index = json(dir().join("reference/index.json"));
     let cases = &index["automask"]["cases"];
     let mut check = PhotometricCheck::new(s.w, s.h);
-    let mut run = |k: &Intrinsics| check.run(&s.frames[1], &s.depth, k,
-        &[Source { image: &s.frames[0], t_target_to_source: s.t[0] }, Source { image: &s.frames[2], t_target_to_source: s.t[1] }]);
+    let mut run = |k: &Intrinsics| {
+        check.run(
+            &s.frames[1],
+            &s.depth,
+            k,
+            &[
+                Source { image: &s.frames[0], t_target_to_source: s.t[0] },
+                Source { image: &s.frames[2], t_target_to_source: s.t[1] },
+            ],
+        )
+    };
     let mut reports = vec![];
     for name in ["true", "k_focal_x1.2", "k_all_x1.2"] {
         let case = &cases[name];
         let r = run(&intrinsics(&case["K"]));
         eprintln!("{name}: {r:?}");
         let want = |key: &str| case[key].as_f64().unwrap() as f32;
-        assert!((r.min_error - want("min_error_mean")).abs() <= 1e-4, "{name}: min error {} vs torch {}", r.min_error, want("min_error_mean"));
-        assert!((r.identity - want("identity_mean")).abs() <= 1e-4, "{name}: identity {} vs torch {}", r.identity, want("identity_mean"));
+        assert!(
+            (r.min_error - want("min_error_mean")).abs() <= 1e-4,
+            "{name}: min error {} vs torch {}",
+            r.min_error,
+            want("min_error_mean")
+        );
+        assert!(
+            (r.identity - want("identity_mean")).abs() <= 1e-4,
+            "{name}: identity {} vs torch {}",
+            r.identity,
+            want("identity_mean")
+        );
         // The keep decision is float noise on `near_ties` pixels (the reference counts them).
         let ties = case["near_ties"].as_f64().unwrap() as f32 / (s.w * s.h) as f32;
-        assert!((r.automask_fraction - want("automask_fraction")).abs() <= ties + 1e-6, "{name}: automask {} vs torch {}",
-                r.automask_fraction, want("automask_fraction"));
+        assert!(
+            (r.automask_fraction - want("automask_fraction")).abs() <= ties + 1e-6,
+            "{name}: automask {} vs torch {}",
+            r.automask_fraction,
+            want("automask_fraction")
+        );
         reports.push(r);
     }
     let (truth, focal, all) = (reports[0], reports[1], reports[2]);
     assert!(truth.min_error < 0.01 * truth.identity, "true geometry: {truth:?}");
-    assert!(focal.min_error > 10.0 * truth.min_error && all.min_error > 10.0 * truth.min_error, "K off by 20 %: {focal:?} {all:?}");
+    assert!(
+        focal.min_error > 10.0 * truth.min_error && all.min_error > 10.0 * truth.min_error,
+        "K off by 20 %: {focal:?} {all:?}"
+    );
     // The in-house PhotometricCheck also agrees with the reference's per-pixel minimum map.
     let (want, tol) = reference("automask_min_true.f32");
     let mut check = PhotometricCheck::new(s.w, s.h);
-    check.run(&s.frames[1], &s.depth, &s.k,
-        &[Source { image: &s.frames[0], t_target_to_source: s.t[0] }, Source { image: &s.frames[2], t_target_to_source: s.t[1] }]);
-    let min_map: Vec<f32> = check.min_identity.iter().zip(&check.min_reprojection)
-        .map(|(i, r)| r.min(i + IDENTITY_TIE_BREAK)).collect();
+    check.run(
+        &s.frames[1],
+        &s.depth,
+        &s.k,
+        &[
+            Source { image: &s.frames[0], t_target_to_source: s.t[0] },
+            Source { image: &s.frames[2], t_target_to_source: s.t[1] },
+        ],
+    );
+    let min_map: Vec<f32> =
+        check.min_identity.iter().zip(&check.min_reprojection).map(|(i, r)| r.min(i + IDENTITY_TIE_BREAK)).collect();
     assert_close("auto-masked minimum map", &min_map, &want, tol);
 }

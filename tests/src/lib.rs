@@ -25,7 +25,8 @@ pub fn ppgeo_bin() -> PathBuf {
 }
 
 pub fn models_dir() -> PathBuf {
-    let dir = std::env::var_os("PPGEO_TEST_MODELS").map(PathBuf::from)
+    let dir = std::env::var_os("PPGEO_TEST_MODELS")
+        .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models"));
     assert!(dir.join("manifest.json").is_file(), "no models at {}: run `bash scripts/test.sh`", dir.display());
     dir.canonicalize().unwrap()
@@ -55,13 +56,16 @@ impl TestEnv {
             ("listen".into(), format!("[{endpoint:?}]")),
         ];
         values.extend(overrides.iter().map(|(k, v)| (k.to_string(), v.to_string())));
-        let text: String = ppgeo_runtime::config::DEFAULT_TOML.lines().map(|l| {
-            let key = l.split('=').next().unwrap_or("").trim();
-            match values.iter().rev().find(|(k, _)| k == key) {
-                Some((k, v)) if l.contains('=') && !l.trim_start().starts_with('#') => format!("{k} = {v}\n"),
-                _ => format!("{l}\n"),
-            }
-        }).collect();
+        let text: String = ppgeo_runtime::config::DEFAULT_TOML
+            .lines()
+            .map(|l| {
+                let key = l.split('=').next().unwrap_or("").trim();
+                match values.iter().rev().find(|(k, _)| k == key) {
+                    Some((k, v)) if l.contains('=') && !l.trim_start().starts_with('#') => format!("{k} = {v}\n"),
+                    _ => format!("{l}\n"),
+                }
+            })
+            .collect();
         let config = dir.join("config.toml");
         std::fs::write(&config, text).unwrap();
         TestEnv { name: name.into(), dir, config, prefix, endpoint }
@@ -84,7 +88,9 @@ impl TestEnv {
     pub fn frame_dir(&self) -> PathBuf {
         let d = self.dir.join("frames");
         std::fs::create_dir_all(&d).unwrap();
-        let img = image::RgbImage::from_fn(640, 360, |x, y| image::Rgb([(x % 256) as u8, (y * 2 % 256) as u8, ((x ^ y) % 256) as u8]));
+        let img = image::RgbImage::from_fn(640, 360, |x, y| {
+            image::Rgb([(x % 256) as u8, (y * 2 % 256) as u8, ((x ^ y) % 256) as u8])
+        });
         img.save(d.join("frame_000.png")).unwrap();
         d
     }
@@ -136,12 +142,15 @@ impl Listener {
         let session = peer_session(endpoint);
         let messages = Arc::new(Mutex::new(vec![]));
         let m = messages.clone();
-        let sub = session.declare_subscriber(key.to_string())
+        let sub = session
+            .declare_subscriber(key.to_string())
             .callback(move |s| {
                 if let Ok(v) = serde_json::from_slice(&s.payload().to_bytes()) {
                     m.lock().unwrap().push((ppgeo_runtime::clock::monotonic_ns(), v));
                 }
-            }).wait().unwrap();
+            })
+            .wait()
+            .unwrap();
         Listener { session, messages, _sub: sub }
     }
 
@@ -201,8 +210,12 @@ pub fn read(path: &Path) -> Vec<u8> {
 /// is the failsafe exactly when health says FAILSAFE. So "failsafe within one tick" is asserted
 /// for every camera and vehicle-state fault, not sampled. Returns the number of ticks checked.
 pub fn assert_health_contract(listener: &Listener, max_frame_age_ms: f64, max_state_age_ms: f64) -> usize {
-    let controls: std::collections::HashMap<u64, serde_json::Value> = listener.of_type("control").into_iter()
-        .filter(|c| c["reason"] != "shutdown").map(|c| (c["tick"].as_u64().unwrap(), c)).collect();
+    let controls: std::collections::HashMap<u64, serde_json::Value> = listener
+        .of_type("control")
+        .into_iter()
+        .filter(|c| c["reason"] != "shutdown")
+        .map(|c| (c["tick"].as_u64().unwrap(), c))
+        .collect();
     let health = listener.of_type("health");
     let near = |a: f64, b: f64| (a - b).abs() < 0.01; // ms; the daemon compares in ns
     let mut checked = 0;
@@ -221,12 +234,21 @@ pub fn assert_health_contract(listener: &Listener, max_frame_age_ms: f64, max_st
         };
         match expected {
             Some(reasons) => {
-                assert!(reasons.contains(&reason) && h["state"] == "FAILSAFE", "tick contract broken: expected {reasons:?}, got {h}");
+                assert!(
+                    reasons.contains(&reason) && h["state"] == "FAILSAFE",
+                    "tick contract broken: expected {reasons:?}, got {h}"
+                );
             }
-            None => assert!(!reason.starts_with("camera_") && !reason.starts_with("vehicle_state"), "fresh inputs but {h}"),
+            None => {
+                assert!(!reason.starts_with("camera_") && !reason.starts_with("vehicle_state"), "fresh inputs but {h}")
+            }
         }
         if let Some(c) = controls.get(&h["tick"].as_u64().unwrap()) {
-            assert_eq!(c["failsafe"] == true, h["state"] == "FAILSAFE", "control and health disagree at tick: {c} / {h}");
+            assert_eq!(
+                c["failsafe"] == true,
+                h["state"] == "FAILSAFE",
+                "control and health disagree at tick: {c} / {h}"
+            );
             if h["state"] == "FAILSAFE" {
                 assert_eq!(c["reason"], h["reason"], "control and health give different reasons: {c} / {h}");
             }

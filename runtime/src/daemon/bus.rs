@@ -19,8 +19,10 @@ pub enum BusError {
     ConfigFile { path: String, reason: String },
     #[error("zenoh setting {key} = {value}: {reason} (check the [zenoh] section)")]
     Setting { key: String, value: String, reason: String },
-    #[error("cannot open the zenoh session (listen {listen:?}, connect {connect:?}): {reason} (is another daemon \
-             already listening on that port? change zenoh.listen, or stop it)")]
+    #[error(
+        "cannot open the zenoh session (listen {listen:?}, connect {connect:?}): {reason} (is another daemon \
+             already listening on that port? change zenoh.listen, or stop it)"
+    )]
     Open { listen: Vec<String>, connect: Vec<String>, reason: String },
     #[error("cannot declare {what} on {key}: {reason}")]
     Declare { what: &'static str, key: String, reason: String },
@@ -35,15 +37,22 @@ pub fn open_session(c: &ZenohConfig) -> Result<Session, BusError> {
     };
     let json = |v: &Vec<String>| serde_json::to_string(v).expect("strings serialise");
     let set = |cfg: &mut zenoh::Config, k: &str, v: String| {
-        cfg.insert_json5(k, &v).map_err(|e| BusError::Setting { key: k.into(), value: v.clone(), reason: e.to_string() })
+        cfg.insert_json5(k, &v).map_err(|e| BusError::Setting {
+            key: k.into(),
+            value: v.clone(),
+            reason: e.to_string(),
+        })
     };
     set(&mut cfg, "mode", format!("{:?}", c.mode))?;
     set(&mut cfg, "listen/endpoints", json(&c.listen))?;
     set(&mut cfg, "connect/endpoints", json(&c.connect))?;
     // Loopback/explicit endpoints only: no multicast discovery on the vehicle network.
     set(&mut cfg, "scouting/multicast/enabled", "false".into())?;
-    zenoh::open(cfg).wait()
-        .map_err(|e| BusError::Open { listen: c.listen.clone(), connect: c.connect.clone(), reason: e.to_string() })
+    zenoh::open(cfg).wait().map_err(|e| BusError::Open {
+        listen: c.listen.clone(),
+        connect: c.connect.clone(),
+        reason: e.to_string(),
+    })
 }
 
 /// A session for tools (camera source, listener): connects to the daemon's endpoints, listens on none.
@@ -65,7 +74,8 @@ impl Outputs {
     pub fn declare(session: &Session, prefix: &str) -> Result<Self, BusError> {
         let p = |topic: &str, priority: Priority| {
             let key = format!("{prefix}/{topic}");
-            session.declare_publisher(key.clone())
+            session
+                .declare_publisher(key.clone())
                 .congestion_control(CongestionControl::Drop)
                 .priority(priority)
                 .encoding(Encoding::APPLICATION_JSON)
@@ -98,18 +108,22 @@ pub struct VehicleState {
     pub malformed: u64,
 }
 
-pub fn subscribe_vehicle_state(session: &Session, prefix: &str)
-    -> Result<(Arc<Mutex<VehicleState>>, zenoh::pubsub::Subscriber<()>), BusError> {
+pub fn subscribe_vehicle_state(
+    session: &Session,
+    prefix: &str,
+) -> Result<(Arc<Mutex<VehicleState>>, zenoh::pubsub::Subscriber<()>), BusError> {
     let state = Arc::new(Mutex::new(VehicleState::default()));
     let s = state.clone();
     let key = format!("{prefix}/vehicle_state");
-    let sub = session.declare_subscriber(key.clone())
+    let sub = session
+        .declare_subscriber(key.clone())
         .callback(move |sample| {
             let parsed = serde_json::from_slice::<VehicleStateMsg>(&sample.payload().to_bytes());
             let mut st = s.lock().unwrap_or_else(|p| p.into_inner());
             match parsed {
                 Ok(m) if m.speed_mps.is_finite() => {
-                    st.latest = Some(VehicleInput { speed_mps: m.speed_mps, command: m.command, received_ns: monotonic_ns() })
+                    st.latest =
+                        Some(VehicleInput { speed_mps: m.speed_mps, command: m.command, received_ns: monotonic_ns() })
                 }
                 _ => st.malformed += 1,
             }

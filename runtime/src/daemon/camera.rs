@@ -77,8 +77,17 @@ pub fn header_from_bytes(b: &[u8; 40]) -> CameraHeader {
     let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap());
     let u16_at = |i: usize| u16::from_le_bytes(b[i..i + 2].try_into().unwrap());
     let u64_at = |i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap());
-    CameraHeader { magic: u32_at(0), version: u16_at(4), format: u16_at(6), width: u32_at(8), height: u32_at(12),
-                   stride: u32_at(16), reserved: u32_at(20), sequence: u64_at(24), timestamp_ns: u64_at(32) }
+    CameraHeader {
+        magic: u32_at(0),
+        version: u16_at(4),
+        format: u16_at(6),
+        width: u32_at(8),
+        height: u32_at(12),
+        stride: u32_at(16),
+        reserved: u32_at(20),
+        sequence: u64_at(24),
+        timestamp_ns: u64_at(32),
+    }
 }
 
 /// Why the camera transport failed, with what to check.
@@ -89,11 +98,15 @@ pub enum CameraError {
     #[error("cannot create the iceoryx2 node {node:?} (prefix {prefix:?}): {reason} (check that /dev/shm is writable and not \
              full, and that files under this prefix are not another user's)")]
     Node { node: String, prefix: String, reason: String },
-    #[error("cannot open the iceoryx2 camera service {service:?}: {reason} (a camera driver created it with another \
-             payload or header type, or smaller limits: restart the driver; see docs/interfaces.md)")]
+    #[error(
+        "cannot open the iceoryx2 camera service {service:?}: {reason} (a camera driver created it with another \
+             payload or header type, or smaller limits: restart the driver; see docs/interfaces.md)"
+    )]
     Service { service: String, reason: String },
-    #[error("cannot create the camera {port} on {service:?}: {reason} (too many ports: a driver or daemon with the same \
-             service is already running?)")]
+    #[error(
+        "cannot create the camera {port} on {service:?}: {reason} (too many ports: a driver or daemon with the same \
+             service is already running?)"
+    )]
     Port { port: &'static str, service: String, reason: String },
     #[error("camera receive failed: {0}")]
     Receive(String),
@@ -134,12 +147,23 @@ mod tests {
 
     #[test]
     fn header_validation() {
-        let ok = CameraHeader { magic: MAGIC, version: 1, format: 0, width: 320, height: 180, stride: 960, ..Default::default() };
+        let ok = CameraHeader {
+            magic: MAGIC,
+            version: 1,
+            format: 0,
+            width: 320,
+            height: 180,
+            stride: 960,
+            ..Default::default()
+        };
         let data = vec![0u8; 960 * 180];
         assert!(frame_from(&ok, &data).is_ok());
         assert_eq!(frame_from(&CameraHeader { magic: 1, ..ok }, &data).unwrap_err(), HeaderError::BadMagic(1));
         assert_eq!(frame_from(&CameraHeader { version: 2, ..ok }, &data).unwrap_err(), HeaderError::BadVersion(2));
-        assert!(matches!(frame_from(&CameraHeader { format: 5, ..ok }, &data), Err(HeaderError::Frame(FrameError::UnsupportedFormat(5)))));
+        assert!(matches!(
+            frame_from(&CameraHeader { format: 5, ..ok }, &data),
+            Err(HeaderError::Frame(FrameError::UnsupportedFormat(5)))
+        ));
         assert!(matches!(frame_from(&ok, &data[..100]), Err(HeaderError::Frame(FrameError::PayloadTooShort { .. }))));
     }
 }

@@ -39,8 +39,10 @@ pub fn realtime_setup(what: &str, cpu: i32, priority: i32) -> Vec<String> {
         let param = libc::sched_param { sched_priority: priority };
         // SAFETY: valid sched_param for the calling thread (pid 0).
         if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
-            warnings.push(format!("{what}: SCHED_FIFO priority {priority} not permitted ({}); running with normal scheduling",
-                std::io::Error::last_os_error()));
+            warnings.push(format!(
+                "{what}: SCHED_FIFO priority {priority} not permitted ({}); running with normal scheduling",
+                std::io::Error::last_os_error()
+            ));
         }
     }
     warnings

@@ -9,7 +9,6 @@ use crate::model::{Compute, Threads};
 
 pub const DEFAULT_TOML: &str = include_str!("../../../config/default.toml");
 
-
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
@@ -103,8 +102,10 @@ impl Config {
 
     /// Parse and validate; `source_name` names the file in errors.
     pub fn parse(text: &str, source_name: &str) -> Result<Self, ConfigError> {
-        let c: Config = toml::from_str(text)
-            .map_err(|e| ConfigError::Parse { source_name: source_name.into(), msg: e.to_string().trim_end().replace('\n', " ") })?;
+        let c: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            source_name: source_name.into(),
+            msg: e.to_string().trim_end().replace('\n', " "),
+        })?;
         c.validate().map_err(|(field, msg)| ConfigError::Invalid { source_name: source_name.into(), field, msg })?;
         Ok(c)
     }
@@ -132,10 +133,15 @@ impl Config {
         if self.camera.service.is_empty() || self.camera.service.len() > 200 {
             return Err(("camera.service", "must be 1..=200 characters".into()));
         }
-        if self.camera.iceoryx_prefix.is_empty() || !self.camera.iceoryx_prefix.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-') {
+        if self.camera.iceoryx_prefix.is_empty()
+            || !self.camera.iceoryx_prefix.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+        {
             return Err(("camera.iceoryx_prefix", "must be non-empty [A-Za-z0-9_-]".into()));
         }
-        if self.zenoh.prefix.is_empty() || self.zenoh.prefix.contains(['*', '$', '?', '#']) || self.zenoh.prefix.ends_with('/') {
+        if self.zenoh.prefix.is_empty()
+            || self.zenoh.prefix.contains(['*', '$', '?', '#'])
+            || self.zenoh.prefix.ends_with('/')
+        {
             return Err(("zenoh.prefix", format!("{:?} is not a plain key expression prefix", self.zenoh.prefix)));
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client" | "router") {
@@ -185,16 +191,25 @@ impl Config {
         let auto = self.models.conv == "auto";
         let want = ConvPath::from_name(&self.models.conv).unwrap_or(ConvPath::Int8);
         let start = order.iter().position(|&p| p == want).unwrap_or(0);
-        let usable = |p: ConvPath| p.available() && (p != ConvPath::Int8 || manifest.int8_within_bound()
-            || (!auto && manifest.files.values().any(|e| e.int8.is_some())));
+        let usable = |p: ConvPath| {
+            p.available()
+                && (p != ConvPath::Int8
+                    || manifest.int8_within_bound()
+                    || (!auto && manifest.files.values().any(|e| e.int8.is_some())))
+        };
         let conv = order[start..].iter().copied().find(|&p| usable(p)).unwrap_or(ConvPath::Tract);
         if conv == ConvPath::Int8 && !auto && !manifest.int8_within_bound() {
-            log::warn!("models.conv = \"int8\": the manifest's int8 check is not within the accuracy bound (or is missing); \
-                        running int8 as configured, \"auto\" would not");
+            log::warn!(
+                "models.conv = \"int8\": the manifest's int8 check is not within the accuracy bound (or is missing); \
+                        running int8 as configured, \"auto\" would not"
+            );
         }
         if conv != want && !auto {
-            log::warn!("models.conv = {:?} is not available here (CPU without the kernels, or int8 without a calibration \
-                        in the manifest: export with --calibration-frames): using {conv:?}", self.models.conv);
+            log::warn!(
+                "models.conv = {:?} is not available here (CPU without the kernels, or int8 without a calibration \
+                        in the manifest: export with --calibration-frames): using {conv:?}",
+                self.models.conv
+            );
         }
         Compute { threads: Threads(threads), conv }
     }
@@ -210,10 +225,16 @@ mod tests {
 
     /// A manifest with the three convolution networks, calibrated or not, and the export's check.
     fn manifest(calibrated: bool, within_bound: Option<bool>) -> Manifest {
-        let int8 = if calibrated { r#", "int8": {"calibration_frames": ["a"], "activation_scales": {"c": 0.1}}"# } else { "" };
-        let file = |name: &str| format!(r#""{name}": {{"sha256": "{}", "inputs": [], "outputs": [], "weights": {{"trained": false}}{int8}}}"#,
-                                        "0".repeat(64));
-        let check = within_bound.map_or(String::new(), |w| format!(r#", "int8": {{"frames": ["b"], "within_bound": {w}}}"#));
+        let int8 =
+            if calibrated { r#", "int8": {"calibration_frames": ["a"], "activation_scales": {"c": 0.1}}"# } else { "" };
+        let file = |name: &str| {
+            format!(
+                r#""{name}": {{"sha256": "{}", "inputs": [], "outputs": [], "weights": {{"trained": false}}{int8}}}"#,
+                "0".repeat(64)
+            )
+        };
+        let check =
+            within_bound.map_or(String::new(), |w| format!(r#", "int8": {{"frames": ["b"], "within_bound": {w}}}"#));
         Manifest::parse(&format!(r#"{{"schema": 1, "untrained": true, "input": {{"height": 160, "width": 320}},
             "preprocessing": {{"resize": {{"width": 320, "height": 180}}, "crop": {{"top": 10, "left": 0, "height": 160, "width": 320}}}},
             "files": {{{}, {}, {}}}{check}}}"#, file("encoder.onnx"), file("depth.onnx"), file("pose.onnx"))).unwrap()
@@ -245,8 +266,11 @@ mod tests {
 
     fn with(key: &str, value: &str) -> String {
         // Replace one `key = ...` line of the default.
-        DEFAULT_TOML.lines().map(|l| if l.starts_with(&format!("{key} =")) { format!("{key} = {value}") } else { l.to_string() })
-            .collect::<Vec<_>>().join("\n")
+        DEFAULT_TOML
+            .lines()
+            .map(|l| if l.starts_with(&format!("{key} =")) { format!("{key} = {value}") } else { l.to_string() })
+            .collect::<Vec<_>>()
+            .join("\n")
     }
 
     #[test]

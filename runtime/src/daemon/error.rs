@@ -22,5 +22,9 @@ pub enum DaemonError {
     #[error("replay at tick {tick}: {what}")]
     Replay { tick: u64, what: String },
     #[error("{what}: {source}")]
-    Io { what: String, #[source] source: std::io::Error },
+    Io {
+        what: String,
+        #[source]
+        source: std::io::Error,
+    },
 }

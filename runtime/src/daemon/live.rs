@@ -5,6 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
+use super::DaemonError;
 use crate::bus::{self, Outputs};
 use crate::camera::{frame_from, CameraSample, CameraSubscriber};
 use crate::clock::{monotonic_ns, realtime_setup, sleep_until_ns};
@@ -14,7 +15,6 @@ use crate::engine::{FrameInput, TickMessages};
 use crate::lane::ThreadLane;
 use crate::messages::*;
 use crate::record::{FrameRecord, LogHeader, TickLogWriter, TickRecord};
-use super::DaemonError;
 use crate::Manifest;
 
 #[derive(Clone, Debug, Default)]
@@ -38,7 +38,8 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     let mut log_writer = match &opts.record {
         Some(path) => {
             let header = LogHeader {
-                config_toml: toml::to_string(config).map_err(|e| DaemonError::Config(format!("config as TOML: {e}")))?,
+                config_toml: toml::to_string(config)
+                    .map_err(|e| DaemonError::Config(format!("config as TOML: {e}")))?,
                 manifest_sha256: crate::record::manifest_sha256(models)?,
                 conv: compute.conv,
                 threads: compute.threads.0 as u32,
@@ -51,8 +52,10 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     let loaded = driver::load(config, manifest, compute, known_k)?;
     let input_len = loaded.engine.policy.image().len();
     let lane = match loaded.lane {
-        Some(l) => Some(ThreadLane::spawn(l, input_len, config.rate.lane_cpu)
-            .map_err(|source| DaemonError::Io { what: "cannot start the lane thread".into(), source })?),
+        Some(l) => Some(
+            ThreadLane::spawn(l, input_len, config.rate.lane_cpu)
+                .map_err(|source| DaemonError::Io { what: "cannot start the lane thread".into(), source })?,
+        ),
         None => None,
     };
     let mut driver = Driver::new(loaded.engine, lane, config.rate.lane_every);
@@ -95,12 +98,17 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             log::error!("{e}");
             Default::default()
         });
-        let camera_counts = CameraCounts { received: drained.received, superseded: drained.superseded, drops: drained.drops };
+        let camera_counts =
+            CameraCounts { received: drained.received, superseded: drained.superseded, drops: drained.drops };
         let frame = match &held {
             None => FrameInput::Absent,
             Some(s) => match frame_from(s.user_header(), s.payload()) {
                 Err(e) => FrameInput::Malformed(e),
-                Ok(view) => FrameInput::Frame { view, sequence: s.user_header().sequence, capture_ns: s.user_header().timestamp_ns },
+                Ok(view) => FrameInput::Frame {
+                    view,
+                    sequence: s.user_header().sequence,
+                    capture_ns: s.user_header().timestamp_ns,
+                },
             },
         };
         let malformed = matches!(frame, FrameInput::Malformed(_));
@@ -108,7 +116,8 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             let v = vehicle.lock().unwrap_or_else(|p| p.into_inner());
             (v.latest, v.malformed)
         };
-        let input = TickInput { now_ns: t_start, frame, camera: camera_counts, vehicle: vehicle_now, vehicle_malformed };
+        let input =
+            TickInput { now_ns: t_start, frame, camera: camera_counts, vehicle: vehicle_now, vehicle_malformed };
         let mut msgs: TickMessages = driver.tick(input, &clock);
 
         let t_end = monotonic_ns();
@@ -130,8 +139,15 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
                 (Some(s), true) => (FrameRecord::New { header: *s.user_header(), payload: vec![] }, s.payload()),
             };
             let record = TickRecord {
-                tick: msgs.control.stamp.tick, now_ns: t_start, camera: camera_counts, frame, vehicle: vehicle_now,
-                vehicle_malformed, lane_arrived: msgs.lane_arrived, overrun_ms, publish_failures: failures_before,
+                tick: msgs.control.stamp.tick,
+                now_ns: t_start,
+                camera: camera_counts,
+                frame,
+                vehicle: vehicle_now,
+                vehicle_malformed,
+                lane_arrived: msgs.lane_arrived,
+                overrun_ms,
+                publish_failures: failures_before,
             };
             w.log(record, payload);
         }
@@ -144,7 +160,8 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
 
     // Leave the vehicle in the safe state, and say why.
     let (control, health) = driver.shutdown(monotonic_ns());
-    let ok = bus::put(&outputs.control, encode(&control, &mut buf)) & bus::put(&outputs.health, encode(&health, &mut buf));
+    let ok =
+        bus::put(&outputs.control, encode(&control, &mut buf)) & bus::put(&outputs.health, encode(&health, &mut buf));
     if !ok {
         log::error!("could not publish the shutdown failsafe control");
     }
@@ -164,7 +181,8 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
 /// Publish a tick's messages, restamped with the publication time; the number of failed puts.
 fn publish(outputs: &Outputs, msgs: &mut TickMessages, publish_ns: u64, buf: &mut Buffer) -> u64 {
     let mut failed = 0;
-    let mut put = |publisher: &zenoh::pubsub::Publisher<'static>, bytes: &[u8]| failed += !bus::put(publisher, bytes) as u64;
+    let mut put =
+        |publisher: &zenoh::pubsub::Publisher<'static>, bytes: &[u8]| failed += !bus::put(publisher, bytes) as u64;
     msgs.control.stamp.publish_ns = publish_ns;
     put(&outputs.control, encode(&msgs.control, buf));
     if let Some(t) = &mut msgs.trajectory {

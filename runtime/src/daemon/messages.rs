@@ -5,8 +5,8 @@
 
 use serde::Serialize;
 
-use crate::outputs::{Command, DepthSummary, MotionSource};
 use crate::geometry::Intrinsics;
+use crate::outputs::{Command, DepthSummary, MotionSource};
 
 pub const SCHEMA: u32 = 1;
 /// Large enough for the longest message (health with a detail string).
@@ -185,10 +185,17 @@ mod tests {
     #[test]
     fn control_json_is_flat_and_parses() {
         let m = ControlMsg {
-            kind: "control", schema: SCHEMA,
+            kind: "control",
+            schema: SCHEMA,
             stamp: Stamp { tick: 3, frame_seq: Some(7), capture_ns: Some(100), publish_ns: 200 },
-            steer: -0.25, throttle: 0.5, brake: 0.0, pred_speed: None, command: Command::LaneFollow,
-            failsafe: false, reason: Reason::None, untrained: true,
+            steer: -0.25,
+            throttle: 0.5,
+            brake: 0.0,
+            pred_speed: None,
+            command: Command::LaneFollow,
+            failsafe: false,
+            reason: Reason::None,
+            untrained: true,
         };
         let mut buf = [0u8; MAX_MESSAGE_BYTES];
         let bytes = encode(&m, &mut buf);

@@ -102,8 +102,13 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
 pub fn read_recording(path: &Path) -> Result<Vec<(CameraHeader, Vec<u8>)>, RecordError> {
     Ok(match read(path)? {
         Recording::Camera(frames) => frames,
-        Recording::Ticks(log) => log.ticks.into_iter()
-            .filter_map(|t| match t.frame { FrameRecord::New { header, payload } => Some((header, payload)), _ => None })
+        Recording::Ticks(log) => log
+            .ticks
+            .into_iter()
+            .filter_map(|t| match t.frame {
+                FrameRecord::New { header, payload } => Some((header, payload)),
+                _ => None,
+            })
             .collect(),
     })
 }
@@ -334,7 +339,8 @@ impl<R: BufRead> Reader<'_, R> {
         let vehicle = if self.flag("vehicle")? {
             let speed_mps = self.f32()?;
             let code = self.u8()?;
-            let command = *Command::ALL.get(code as usize).ok_or_else(|| self.corrupt(format!("command code {code}")))?;
+            let command =
+                *Command::ALL.get(code as usize).ok_or_else(|| self.corrupt(format!("command code {code}")))?;
             Some(VehicleInput { speed_mps, command, received_ns: self.u64()? })
         } else {
             None
@@ -348,7 +354,17 @@ impl<R: BufRead> Reader<'_, R> {
             Some(None) => FrameRecord::Held,
             Some(Some(header)) => FrameRecord::New { header, payload: self.payload()? },
         };
-        Ok(TickRecord { tick, now_ns, camera, frame, vehicle, vehicle_malformed, lane_arrived, overrun_ms, publish_failures })
+        Ok(TickRecord {
+            tick,
+            now_ns,
+            camera,
+            frame,
+            vehicle,
+            vehicle_malformed,
+            lane_arrived,
+            overrun_ms,
+            publish_failures,
+        })
     }
 }
 
@@ -380,23 +396,32 @@ impl TickLogWriter {
             buffers_tx.send(vec![]).expect("room for every buffer");
         }
         let p = path.to_owned();
-        let thread = std::thread::Builder::new().name("ppgeo-record".into()).spawn(move || {
-            let mut fixed = Vec::with_capacity(256);
-            let mut n = 0;
-            while let Ok((record, payload)) = records_rx.recv() {
-                fixed.clear();
-                encode_tick(&record, payload.len(), &mut fixed);
-                w.write_all(&fixed).map_err(io(&p))?;
-                if matches!(record.frame, FrameRecord::New { .. }) {
-                    w.write_all(&payload).map_err(io(&p))?;
+        let thread = std::thread::Builder::new()
+            .name("ppgeo-record".into())
+            .spawn(move || {
+                let mut fixed = Vec::with_capacity(256);
+                let mut n = 0;
+                while let Ok((record, payload)) = records_rx.recv() {
+                    fixed.clear();
+                    encode_tick(&record, payload.len(), &mut fixed);
+                    w.write_all(&fixed).map_err(io(&p))?;
+                    if matches!(record.frame, FrameRecord::New { .. }) {
+                        w.write_all(&payload).map_err(io(&p))?;
+                    }
+                    let _ = buffers_tx.try_send(payload);
+                    n += 1;
                 }
-                let _ = buffers_tx.try_send(payload);
-                n += 1;
-            }
-            w.flush().map_err(io(&p))?;
-            Ok(n)
-        }).map_err(io(path))?;
-        Ok(TickLogWriter { path: path.into(), records: Some(records_tx), buffers: buffers_rx, thread: Some(thread), stopped: false })
+                w.flush().map_err(io(&p))?;
+                Ok(n)
+            })
+            .map_err(io(path))?;
+        Ok(TickLogWriter {
+            path: path.into(),
+            records: Some(records_tx),
+            buffers: buffers_rx,
+            thread: Some(thread),
+            stopped: false,
+        })
     }
 
     /// Hand over one tick (`payload`: the new sample's bytes when `record.frame` is `New`, whose
@@ -445,8 +470,17 @@ mod tests {
     #[test]
     fn camera_recording_round_trips() {
         let path = scratch("camera");
-        let h = CameraHeader { magic: crate::camera::MAGIC, version: 1, format: 1, width: 2, height: 1, stride: 6,
-                               reserved: 0, sequence: 9, timestamp_ns: 123 };
+        let h = CameraHeader {
+            magic: crate::camera::MAGIC,
+            version: 1,
+            format: 1,
+            width: 2,
+            height: 1,
+            stride: 6,
+            reserved: 0,
+            sequence: 9,
+            timestamp_ns: 123,
+        };
         let mut w = RecordingWriter::new(std::fs::File::create(&path).unwrap()).unwrap();
         w.write(&h, &[1, 2, 3, 4, 5, 6]).unwrap();
         w.write(&CameraHeader { sequence: 10, ..h }, &[7; 6]).unwrap();
@@ -463,24 +497,65 @@ mod tests {
     fn tick_log_round_trips_and_refuses_truncation() {
         let path = scratch("ticks");
         let header = LogHeader {
-            config_toml: "[models]\n".into(), manifest_sha256: [7; 32], conv: ConvPath::Int8, threads: 2,
+            config_toml: "[models]\n".into(),
+            manifest_sha256: [7; 32],
+            conv: ConvPath::Int8,
+            threads: 2,
             known_k: Some(Intrinsics { fx: 1.5, fy: 2.5, cx: 3.5, cy: 4.5 }),
         };
-        let h = CameraHeader { magic: crate::camera::MAGIC, version: 1, format: 0, width: 1, height: 1, stride: 3,
-                               reserved: 0, sequence: 4, timestamp_ns: 99 };
+        let h = CameraHeader {
+            magic: crate::camera::MAGIC,
+            version: 1,
+            format: 0,
+            width: 1,
+            height: 1,
+            stride: 3,
+            reserved: 0,
+            sequence: 4,
+            timestamp_ns: 99,
+        };
         let vehicle = Some(VehicleInput { speed_mps: 4.25, command: Command::Right, received_ns: 77 });
         let ticks = vec![
-            TickRecord { tick: 0, now_ns: 100, camera: CameraCounts::default(), frame: FrameRecord::Absent, vehicle: None,
-                         vehicle_malformed: 0, lane_arrived: false, overrun_ms: None, publish_failures: 0 },
-            TickRecord { tick: 1, now_ns: 200, camera: CameraCounts { received: true, superseded: 2, drops: 1 },
-                         frame: FrameRecord::New { header: h, payload: vec![9, 8, 7] }, vehicle, vehicle_malformed: 3,
-                         lane_arrived: true, overrun_ms: Some(12.5), publish_failures: 5 },
-            TickRecord { tick: 2, now_ns: 300, camera: CameraCounts::default(), frame: FrameRecord::Held, vehicle,
-                         vehicle_malformed: 3, lane_arrived: false, overrun_ms: None, publish_failures: 0 },
+            TickRecord {
+                tick: 0,
+                now_ns: 100,
+                camera: CameraCounts::default(),
+                frame: FrameRecord::Absent,
+                vehicle: None,
+                vehicle_malformed: 0,
+                lane_arrived: false,
+                overrun_ms: None,
+                publish_failures: 0,
+            },
+            TickRecord {
+                tick: 1,
+                now_ns: 200,
+                camera: CameraCounts { received: true, superseded: 2, drops: 1 },
+                frame: FrameRecord::New { header: h, payload: vec![9, 8, 7] },
+                vehicle,
+                vehicle_malformed: 3,
+                lane_arrived: true,
+                overrun_ms: Some(12.5),
+                publish_failures: 5,
+            },
+            TickRecord {
+                tick: 2,
+                now_ns: 300,
+                camera: CameraCounts::default(),
+                frame: FrameRecord::Held,
+                vehicle,
+                vehicle_malformed: 3,
+                lane_arrived: false,
+                overrun_ms: None,
+                publish_failures: 0,
+            },
         ];
         let mut w = TickLogWriter::create(&path, &header).unwrap();
         for t in &ticks {
-            let payload = match &t.frame { FrameRecord::New { payload, .. } => payload.clone(), _ => vec![] };
+            let payload = match &t.frame {
+                FrameRecord::New { payload, .. } => payload.clone(),
+                _ => vec![],
+            };
             let mut record = t.clone();
             if let FrameRecord::New { payload, .. } = &mut record.frame {
                 payload.clear();

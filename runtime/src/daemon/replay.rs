@@ -32,20 +32,39 @@ pub fn frames_from_dir(dir: &Path, period_ns: u64) -> Result<Vec<(CameraHeader, 
     if names.is_empty() {
         return Err(format!("{}: no .jpg/.jpeg/.png images", dir.display()));
     }
-    names.iter().enumerate().map(|(i, p)| {
-        let img = image::open(p).map_err(|e| format!("{}: {e}", p.display()))?.to_rgb8();
-        let (w, h) = img.dimensions();
-        let header = CameraHeader { magic: crate::camera::MAGIC, version: 1, format: 0, width: w, height: h, stride: w * 3,
-                                    reserved: 0, sequence: i as u64, timestamp_ns: (i as u64 + 1) * period_ns };
-        Ok((header, img.into_raw()))
-    }).collect()
+    names
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let img = image::open(p).map_err(|e| format!("{}: {e}", p.display()))?.to_rgb8();
+            let (w, h) = img.dimensions();
+            let header = CameraHeader {
+                magic: crate::camera::MAGIC,
+                version: 1,
+                format: 0,
+                width: w,
+                height: h,
+                stride: w * 3,
+                reserved: 0,
+                sequence: i as u64,
+                timestamp_ns: (i as u64 + 1) * period_ns,
+            };
+            Ok((header, img.into_raw()))
+        })
+        .collect()
 }
 
 /// The .jpg/.jpeg/.png files of `dir`, in name order (possibly none).
 pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>, String> {
-    let mut names: Vec<_> = std::fs::read_dir(dir).map_err(|e| format!("{}: {e}", dir.display()))?
+    let mut names: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| matches!(p.extension().and_then(|x| x.to_str()).map(|x| x.to_ascii_lowercase()).as_deref(), Some("jpg" | "jpeg" | "png")))
+        .filter(|p| {
+            matches!(
+                p.extension().and_then(|x| x.to_str()).map(|x| x.to_ascii_lowercase()).as_deref(),
+                Some("jpg" | "jpeg" | "png")
+            )
+        })
         .collect();
     names.sort();
     Ok(names)
@@ -53,7 +72,11 @@ pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>, String> {
 
 /// The input of `ppgeo calib`: an image folder (timestamps `period_ns` apart) or a recording
 /// (its frames), exactly one of them.
-pub fn load_frames(frames: Option<&Path>, recording: Option<&Path>, period_ns: u64) -> Result<Vec<(CameraHeader, Vec<u8>)>, String> {
+pub fn load_frames(
+    frames: Option<&Path>,
+    recording: Option<&Path>,
+    period_ns: u64,
+) -> Result<Vec<(CameraHeader, Vec<u8>)>, String> {
     match (frames, recording) {
         (Some(d), None) => frames_from_dir(d, period_ns),
         (None, Some(r)) => crate::record::read_recording(r).map_err(|e| e.to_string()),
@@ -83,8 +106,13 @@ fn logical_clock() -> u64 {
 }
 
 /// Camera frames one a tick, at each frame's capture time, with a constant vehicle state.
-pub fn replay_frames(config: &Config, frames: &[(CameraHeader, Vec<u8>)], speed_mps: f32, command: Command,
-                     out: &mut dyn Write) -> Result<u64, DaemonError> {
+pub fn replay_frames(
+    config: &Config,
+    frames: &[(CameraHeader, Vec<u8>)],
+    speed_mps: f32,
+    command: Command,
+    out: &mut dyn Write,
+) -> Result<u64, DaemonError> {
     let manifest = Manifest::load(Path::new(&config.models.dir))?;
     let compute = config.compute(config.models.threads, &manifest);
     let known_k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)
@@ -102,7 +130,8 @@ pub fn replay_frames(config: &Config, frames: &[(CameraHeader, Vec<u8>)], speed_
         };
         let now_ns = h.timestamp_ns;
         let input = TickInput {
-            now_ns, frame,
+            now_ns,
+            frame,
             camera: CameraCounts { received: true, superseded: 0, drops },
             vehicle: Some(VehicleInput { speed_mps, command, received_ns: now_ns }),
             vehicle_malformed: 0,
@@ -119,7 +148,8 @@ pub fn replay_frames(config: &Config, frames: &[(CameraHeader, Vec<u8>)], speed_
 /// messages when the log ends.
 pub fn replay_log(log: &TickLog, models_dir: Option<&Path>, out: &mut dyn Write) -> Result<u64, DaemonError> {
     let h = &log.header;
-    let mut config = Config::parse(&h.config_toml, "the tick log's config").map_err(|e| DaemonError::Config(e.to_string()))?;
+    let mut config =
+        Config::parse(&h.config_toml, "the tick log's config").map_err(|e| DaemonError::Config(e.to_string()))?;
     if let Some(dir) = models_dir {
         config.models.dir = dir.display().to_string();
     }
@@ -127,12 +157,18 @@ pub fn replay_log(log: &TickLog, models_dir: Option<&Path>, out: &mut dyn Write)
     let manifest = Manifest::load(&dir)?;
     let mismatch = |what: String| DaemonError::Replay { tick: 0, what };
     if crate::record::manifest_sha256(&dir)? != h.manifest_sha256 {
-        return Err(mismatch(format!("{} holds other models than the recording was made with (manifest.json differs): \
-            give --models with the export the daemon ran", dir.display())));
+        return Err(mismatch(format!(
+            "{} holds other models than the recording was made with (manifest.json differs): \
+            give --models with the export the daemon ran",
+            dir.display()
+        )));
     }
     if !h.conv.available() {
-        return Err(mismatch(format!("recorded with convolutions {:?}, which this CPU cannot run: replay on a machine \
-            with the same kernels", h.conv)));
+        return Err(mismatch(format!(
+            "recorded with convolutions {:?}, which this CPU cannot run: replay on a machine \
+            with the same kernels",
+            h.conv
+        )));
     }
     let compute = Compute { threads: Threads(h.threads as usize), conv: h.conv };
     let loaded = driver::load(&config, manifest, compute, h.known_k)?;
@@ -167,7 +203,11 @@ pub fn replay_log(log: &TickLog, models_dir: Option<&Path>, out: &mut dyn Write)
             lane.release_next_poll(rec.lane_arrived);
         }
         let input = TickInput {
-            now_ns: rec.now_ns, frame, camera: rec.camera, vehicle: rec.vehicle, vehicle_malformed: rec.vehicle_malformed,
+            now_ns: rec.now_ns,
+            frame,
+            camera: rec.camera,
+            vehicle: rec.vehicle,
+            vehicle_malformed: rec.vehicle_malformed,
         };
         let mut msgs = driver.tick(input, &logical_clock);
         if msgs.lane_arrived != rec.lane_arrived {

@@ -16,17 +16,32 @@ fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>, CameraError> {
     // iceoryx2 logs to stdout/stderr on its own; keep only its errors (ours go through `log`).
     set_log_level(LogLevel::Error);
     let mut cfg = Config::global_config().clone();
-    cfg.global.prefix = FileName::new(prefix.as_bytes())
-        .map_err(|e| CameraError::BadName { what: "camera.iceoryx_prefix", value: prefix.into(), reason: format!("{e:?}") })?;
-    let node_name = NodeName::new(name)
-        .map_err(|e| CameraError::BadName { what: "node name", value: name.into(), reason: format!("{e:?}") })?;
-    NodeBuilder::new().name(&node_name).config(&cfg).create::<ipc::Service>()
-        .map_err(|e| CameraError::Node { node: name.into(), prefix: prefix.into(), reason: format!("{e:?}") })
+    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| CameraError::BadName {
+        what: "camera.iceoryx_prefix",
+        value: prefix.into(),
+        reason: format!("{e:?}"),
+    })?;
+    let node_name = NodeName::new(name).map_err(|e| CameraError::BadName {
+        what: "node name",
+        value: name.into(),
+        reason: format!("{e:?}"),
+    })?;
+    NodeBuilder::new().name(&node_name).config(&cfg).create::<ipc::Service>().map_err(|e| CameraError::Node {
+        node: name.into(),
+        prefix: prefix.into(),
+        reason: format!("{e:?}"),
+    })
 }
 
-fn service(node: &Node<ipc::Service>, service: &str) -> Result<PortFactory<ipc::Service, [u8], CameraHeader>, CameraError> {
-    let name = ServiceName::new(service)
-        .map_err(|e| CameraError::BadName { what: "camera.service", value: service.into(), reason: format!("{e:?}") })?;
+fn service(
+    node: &Node<ipc::Service>,
+    service: &str,
+) -> Result<PortFactory<ipc::Service, [u8], CameraHeader>, CameraError> {
+    let name = ServiceName::new(service).map_err(|e| CameraError::BadName {
+        what: "camera.service",
+        value: service.into(),
+        reason: format!("{e:?}"),
+    })?;
     // Published settings are minima when opening: a driver that created the service with at
     // least these is compatible.
     node.service_builder(&name)
@@ -48,13 +63,15 @@ pub struct CameraSubscriber {
     subscriber: Subscriber<ipc::Service, [u8], CameraHeader>,
 }
 
-
 impl CameraSubscriber {
     pub fn open(prefix: &str, service_name: &str) -> Result<Self, CameraError> {
         let node = node(prefix, "ppgeo_daemon")?;
         let port = service(&node, service_name)?;
-        let subscriber = port.subscriber_builder().buffer_size(4).create()
-            .map_err(|e| CameraError::Port { port: "subscriber", service: service_name.into(), reason: format!("{e:?}") })?;
+        let subscriber = port.subscriber_builder().buffer_size(4).create().map_err(|e| CameraError::Port {
+            port: "subscriber",
+            service: service_name.into(),
+            reason: format!("{e:?}"),
+        })?;
         Ok(CameraSubscriber { _node: node, _port: port, subscriber })
     }
 
@@ -98,17 +115,24 @@ impl CameraPublisher {
     pub fn open(prefix: &str, service_name: &str, max_frame_bytes: usize) -> Result<Self, CameraError> {
         let node = node(prefix, "ppgeo_camera")?;
         let port = service(&node, service_name)?;
-        let publisher = port.publisher_builder()
+        let publisher = port
+            .publisher_builder()
             .initial_max_slice_len(max_frame_bytes)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
-            .map_err(|e| CameraError::Port { port: "publisher", service: service_name.into(), reason: format!("{e:?}") })?;
+            .map_err(|e| CameraError::Port {
+                port: "publisher",
+                service: service_name.into(),
+                reason: format!("{e:?}"),
+            })?;
         Ok(CameraPublisher { _node: node, _port: port, publisher })
     }
 
     /// Publish `payload` (stride * height bytes, or anything for fault tests) with `header`.
     pub fn publish(&self, header: &CameraHeader, payload: &[u8]) -> Result<(), CameraError> {
-        let mut sample = self.publisher.loan_slice_uninit(payload.len())
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(payload.len())
             .map_err(|e| CameraError::Publish(format!("loan of {} bytes: {e:?}", payload.len())))?;
         *sample.user_header_mut() = *header;
         let sample = sample.write_from_slice(payload);

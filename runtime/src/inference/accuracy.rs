@@ -10,8 +10,10 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::golden::Index;
-use crate::{Command, Compute, Control, EgoMotion, FrameView, GeometryLane, Manifest, PixelFormat, Policy, Preprocessor, Threads,
-            Trajectory};
+use crate::{
+    Command, Compute, Control, EgoMotion, FrameView, GeometryLane, Manifest, PixelFormat, Policy, Preprocessor,
+    Threads, Trajectory,
+};
 
 /// The largest differences a path may show against fp32, as the export wrote them into the
 /// manifest (`accuracy_bound`; [`Manifest::accuracy_bound`]).
@@ -48,8 +50,12 @@ impl Accuracy {
 pub fn evaluation_frames(m: &Manifest, camera: Option<&Path>) -> Result<Vec<(String, Vec<f32>)>> {
     let mut pre = Preprocessor::new(&m.preprocessing);
     let index = Index::load(&m.dir)?;
-    let calibration: Vec<&str> = m.files.values().filter_map(|e| e.int8.as_ref())
-        .flat_map(|c| c.calibration_frames.iter().map(String::as_str)).collect();
+    let calibration: Vec<&str> = m
+        .files
+        .values()
+        .filter_map(|e| e.int8.as_ref())
+        .flat_map(|c| c.calibration_frames.iter().map(String::as_str))
+        .collect();
     let mut out = vec![];
     for fx in &index.fixtures {
         let rgb = index.read_frame(&fx.frame)?;
@@ -68,7 +74,8 @@ pub fn evaluation_frames(m: &Manifest, camera: Option<&Path>) -> Result<Vec<(Str
         if calibration.contains(&name.as_str()) {
             continue;
         }
-        let img = image::open(&p).map_err(|e| Error::Io { path: p.clone(), source: std::io::Error::other(e) })?.to_rgb8();
+        let img =
+            image::open(&p).map_err(|e| Error::Io { path: p.clone(), source: std::io::Error::other(e) })?.to_rgb8();
         let f = FrameView::new(img.as_raw(), img.width(), img.height(), img.width() * 3, PixelFormat::Rgb8)?;
         let mut t = vec![0f32; pre.output_len()];
         pre.run(&f, &mut t)?;
@@ -89,14 +96,21 @@ struct FrameOutputs {
 /// for PoseNet; each frame gets command i mod 4 at 5 m/s.
 fn run(m: &Manifest, compute: Compute, inputs: &[Vec<f32>]) -> Result<Vec<FrameOutputs>> {
     let (mut policy, mut lane) = (Policy::load(m, compute)?, GeometryLane::load(m, compute)?);
-    inputs.iter().enumerate().map(|(i, x)| {
-        policy.image_mut().copy_from_slice(x);
-        let out = policy.run(5.0, Command::ALL[i % 4])?;
-        let control = out.control.map_err(|_| Error::tract("cilrs.onnx", "a control output did not decode (non-finite?)"))?;
-        let waypoints = out.trajectory.map_err(|_| Error::tract("planner.onnx", "a trajectory did not decode (non-finite?)"))?;
-        let motion = lane.run(&inputs[i.saturating_sub(1)], x)?.motion.ok();
-        Ok(FrameOutputs { control, waypoints, depth: lane.depth_map().to_vec(), motion })
-    }).collect()
+    inputs
+        .iter()
+        .enumerate()
+        .map(|(i, x)| {
+            policy.image_mut().copy_from_slice(x);
+            let out = policy.run(5.0, Command::ALL[i % 4])?;
+            let control =
+                out.control.map_err(|_| Error::tract("cilrs.onnx", "a control output did not decode (non-finite?)"))?;
+            let waypoints = out
+                .trajectory
+                .map_err(|_| Error::tract("planner.onnx", "a trajectory did not decode (non-finite?)"))?;
+            let motion = lane.run(&inputs[i.saturating_sub(1)], x)?.motion.ok();
+            Ok(FrameOutputs { control, waypoints, depth: lane.depth_map().to_vec(), motion })
+        })
+        .collect()
 }
 
 /// Each of `candidates` against fp32 (tract's own convolutions, run once at the first
@@ -104,24 +118,32 @@ fn run(m: &Manifest, compute: Compute, inputs: &[Vec<f32>]) -> Result<Vec<FrameO
 pub fn compare(m: &Manifest, candidates: &[Compute], inputs: &[Vec<f32>]) -> Result<Vec<Accuracy>> {
     let Some(first) = candidates.first() else { return Ok(vec![]) };
     let reference = run(m, Compute::from(Threads(first.threads.0)), inputs)?;
-    candidates.iter().map(|&c| {
-        let mut acc = Accuracy { frames: inputs.len(), ..Default::default() };
-        for (a, b) in reference.iter().zip(run(m, c, inputs)?) {
-            let (ca, cb) = (a.control, b.control);
-            acc.control = acc.control.max((ca.steer - cb.steer).abs()).max((ca.throttle - cb.throttle).abs())
-                .max((ca.brake - cb.brake).abs());
-            for (p, q) in a.waypoints.waypoints.iter().zip(&b.waypoints.waypoints) {
-                acc.waypoints_m = acc.waypoints_m.max((p[0] - q[0]).abs()).max((p[1] - q[1]).abs());
-            }
-            let mut rel: Vec<f32> = a.depth.iter().zip(&b.depth).map(|(p, q)| (p - q).abs() / p).collect();
-            rel.sort_by(|p, q| p.total_cmp(q));
-            acc.depth_median_rel = acc.depth_median_rel.max(rel[rel.len() / 2]);
-            if let (Some(ma), Some(mb)) = (a.motion, b.motion) {
-                for (p, q) in ma.translation.iter().chain(&ma.axisangle).zip(mb.translation.iter().chain(&mb.axisangle)) {
-                    acc.motion = acc.motion.max((p - q).abs());
+    candidates
+        .iter()
+        .map(|&c| {
+            let mut acc = Accuracy { frames: inputs.len(), ..Default::default() };
+            for (a, b) in reference.iter().zip(run(m, c, inputs)?) {
+                let (ca, cb) = (a.control, b.control);
+                acc.control = acc
+                    .control
+                    .max((ca.steer - cb.steer).abs())
+                    .max((ca.throttle - cb.throttle).abs())
+                    .max((ca.brake - cb.brake).abs());
+                for (p, q) in a.waypoints.waypoints.iter().zip(&b.waypoints.waypoints) {
+                    acc.waypoints_m = acc.waypoints_m.max((p[0] - q[0]).abs()).max((p[1] - q[1]).abs());
+                }
+                let mut rel: Vec<f32> = a.depth.iter().zip(&b.depth).map(|(p, q)| (p - q).abs() / p).collect();
+                rel.sort_by(|p, q| p.total_cmp(q));
+                acc.depth_median_rel = acc.depth_median_rel.max(rel[rel.len() / 2]);
+                if let (Some(ma), Some(mb)) = (a.motion, b.motion) {
+                    for (p, q) in
+                        ma.translation.iter().chain(&ma.axisangle).zip(mb.translation.iter().chain(&mb.axisangle))
+                    {
+                        acc.motion = acc.motion.max((p - q).abs());
+                    }
                 }
             }
-        }
-        Ok(acc)
-    }).collect()
+            Ok(acc)
+        })
+        .collect()
 }

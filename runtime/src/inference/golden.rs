@@ -67,7 +67,8 @@ impl Index {
         let root = models.join("golden");
         let path = root.join("index.json");
         let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
-        let mut index: Index = serde_json::from_str(&text).map_err(|e| Error::Golden(format!("{}: {e}", path.display())))?;
+        let mut index: Index =
+            serde_json::from_str(&text).map_err(|e| Error::Golden(format!("{}: {e}", path.display())))?;
         index.root = root;
         Ok(index)
     }
@@ -78,7 +79,11 @@ impl Index {
     }
 
     pub fn read_frame(&self, f: &Frame) -> Result<Vec<u8>> {
-        let t = TensorFile { file: f.file.clone(), shape: vec![f.height as usize, f.width as usize, 3], dtype: "u8".into() };
+        let t = TensorFile {
+            file: f.file.clone(),
+            shape: vec![f.height as usize, f.width as usize, 3],
+            dtype: "u8".into(),
+        };
         self.read_bytes(&t, "u8", 1)
     }
 

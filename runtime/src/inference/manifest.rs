@@ -117,7 +117,8 @@ impl Manifest {
     /// Whether the int8 path may be chosen by "auto": every convolution network has a
     /// calibration and the export found its int8 copies within the accuracy bound.
     pub fn int8_within_bound(&self) -> bool {
-        let calibrated = ["encoder.onnx", "depth.onnx", "pose.onnx"].iter()
+        let calibrated = ["encoder.onnx", "depth.onnx", "pose.onnx"]
+            .iter()
             .all(|f| self.files.get(*f).is_some_and(|e| e.int8.is_some()));
         calibrated && self.int8.as_ref().is_some_and(|c| c.within_bound)
     }
@@ -147,14 +148,21 @@ impl Manifest {
         }
         let (r, c) = (&m.preprocessing.resize, &m.preprocessing.crop);
         // u64: a hostile manifest must not wrap the sum past the check.
-        if r.width == 0 || r.height == 0 || c.left as u64 + c.width as u64 > r.width as u64
-            || c.top as u64 + c.height as u64 > r.height as u64 {
-            return Err(format!("preprocessing: crop {}x{}+{}+{} does not fit the resize {}x{}",
-                c.width, c.height, c.left, c.top, r.width, r.height));
+        if r.width == 0
+            || r.height == 0
+            || c.left as u64 + c.width as u64 > r.width as u64
+            || c.top as u64 + c.height as u64 > r.height as u64
+        {
+            return Err(format!(
+                "preprocessing: crop {}x{}+{}+{} does not fit the resize {}x{}",
+                c.width, c.height, c.left, c.top, r.width, r.height
+            ));
         }
         if (c.width, c.height) != (m.input.width, m.input.height) {
-            return Err(format!("preprocessing: crop {}x{} is not the network input {}x{}",
-                c.width, c.height, m.input.width, m.input.height));
+            return Err(format!(
+                "preprocessing: crop {}x{} is not the network input {}x{}",
+                c.width, c.height, m.input.width, m.input.height
+            ));
         }
         for (file, e) in &m.files {
             if e.sha256.len() != 64 || !e.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
@@ -162,10 +170,15 @@ impl Manifest {
             }
             for t in e.inputs.iter().chain(&e.outputs) {
                 if t.dtype != "f32" {
-                    return Err(format!("files.{file}: tensor {} has dtype {}, only f32 is supported", t.name, t.dtype));
+                    return Err(format!(
+                        "files.{file}: tensor {} has dtype {}, only f32 is supported",
+                        t.name, t.dtype
+                    ));
                 }
-                if t.shape.is_empty() || t.shape.iter().any(|&d| d == 0)
-                    || t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).is_none_or(|n| n > 1 << 26) {
+                if t.shape.is_empty()
+                    || t.shape.iter().any(|&d| d == 0)
+                    || t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).is_none_or(|n| n > 1 << 26)
+                {
                     return Err(format!("files.{file}: tensor {} has an unusable shape {:?}", t.name, t.shape));
                 }
             }

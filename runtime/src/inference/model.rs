@@ -16,11 +16,8 @@ pub struct Threads(pub usize);
 
 impl Threads {
     fn run_options(self) -> RunOptions {
-        let executor = if self.0 <= 1 {
-            multithread::Executor::SingleThread
-        } else {
-            multithread::Executor::multithread(self.0)
-        };
+        let executor =
+            if self.0 <= 1 { multithread::Executor::SingleThread } else { multithread::Executor::multithread(self.0) };
         RunOptions { executor: Some(executor), ..Default::default() }
     }
 }
@@ -53,24 +50,39 @@ impl Network {
         let Compute { threads, conv } = compute.into();
         let entry = manifest.entry(file)?;
         let bytes = manifest.read_verified(file)?;
-        let mut model = tract_onnx::onnx()
-            .model_for_read(&mut &bytes[..])
-            .map_err(|e| Error::tract(file, e))?;
+        let mut model = tract_onnx::onnx().model_for_read(&mut &bytes[..]).map_err(|e| Error::tract(file, e))?;
         let inputs = model.input_outlets().map_err(|e| Error::tract(file, e))?.to_vec();
         if inputs.len() != entry.inputs.len() {
-            return Err(Error::tract(file, format!("has {} inputs, the manifest lists {}", inputs.len(), entry.inputs.len())));
+            return Err(Error::tract(
+                file,
+                format!("has {} inputs, the manifest lists {}", inputs.len(), entry.inputs.len()),
+            ));
         }
         let mut input_names = Vec::new();
         for (i, outlet) in inputs.iter().enumerate() {
             let name = model.node(outlet.node).name.clone();
-            let spec = entry.inputs.iter().find(|t| t.name == name)
+            let spec = entry
+                .inputs
+                .iter()
+                .find(|t| t.name == name)
                 .ok_or_else(|| Error::MissingTensor { file: file.into(), name: name.clone() })?;
             // The ONNX file's own declared shape must agree with the manifest's.
-            let declared = model.input_fact(i).map_err(|e| Error::tract(file, e))?.shape.as_concrete_finite()
-                .ok().flatten().map(|s| s.to_vec());
+            let declared = model
+                .input_fact(i)
+                .map_err(|e| Error::tract(file, e))?
+                .shape
+                .as_concrete_finite()
+                .ok()
+                .flatten()
+                .map(|s| s.to_vec());
             if let Some(declared) = declared {
                 if declared != spec.shape {
-                    return Err(Error::ShapeMismatch { file: file.into(), tensor: name, expected: spec.shape.clone(), actual: declared });
+                    return Err(Error::ShapeMismatch {
+                        file: file.into(),
+                        tensor: name,
+                        expected: spec.shape.clone(),
+                        actual: declared,
+                    });
                 }
             }
             model = model.with_input_fact(i, f32::fact(&spec.shape).into()).map_err(|e| Error::tract(file, e))?;
@@ -79,8 +91,10 @@ impl Network {
         let mut typed = model.into_typed().and_then(|m| m.into_decluttered()).map_err(|e| Error::tract(file, e))?;
         let scales = entry.int8.as_ref().map(|c| &c.activation_scales);
         if conv == ConvPath::Int8 && scales.is_none() {
-            log::warn!("{file}: the manifest has no int8 calibration (export with --calibration-frames): \
-                        its convolutions run on the float path");
+            log::warn!(
+                "{file}: the manifest has no int8 calibration (export with --calibration-frames): \
+                        its convolutions run on the float path"
+            );
         }
         let lowered = lower_convolutions(&mut typed, conv, threads.0, scales.unwrap_or(&Default::default()))
             .map_err(|e| Error::tract(file, e))?;
@@ -91,12 +105,20 @@ impl Network {
         let mut output_names = Vec::new();
         for (i, o) in typed.output_outlets().map_err(|e| Error::tract(file, e))?.iter().enumerate() {
             let name = typed.outlet_label(*o).map(str::to_owned).unwrap_or_else(|| typed.node(o.node).name.clone());
-            let spec = entry.outputs.iter().find(|t| t.name == name)
+            let spec = entry
+                .outputs
+                .iter()
+                .find(|t| t.name == name)
                 .ok_or_else(|| Error::MissingTensor { file: file.into(), name: name.clone() })?;
             let fact = typed.output_fact(i).map_err(|e| Error::tract(file, e))?;
             let shape = fact.shape.as_concrete().map(|s| s.to_vec()).unwrap_or_default();
             if shape != spec.shape {
-                return Err(Error::ShapeMismatch { file: file.into(), tensor: name, expected: spec.shape.clone(), actual: shape });
+                return Err(Error::ShapeMismatch {
+                    file: file.into(),
+                    tensor: name,
+                    expected: spec.shape.clone(),
+                    actual: shape,
+                });
             }
             output_names.push(name);
         }
@@ -112,13 +134,17 @@ impl Network {
 
     /// Position of input `name` in the argument list of `run`.
     pub fn input_index(&self, name: &str) -> Result<usize> {
-        self.input_names.iter().position(|n| n == name)
+        self.input_names
+            .iter()
+            .position(|n| n == name)
             .ok_or_else(|| Error::MissingTensor { file: self.file.clone(), name: name.into() })
     }
 
     /// Position of output `name` in the result of `run`.
     pub fn output_index(&self, name: &str) -> Result<usize> {
-        self.output_names.iter().position(|n| n == name)
+        self.output_names
+            .iter()
+            .position(|n| n == name)
             .ok_or_else(|| Error::MissingTensor { file: self.file.clone(), name: name.into() })
     }
 
@@ -135,13 +161,19 @@ impl Network {
     /// performance work (examples/profile.rs); the daemon never calls it.
     pub fn profile(&mut self, inputs: TVec<TValue>) -> Result<Vec<(String, String, f64)>> {
         let mut times = vec![];
-        self.state.run_plan_with_eval(inputs, |ctx, state, node, input| {
-            let t = std::time::Instant::now();
-            let out = tract_onnx::tract_core::plan::eval(ctx, state, node, input);
-            let info = node.op().info().ok().and_then(|i| i.into_iter().next()).unwrap_or_default();
-            times.push((node.name.clone(), format!("{} {info}", node.op().name()), t.elapsed().as_secs_f64() * 1e3));
-            out
-        }).map_err(|e| Error::tract(&self.file, e))?;
+        self.state
+            .run_plan_with_eval(inputs, |ctx, state, node, input| {
+                let t = std::time::Instant::now();
+                let out = tract_onnx::tract_core::plan::eval(ctx, state, node, input);
+                let info = node.op().info().ok().and_then(|i| i.into_iter().next()).unwrap_or_default();
+                times.push((
+                    node.name.clone(),
+                    format!("{} {info}", node.op().name()),
+                    t.elapsed().as_secs_f64() * 1e3,
+                ));
+                out
+            })
+            .map_err(|e| Error::tract(&self.file, e))?;
         Ok(times)
     }
 }

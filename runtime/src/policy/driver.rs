@@ -61,11 +61,19 @@ pub struct Loaded {
 
 /// Load the policy (and the lane, when `loop.lane_every` > 0) with `compute`; `known_k` is the
 /// camera's calibrated K in network-input pixels for the photometric check, if there is one.
-pub fn load(config: &Config, manifest: Manifest, compute: Compute, known_k: Option<Intrinsics>) -> crate::Result<Loaded> {
+pub fn load(
+    config: &Config,
+    manifest: Manifest,
+    compute: Compute,
+    known_k: Option<Intrinsics>,
+) -> crate::Result<Loaded> {
     let policy = Policy::load(&manifest, compute)?;
     let lane = if config.rate.lane_every > 0 {
         let lane_compute = Compute { threads: Threads(1), conv: compute.conv };
-        Some(GeometryLane::load(&manifest, lane_compute)?.with_photometric_check(config.perception.photometric_every, known_k))
+        Some(
+            GeometryLane::load(&manifest, lane_compute)?
+                .with_photometric_check(config.perception.photometric_every, known_k),
+        )
     } else {
         None
     };
@@ -117,7 +125,9 @@ impl<L: Lane> Driver<L> {
                 take_lane_result(&mut self.engine, &mut msgs, result, now_ns);
             }
             let due = self.tick % self.lane_every as u64 == 0;
-            if due && msgs.policy_ran && self.have_prev
+            if due
+                && msgs.policy_ran
+                && self.have_prev
                 && !lane.submit(msgs.control.stamp, &self.prev_input, self.engine.policy.image())
             {
                 self.engine.counters.lane_skipped += 1;

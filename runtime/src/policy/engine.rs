@@ -16,7 +16,11 @@ pub enum FrameInput<'a> {
     Absent,
     /// A frame whose header or payload failed validation.
     Malformed(HeaderError),
-    Frame { view: FrameView<'a>, sequence: u64, capture_ns: u64 },
+    Frame {
+        view: FrameView<'a>,
+        sequence: u64,
+        capture_ns: u64,
+    },
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -59,7 +63,9 @@ pub struct Engine {
 impl Engine {
     pub fn new(config: &Config, preprocessor: Preprocessor, policy: Policy, untrained: bool) -> Self {
         Engine {
-            preprocessor, policy, untrained,
+            preprocessor,
+            policy,
+            untrained,
             failsafe: config.failsafe,
             max_frame_age_ns: config.camera.max_frame_age_ms * 1_000_000,
             max_state_age_ns: config.vehicle.max_state_age_ms * 1_000_000,
@@ -71,16 +77,30 @@ impl Engine {
 
     fn failsafe_control(&self, stamp: Stamp, command: Command, reason: Reason) -> ControlMsg {
         ControlMsg {
-            kind: "control", schema: SCHEMA, stamp,
-            steer: self.failsafe.steer, throttle: self.failsafe.throttle, brake: self.failsafe.brake,
-            pred_speed: None, command, failsafe: true, reason, untrained: self.untrained,
+            kind: "control",
+            schema: SCHEMA,
+            stamp,
+            steer: self.failsafe.steer,
+            throttle: self.failsafe.throttle,
+            brake: self.failsafe.brake,
+            pred_speed: None,
+            command,
+            failsafe: true,
+            reason,
+            untrained: self.untrained,
         }
     }
 
     /// One tick at time `now_ns`. `clock` measures the compute stages (live: CLOCK_MONOTONIC;
     /// replay: a constant, so that outputs do not depend on the machine's speed).
-    pub fn tick(&mut self, tick: u64, now_ns: u64, frame: FrameInput, vehicle: Option<VehicleInput>,
-                clock: &dyn Fn() -> u64) -> TickMessages {
+    pub fn tick(
+        &mut self,
+        tick: u64,
+        now_ns: u64,
+        frame: FrameInput,
+        vehicle: Option<VehicleInput>,
+        clock: &dyn Fn() -> u64,
+    ) -> TickMessages {
         let (frame_seq, capture_ns) = match &frame {
             FrameInput::Frame { sequence, capture_ns, .. } => (Some(*sequence), Some(*capture_ns)),
             _ => (None, None),
@@ -101,11 +121,15 @@ impl Engine {
         let blocked = match (&frame, vehicle) {
             (FrameInput::Absent, _) => Some((Reason::CameraAbsent, detail("no camera frame received"))),
             (FrameInput::Malformed(e), _) => Some((Reason::FrameMalformed, detail(e))),
-            (FrameInput::Frame { .. }, _) if frame_age_ns.unwrap() > self.max_frame_age_ns => Some((Reason::CameraStale,
-                detail(format_args!("newest frame is {} ms old", frame_age_ns.unwrap() / 1_000_000)))),
+            (FrameInput::Frame { .. }, _) if frame_age_ns.unwrap() > self.max_frame_age_ns => Some((
+                Reason::CameraStale,
+                detail(format_args!("newest frame is {} ms old", frame_age_ns.unwrap() / 1_000_000)),
+            )),
             (_, None) => Some((Reason::VehicleStateAbsent, detail("no vehicle_state received"))),
-            (_, Some(_)) if vehicle_age_ns.unwrap() > self.max_state_age_ns => Some((Reason::VehicleStateStale,
-                detail(format_args!("vehicle_state is {} ms old", vehicle_age_ns.unwrap() / 1_000_000)))),
+            (_, Some(_)) if vehicle_age_ns.unwrap() > self.max_state_age_ns => Some((
+                Reason::VehicleStateStale,
+                detail(format_args!("vehicle_state is {} ms old", vehicle_age_ns.unwrap() / 1_000_000)),
+            )),
             _ => None,
         };
 
@@ -141,18 +165,42 @@ impl Engine {
                         inference_ns = clock() - t1;
                         policy_ran = true;
                         match out.trajectory {
-                            Ok(t) => trajectory = Some(TrajectoryMsg { kind: "trajectory", schema: SCHEMA, stamp, dt_s: WAYPOINT_DT_S,
-                                waypoints: t.waypoints, untrained: self.untrained }),
-                            Err(e) => { state = HealthState::Degraded; reason = Reason::TrajectoryInvalid; text = detail(e); }
+                            Ok(t) => {
+                                trajectory = Some(TrajectoryMsg {
+                                    kind: "trajectory",
+                                    schema: SCHEMA,
+                                    stamp,
+                                    dt_s: WAYPOINT_DT_S,
+                                    waypoints: t.waypoints,
+                                    untrained: self.untrained,
+                                })
+                            }
+                            Err(e) => {
+                                state = HealthState::Degraded;
+                                reason = Reason::TrajectoryInvalid;
+                                text = detail(e);
+                            }
                         }
                         match out.motion {
                             Ok(m) => ego_motion = Some(self.ego_msg(stamp, &m, None)),
-                            Err(e) => { state = HealthState::Degraded; reason = Reason::MotionInvalid; text = detail(e); }
+                            Err(e) => {
+                                state = HealthState::Degraded;
+                                reason = Reason::MotionInvalid;
+                                text = detail(e);
+                            }
                         }
                         match out.control {
                             Ok(c) => ControlMsg {
-                                kind: "control", schema: SCHEMA, stamp, steer: c.steer, throttle: c.throttle, brake: c.brake,
-                                pred_speed: Some(c.pred_speed), command: c.command, failsafe: false, reason: Reason::None,
+                                kind: "control",
+                                schema: SCHEMA,
+                                stamp,
+                                steer: c.steer,
+                                throttle: c.throttle,
+                                brake: c.brake,
+                                pred_speed: Some(c.pred_speed),
+                                command: c.command,
+                                failsafe: false,
+                                reason: Reason::None,
                                 untrained: self.untrained,
                             },
                             Err(e) => {
@@ -174,23 +222,48 @@ impl Engine {
             if p.reprojection > self.max_photometric_error {
                 state = HealthState::Degraded;
                 reason = Reason::PhotometricErrorHigh;
-                text = detail(format_args!("photometric error {:.3} > {:.3} (static-camera baseline {:.3})",
-                                           p.reprojection, self.max_photometric_error, p.identity));
+                text = detail(format_args!(
+                    "photometric error {:.3} > {:.3} (static-camera baseline {:.3})",
+                    p.reprojection, self.max_photometric_error, p.identity
+                ));
             }
         }
         let health = HealthMsg {
-            kind: "health", schema: SCHEMA, stamp, state, reason, detail: text,
+            kind: "health",
+            schema: SCHEMA,
+            stamp,
+            state,
+            reason,
+            detail: text,
             frame_age_ms: frame_age_ns.map(|a| a as f32 / 1e6),
             vehicle_state_age_ms: vehicle_age_ns.map(|a| a as f32 / 1e6),
-            counters: self.counters, latency: None, photometric: self.photometric, untrained: self.untrained,
+            counters: self.counters,
+            latency: None,
+            photometric: self.photometric,
+            untrained: self.untrained,
         };
-        TickMessages { control, trajectory, ego_motion, lane_ego_motion: None, health, policy_ran, lane_arrived: false, preprocess_ns, inference_ns }
+        TickMessages {
+            control,
+            trajectory,
+            ego_motion,
+            lane_ego_motion: None,
+            health,
+            policy_ran,
+            lane_arrived: false,
+            preprocess_ns,
+            inference_ns,
+        }
     }
 
     pub fn ego_msg(&self, stamp: Stamp, m: &EgoMotion, lane: Option<&LaneOutput>) -> EgoMotionMsg {
         EgoMotionMsg {
-            kind: "ego_motion", schema: SCHEMA, stamp, source: m.source, axisangle: m.axisangle,
-            translation: m.translation, matrix: m.matrix,
+            kind: "ego_motion",
+            schema: SCHEMA,
+            stamp,
+            source: m.source,
+            axisangle: m.axisangle,
+            translation: m.translation,
+            matrix: m.matrix,
             intrinsics: lane.and_then(|l| l.intrinsics.ok()),
             depth: lane.and_then(|l| l.depth.ok()),
             untrained: self.untrained,
@@ -224,9 +297,18 @@ impl Engine {
         let stamp = Stamp { tick, frame_seq: None, capture_ns: None, publish_ns: now_ns };
         let control = self.failsafe_control(stamp, Command::default(), Reason::Shutdown);
         let health = HealthMsg {
-            kind: "health", schema: SCHEMA, stamp, state: HealthState::Failsafe, reason: Reason::Shutdown,
-            detail: detail("daemon stopping"), frame_age_ms: None, vehicle_state_age_ms: None, counters: self.counters,
-            latency: None, photometric: None, untrained: self.untrained,
+            kind: "health",
+            schema: SCHEMA,
+            stamp,
+            state: HealthState::Failsafe,
+            reason: Reason::Shutdown,
+            detail: detail("daemon stopping"),
+            frame_age_ms: None,
+            vehicle_state_age_ms: None,
+            counters: self.counters,
+            latency: None,
+            photometric: None,
+            untrained: self.untrained,
         };
         (control, health)
     }

@@ -138,6 +138,10 @@ impl Lane for InlineLane {
     }
 
     fn poll(&mut self) -> Option<LaneResult> {
-        if self.release { self.pending.take() } else { None }
+        if self.release {
+            self.pending.take()
+        } else {
+            None
+        }
     }
 }

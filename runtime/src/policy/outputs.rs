@@ -79,7 +79,13 @@ pub const SPEED_RANGE: (f32, f32) = (-20.0, 100.0);
 pub fn decode_control(control: &[f32], pred_speed: &[f32], command: Command) -> Result<Control, DecodeError> {
     check("control", control, 0.0, 1.0)?;
     check("pred_speed", pred_speed, SPEED_RANGE.0, SPEED_RANGE.1)?;
-    Ok(Control { steer: 2.0 * control[0] - 1.0, throttle: control[1], brake: control[2], pred_speed: pred_speed[0], command })
+    Ok(Control {
+        steer: 2.0 * control[0] - 1.0,
+        throttle: control[1],
+        brake: control[2],
+        pred_speed: pred_speed[0],
+        command,
+    })
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -130,7 +136,13 @@ pub fn decode_motion(axisangle: &[f32], translation: &[f32], source: MotionSourc
     let aa = Vector3::new(axisangle[0], axisangle[1], axisangle[2]);
     let t = Vector3::new(translation[0], translation[1], translation[2]);
     if aa.norm() > MAX_ANGLE_RAD {
-        return Err(DecodeError::OutOfRange { output: "axisangle", index: 0, value: aa.norm(), min: 0.0, max: MAX_ANGLE_RAD });
+        return Err(DecodeError::OutOfRange {
+            output: "axisangle",
+            index: 0,
+            value: aa.norm(),
+            min: 0.0,
+            max: MAX_ANGLE_RAD,
+        });
     }
     let m = transformation_from_parameters(aa, t, false);
     let mut matrix = [[0.0; 4]; 4];
@@ -175,7 +187,12 @@ pub fn summarise_depth(depth: &[f32], width: usize, height: usize) -> Result<Dep
             csum += depth[y * width + x] as f64;
         }
     }
-    Ok(DepthSummary { min, max, mean: (sum / depth.len() as f64) as f32, centre: (csum / (cw * ch).max(1) as f64) as f32 })
+    Ok(DepthSummary {
+        min,
+        max,
+        mean: (sum / depth.len() as f64) as f32,
+        centre: (csum / (cw * ch).max(1) as f64) as f32,
+    })
 }
 
 #[cfg(test)]
@@ -186,9 +203,14 @@ mod tests {
     fn control_maps_steer_and_rejects_nan() {
         let c = decode_control(&[0.25, 0.5, 0.1], &[3.0], Command::Left).unwrap();
         assert_eq!((c.steer, c.throttle, c.brake, c.pred_speed), (-0.5, 0.5, 0.1, 3.0));
-        assert_eq!(decode_control(&[f32::NAN, 0.5, 0.1], &[3.0], Command::Left).unwrap_err(),
-                   DecodeError::NonFinite { output: "control", index: 0 });
-        assert!(matches!(decode_control(&[0.5, 1.5, 0.1], &[3.0], Command::Left), Err(DecodeError::OutOfRange { index: 1, .. })));
+        assert_eq!(
+            decode_control(&[f32::NAN, 0.5, 0.1], &[3.0], Command::Left).unwrap_err(),
+            DecodeError::NonFinite { output: "control", index: 0 }
+        );
+        assert!(matches!(
+            decode_control(&[0.5, 1.5, 0.1], &[3.0], Command::Left),
+            Err(DecodeError::OutOfRange { index: 1, .. })
+        ));
     }
 
     #[test]

@@ -6,13 +6,13 @@ use std::path::Path;
 use tract_onnx::prelude::{tvec, TValue};
 
 use crate::error::Result;
-use crate::manifest::Manifest;
 use crate::fastconv::ConvPath;
+use crate::geometry::{transformation_from_parameters, Intrinsics};
+use crate::manifest::Manifest;
 use crate::model::{as_f32, Compute, InputTensor, Network, Threads};
 use crate::outputs::*;
-use crate::preprocess::{FrameView, Preprocessor};
-use crate::geometry::{transformation_from_parameters, Intrinsics};
 use crate::photometric::{PhotometricCheck, PhotometricReport, Source};
+use crate::preprocess::{FrameView, Preprocessor};
 
 /// The encoder and the policy heads, run every tick.
 pub struct Policy {
@@ -65,7 +65,12 @@ impl Policy {
             image: InputTensor::zeros(&[1, 3, m.input.height as usize, m.input.width as usize]),
             speed: InputTensor::zeros(&[1, 1]),
             command: InputTensor::zeros(&[1, 4]),
-            encoder, motion, cilrs, planner, cilrs_order, ix,
+            encoder,
+            motion,
+            cilrs,
+            planner,
+            cilrs_order,
+            ix,
         })
     }
 
@@ -90,8 +95,11 @@ impl Policy {
         args[self.cilrs_order[2]] = Some(self.command.value());
         let [a, b, c] = args;
         let out = self.cilrs.run(tvec![a.unwrap(), b.unwrap(), c.unwrap()])?;
-        let control = decode_control(as_f32("cilrs.onnx", &out[self.ix.control])?,
-                                     as_f32("cilrs.onnx", &out[self.ix.pred_speed])?, command);
+        let control = decode_control(
+            as_f32("cilrs.onnx", &out[self.ix.control])?,
+            as_f32("cilrs.onnx", &out[self.ix.pred_speed])?,
+            command,
+        );
         drop(out);
 
         let out = self.planner.run(tvec![feature])?;
@@ -99,8 +107,11 @@ impl Policy {
         drop(out);
 
         let out = self.motion.run(tvec![enc[self.ix.feature_map].clone()])?;
-        let motion = decode_motion(as_f32("motion.onnx", &out[self.ix.axisangle])?,
-                                   as_f32("motion.onnx", &out[self.ix.translation])?, MotionSource::MotionHead);
+        let motion = decode_motion(
+            as_f32("motion.onnx", &out[self.ix.axisangle])?,
+            as_f32("motion.onnx", &out[self.ix.translation])?,
+            MotionSource::MotionHead,
+        );
         Ok(PolicyOutput { control, trajectory, motion })
     }
 }
@@ -143,10 +154,17 @@ impl GeometryLane {
         let pose = Network::load(m, "pose.onnx", threads)?;
         let depth = Network::load(m, "depth.onnx", threads)?;
         let (h, w) = (m.input.height as usize, m.input.width as usize);
-        let ix = [pose.output_index("axisangle")?, pose.output_index("translation")?, pose.output_index("focal")?,
-                  pose.output_index("offset")?, depth.output_index("depth")?];
+        let ix = [
+            pose.output_index("axisangle")?,
+            pose.output_index("translation")?,
+            pose.output_index("focal")?,
+            pose.output_index("offset")?,
+            depth.output_index("depth")?,
+        ];
         Ok(GeometryLane {
-            pose, depth, ix,
+            pose,
+            depth,
+            ix,
             pair: InputTensor::zeros(&[1, 6, h, w]),
             image: InputTensor::zeros(&[1, 3, h, w]),
             width: m.input.width,
@@ -160,14 +178,20 @@ impl GeometryLane {
     /// input pixels, e.g. from calib.toml) or else PoseNet's per-pair intrinsics.
     pub fn with_photometric_check(mut self, every: u32, known_k: Option<Intrinsics>) -> Self {
         self.check = (every > 0).then(|| LaneCheck {
-            photometric: PhotometricCheck::new(self.width as usize, self.height as usize), known_k, every, runs: 0,
+            photometric: PhotometricCheck::new(self.width as usize, self.height as usize),
+            known_k,
+            every,
+            runs: 0,
         });
         self
     }
 
     /// PoseNet over [a, b] (preprocessed [1,3,H,W] inputs): motion and intrinsics.
-    pub fn pose(&mut self, a: &[f32], b: &[f32]) -> Result<(std::result::Result<EgoMotion, DecodeError>,
-                                                             std::result::Result<Intrinsics, DecodeError>)> {
+    pub fn pose(
+        &mut self,
+        a: &[f32],
+        b: &[f32],
+    ) -> Result<(std::result::Result<EgoMotion, DecodeError>, std::result::Result<Intrinsics, DecodeError>)> {
         let n = a.len();
         {
             let pair = self.pair.as_mut_slice();
@@ -176,7 +200,10 @@ impl GeometryLane {
         }
         let out = self.pose.run(tvec![self.pair.value()])?;
         let f = |i: usize| as_f32("pose.onnx", &out[self.ix[i]]);
-        Ok((decode_motion(f(0)?, f(1)?, MotionSource::PoseNet), decode_intrinsics(f(2)?, f(3)?, self.width, self.height)))
+        Ok((
+            decode_motion(f(0)?, f(1)?, MotionSource::PoseNet),
+            decode_intrinsics(f(2)?, f(3)?, self.width, self.height),
+        ))
     }
 
     /// DepthNet over `image`; the map (metres, H x W) stays readable in `depth_map`.
@@ -202,7 +229,8 @@ impl GeometryLane {
             if let (true, Some(k)) = (c.runs % c.every as u64 == 0, k) {
                 // PoseNet over [t-1, t] gives t-1 -> t; the warp needs t -> t-1 (monodepth2's invert).
                 let t = transformation_from_parameters(m.axisangle.into(), m.translation.into(), true);
-                photometric = Some(c.photometric.run(cur, &self.depth_map, &k, &[Source { image: prev, t_target_to_source: t }]));
+                photometric =
+                    Some(c.photometric.run(cur, &self.depth_map, &k, &[Source { image: prev, t_target_to_source: t }]));
             }
             c.runs += 1;
         }

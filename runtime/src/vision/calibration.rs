@@ -60,7 +60,8 @@ pub struct Spread {
 impl CalibrationFile {
     pub fn load(path: &Path) -> Result<Self, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-        let c: CalibrationFile = toml::from_str(&text).map_err(|e| format!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        let c: CalibrationFile =
+            toml::from_str(&text).map_err(|e| format!("{}: {}", path.display(), e.to_string().trim_end()))?;
         let k = &c.camera;
         if k.width == 0 || k.height == 0 {
             return Err(format!("{}: camera.width/height must be positive", path.display()));
@@ -82,7 +83,8 @@ pub fn known_k(calibration_file: &str, p: &Preprocessing) -> Result<Option<Intri
     if calibration_file.is_empty() {
         return Ok(None);
     }
-    let c = CalibrationFile::load(Path::new(calibration_file)).map_err(|e| format!("perception.calibration_file: {e}"))?;
+    let c =
+        CalibrationFile::load(Path::new(calibration_file)).map_err(|e| format!("perception.calibration_file: {e}"))?;
     if c.estimate.as_ref().is_some_and(|e| e.untrained) {
         log::warn!("{calibration_file} was estimated with UNTRAINED weights: its K is meaningless");
     }
@@ -105,8 +107,14 @@ impl CameraIntrinsics {
     /// The same camera at another image size (pixel centres scale, as in `to_network`).
     pub fn at_resolution(&self, width: u32, height: u32) -> Self {
         let (sx, sy) = (width as f32 / self.width as f32, height as f32 / self.height as f32);
-        CameraIntrinsics { width, height, fx: self.fx * sx, fy: self.fy * sy,
-                           cx: (self.cx + 0.5) * sx - 0.5, cy: (self.cy + 0.5) * sy - 0.5 }
+        CameraIntrinsics {
+            width,
+            height,
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: (self.cx + 0.5) * sx - 0.5,
+            cy: (self.cy + 0.5) * sy - 0.5,
+        }
     }
 
     /// Network-input intrinsics back at a source resolution (the inverse of `to_network`).
@@ -114,7 +122,8 @@ impl CameraIntrinsics {
         let sx = p.resize.width as f32 / width as f32;
         let sy = p.resize.height as f32 / height as f32;
         CameraIntrinsics {
-            width, height,
+            width,
+            height,
             fx: k.fx / sx,
             fy: k.fy / sy,
             cx: (k.cx + p.crop.left as f32 + 0.5) / sx - 0.5,
@@ -150,7 +159,10 @@ mod tests {
 
     #[test]
     fn file_round_trips_and_rejects_nonsense() {
-        let c = CalibrationFile { camera: CameraIntrinsics { width: 640, height: 360, fx: 500.0, fy: 510.0, cx: 320.0, cy: 180.0 }, estimate: None };
+        let c = CalibrationFile {
+            camera: CameraIntrinsics { width: 640, height: 360, fx: 500.0, fy: 510.0, cx: 320.0, cy: 180.0 },
+            estimate: None,
+        };
         let dir = std::env::temp_dir().join(format!("ppgeo-calib-{}.toml", std::process::id()));
         std::fs::write(&dir, c.to_toml()).unwrap();
         assert_eq!(CalibrationFile::load(&dir).unwrap(), c);

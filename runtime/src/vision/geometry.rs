@@ -22,15 +22,15 @@ pub fn rot_from_axisangle(v: Vector3<f32>) -> Matrix3<f32> {
     let (xs, ys, zs) = (x * sa, y * sa, z * sa);
     let (xc, yc, zc) = (x * c, y * c, z * c);
     let (xyc, yzc, zxc) = (x * yc, y * zc, z * xc);
-    Matrix3::new(
-        x * xc + ca, xyc - zs, zxc + ys,
-        xyc + zs, y * yc + ca, yzc - xs,
-        zxc - ys, yzc + xs, z * zc + ca,
-    )
+    Matrix3::new(x * xc + ca, xyc - zs, zxc + ys, xyc + zs, y * yc + ca, yzc - xs, zxc - ys, yzc + xs, z * zc + ca)
 }
 
 /// monodepth2's `transformation_from_parameters`: M = T * R, or with `invert`, M = R^T * (-t).
-pub fn transformation_from_parameters(axisangle: Vector3<f32>, translation: Vector3<f32>, invert: bool) -> Matrix4<f32> {
+pub fn transformation_from_parameters(
+    axisangle: Vector3<f32>,
+    translation: Vector3<f32>,
+    invert: bool,
+) -> Matrix4<f32> {
     let mut r = rot_from_axisangle(axisangle);
     let mut t = translation;
     if invert {
@@ -83,11 +83,7 @@ impl Intrinsics {
 
     /// Analytic inverse of K (no general matrix inversion).
     pub fn k_inv(&self) -> Matrix3<f32> {
-        Matrix3::new(
-            1.0 / self.fx, 0.0, -self.cx / self.fx,
-            0.0, 1.0 / self.fy, -self.cy / self.fy,
-            0.0, 0.0, 1.0,
-        )
+        Matrix3::new(1.0 / self.fx, 0.0, -self.cx / self.fx, 0.0, 1.0 / self.fy, -self.cy / self.fy, 0.0, 0.0, 1.0)
     }
 
     pub fn is_valid(&self) -> bool {
@@ -186,7 +182,10 @@ mod tests {
     #[test]
     fn odometry_composes_in_order() {
         let step = isometry_from_matrix(&transformation_from_parameters(
-            Vector3::new(0.0, 0.1, 0.0), Vector3::new(0.0, 0.0, 1.0), false));
+            Vector3::new(0.0, 0.1, 0.0),
+            Vector3::new(0.0, 0.0, 1.0),
+            false,
+        ));
         let mut odo = Odometry::default();
         odo.step(&step);
         odo.step(&step);

@@ -25,8 +25,14 @@ const C2: f32 = 0.03 * 0.03;
 pub const IDENTITY_TIE_BREAK: f32 = 1e-5;
 
 /// For every target pixel, its (x, y) in the source image, in pixels.
-pub fn project_grid(depth: &[f32], k: &Intrinsics, t_target_to_source: &Matrix4<f32>, width: usize, height: usize,
-                    grid: &mut [[f32; 2]]) {
+pub fn project_grid(
+    depth: &[f32],
+    k: &Intrinsics,
+    t_target_to_source: &Matrix4<f32>,
+    width: usize,
+    height: usize,
+    grid: &mut [[f32; 2]],
+) {
     assert_eq!(depth.len(), width * height);
     assert_eq!(grid.len(), width * height);
     let k_inv = k.k_inv();
@@ -62,8 +68,10 @@ pub fn sample_bilinear_border(image: &[f32], width: usize, height: usize, grid: 
         let w = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
         for c in 0..channels {
             let plane = &image[c * width * height..(c + 1) * width * height];
-            out[c * n + i] = plane[y0 * width + x0] * w[0] + plane[y0 * width + x1] * w[1]
-                + plane[y1 * width + x0] * w[2] + plane[y1 * width + x1] * w[3];
+            out[c * n + i] = plane[y0 * width + x0] * w[0]
+                + plane[y0 * width + x1] * w[1]
+                + plane[y1 * width + x0] * w[2]
+                + plane[y1 * width + x1] * w[3];
         }
     }
 }
@@ -115,7 +123,14 @@ pub fn ssim_map(x: &[f32], y: &[f32], width: usize, height: usize, out: &mut [f3
 
 /// Per-pixel reprojection error of `pred` against `target`: 0.85 SSIM + 0.15 L1, channel means.
 /// `scratch` holds one CHW map.
-pub fn reprojection_error(pred: &[f32], target: &[f32], width: usize, height: usize, scratch: &mut [f32], out: &mut [f32]) {
+pub fn reprojection_error(
+    pred: &[f32],
+    target: &[f32],
+    width: usize,
+    height: usize,
+    scratch: &mut [f32],
+    out: &mut [f32],
+) {
     ssim_map(pred, target, width, height, scratch);
     let plane = width * height;
     let channels = pred.len() / plane;
@@ -176,7 +191,8 @@ impl PhotometricCheck {
     pub fn new(width: usize, height: usize) -> Self {
         let n = width * height;
         PhotometricCheck {
-            width, height,
+            width,
+            height,
             grid: vec![[0.0; 2]; n],
             scratch: vec![0.0; 3 * n],
             err: vec![0.0; n],

@@ -114,7 +114,8 @@ impl Preprocessor {
         }
         let size = (frame.width as usize, frame.height as usize);
         if self.resampler.as_ref().map(|r| r.source_size()) != Some(size) {
-            self.resampler = Some(Resampler::new(size.0, size.1, self.resize_width as usize, self.resize_height as usize));
+            self.resampler =
+                Some(Resampler::new(size.0, size.1, self.resize_width as usize, self.resize_height as usize));
         }
         let resampler = self.resampler.as_mut().expect("made above");
         resampler.run(|y| frame.row(y as u32), &mut self.resized);
@@ -187,9 +188,18 @@ mod tests {
     #[test]
     fn malformed_frames_are_typed_errors() {
         let data = vec![0u8; 100];
-        assert_eq!(FrameView::new(&data, 10, 10, 20, PixelFormat::Rgb8).unwrap_err(), FrameError::StrideTooShort { stride: 20, width: 10 });
-        assert_eq!(FrameView::new(&data, 10, 10, 30, PixelFormat::Rgb8).unwrap_err(), FrameError::PayloadTooShort { len: 100, need: 300 });
-        assert!(matches!(FrameView::new(&data, 100_000, 1, 300_000, PixelFormat::Rgb8), Err(FrameError::TooLarge { .. })));
+        assert_eq!(
+            FrameView::new(&data, 10, 10, 20, PixelFormat::Rgb8).unwrap_err(),
+            FrameError::StrideTooShort { stride: 20, width: 10 }
+        );
+        assert_eq!(
+            FrameView::new(&data, 10, 10, 30, PixelFormat::Rgb8).unwrap_err(),
+            FrameError::PayloadTooShort { len: 100, need: 300 }
+        );
+        assert!(matches!(
+            FrameView::new(&data, 100_000, 1, 300_000, PixelFormat::Rgb8),
+            Err(FrameError::TooLarge { .. })
+        ));
         assert_eq!(PixelFormat::from_code(9).unwrap_err(), FrameError::UnsupportedFormat(9));
         let small = vec![0u8; 100 * 50 * 3];
         let f = FrameView::new(&small, 100, 50, 300, PixelFormat::Rgb8).unwrap();

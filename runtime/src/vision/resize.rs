@@ -47,7 +47,11 @@ impl Lanes {
 
 fn triangle(x: f64) -> f64 {
     let x = x.abs();
-    if x < 1.0 { 1.0 - x } else { 0.0 }
+    if x < 1.0 {
+        1.0 - x
+    } else {
+        0.0
+    }
 }
 
 impl Axis {
@@ -127,8 +131,18 @@ impl Resampler {
         let simd = std::arch::is_x86_feature_detected!("avx512f") && src_width * 3 < i32::MAX as usize;
         let lanes = horiz.as_ref().filter(|_| simd).map(|h| Lanes::new(h, dst_width));
         let row = vec![0u8; if lanes.is_some() { src_width * 3 + 4 } else { 0 }];
-        Resampler { src: (src_width, src_height), dst: (dst_width, dst_height), horiz, lanes, row, vert, temp, acc,
-                    first_row, last_row }
+        Resampler {
+            src: (src_width, src_height),
+            dst: (dst_width, dst_height),
+            horiz,
+            lanes,
+            row,
+            vert,
+            temp,
+            acc,
+            first_row,
+            last_row,
+        }
     }
 
     pub fn source_size(&self) -> (usize, usize) {
@@ -205,8 +219,12 @@ unsafe fn horizontal_avx512(row: &[u8], l: &Lanes, ksize: usize, dst: &mut [u8])
     use std::arch::x86_64::*;
     let out = dst.len() / 3;
     let padded = out.div_ceil(16) * 16;
-    let (byte, half, lo, hi) = (_mm512_set1_epi32(0xFF), _mm512_set1_epi32(1 << (PRECISION_BITS - 1)),
-                                _mm512_setzero_si512(), _mm512_set1_epi32(255));
+    let (byte, half, lo, hi) = (
+        _mm512_set1_epi32(0xFF),
+        _mm512_set1_epi32(1 << (PRECISION_BITS - 1)),
+        _mm512_setzero_si512(),
+        _mm512_set1_epi32(255),
+    );
     let mut lanes = [0i32; 16];
     for c in 0..3 {
         let base = row.as_ptr().add(c) as *const i32;
@@ -239,7 +257,12 @@ mod tests {
             assert!(Resampler::new(1280, 720, 320, 180).lanes.is_none());
             return;
         }
-        for (w, h, dw, dh) in [(1280usize, 720usize, 320usize, 180usize), (1000, 563, 320, 180), (333, 200, 320, 180), (641, 181, 320, 180)] {
+        for (w, h, dw, dh) in [
+            (1280usize, 720usize, 320usize, 180usize),
+            (1000, 563, 320, 180),
+            (333, 200, 320, 180),
+            (641, 181, 320, 180),
+        ] {
             let src: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7919) % 251) as u8 ^ ((i / 3000) as u8)).collect();
             let row = |y: usize| &src[y * w * 3..(y + 1) * w * 3];
             let mut simd = Resampler::new(w, h, dw, dh);
@@ -283,8 +306,9 @@ mod tests {
         Resampler::new(w, h, 320, 180).run(|y| &src[y * w * 3..(y + 1) * w * 3], &mut ours);
         let src_img = ImageRef::new(w as u32, h as u32, &src, PixelType::U8x3).unwrap();
         let mut dst = Image::new(320, 180, PixelType::U8x3);
-        Resizer::new().resize(&src_img, &mut dst,
-            &ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear))).unwrap();
+        Resizer::new()
+            .resize(&src_img, &mut dst, &ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear)))
+            .unwrap();
         let worst = ours.iter().zip(dst.buffer()).map(|(a, b)| (*a as i32 - *b as i32).abs()).max().unwrap();
         assert!(worst <= 1, "differs from fast_image_resize by {worst} levels");
     }

@@ -33,7 +33,8 @@ pub fn lacks(path: ConvPath) -> bool {
 
 /// Whether two runs' outputs are bit-identical.
 pub fn bitwise_equal(a: &[Vec<f32>], b: &[Vec<f32>]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.len() == y.len() && x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()))
+    a.len() == b.len()
+        && a.iter().zip(b).all(|(x, y)| x.len() == y.len() && x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()))
 }
 
 /// max |got - want| / max(1, |want|): the export step's parity metric.

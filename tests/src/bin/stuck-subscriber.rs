@@ -8,7 +8,8 @@ fn main() {
     let mut a = std::env::args().skip(1);
     let (endpoint, key) = (a.next().expect("ENDPOINT"), a.next().expect("KEYEXPR"));
     let session = ppgeo_tests::peer_session(&endpoint);
-    let _sub = session.declare_subscriber(key)
+    let _sub = session
+        .declare_subscriber(key)
         .callback(|_| std::thread::sleep(std::time::Duration::from_secs(3600)))
         .wait()
         .expect("subscribe");

@@ -4,13 +4,16 @@
 use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
-use super::packing::{b_panel_bytes, k_offsets, pack_panel_bf16, pack_panel_f32, pack_panel_i8, pack_weights, pad_input};
+use super::packing::{
+    b_panel_bytes, k_offsets, pack_panel_bf16, pack_panel_f32, pack_panel_i8, pack_weights, pad_input,
+};
 use super::quant::{dequantize_row, quantize_weights};
 use super::team::Team;
 use super::{ConvPath, Geometry};
 
-use tract_linalg::mmm::{AsInputValue, FusedSpec, MMMInputFormat, MMMInputValue, MatMatMul, MmmDispatch, PackedExoticFact,
-                        ScratchSpace};
+use tract_linalg::mmm::{
+    AsInputValue, FusedSpec, MMMInputFormat, MMMInputValue, MatMatMul, MmmDispatch, PackedExoticFact, ScratchSpace,
+};
 use tract_linalg::BinOp;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -122,8 +125,16 @@ unsafe impl Send for ConvKernel {}
 
 impl ConvKernel {
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn new(w: &[f32], bias: &[f32], cin: usize, cout: usize, g: Geometry, relu: bool, precision: Precision,
-                      team: Option<Arc<Team>>) -> TractResult<Self> {
+    pub(super) fn new(
+        w: &[f32],
+        bias: &[f32],
+        cin: usize,
+        cout: usize,
+        g: Geometry,
+        relu: bool,
+        precision: Precision,
+        team: Option<Arc<Team>>,
+    ) -> TractResult<Self> {
         let k = cin * g.kh * g.kw;
         ensure!(w.len() == cout * k, "conv weights: {} values for {cout}x{k}", w.len());
         let (mmm, packing) = match precision {
@@ -149,8 +160,25 @@ impl ConvKernel {
         let scratch = (0..parts).map(|_| Mutex::new(unsafe { mmm.allocate_scratch_space() })).collect();
         let padded = if g.pad > 0 { vec![0.0; cin * hp * wp] } else { vec![] };
         Ok(ConvKernel {
-            cin, cout, g, relu, precision, dequant, team, scratch, k, mmm, packing, _a_packed: a_packed, a_base, a_panel_bytes, a_fact, b_fact,
-            b_panel_bytes, bias: tensor1(bias), zero: tensor0(0f32),
+            cin,
+            cout,
+            g,
+            relu,
+            precision,
+            dequant,
+            team,
+            scratch,
+            k,
+            mmm,
+            packing,
+            _a_packed: a_packed,
+            a_base,
+            a_panel_bytes,
+            a_fact,
+            b_fact,
+            b_panel_bytes,
+            bias: tensor1(bias),
+            zero: tensor0(0f32),
             work: Mutex::new(Workspace { packed_b: unsafe { Blob::new_for_size_and_align(0, 64) }, padded, k_offsets }),
         })
     }
@@ -158,7 +186,12 @@ impl ConvKernel {
     /// `input`: [1, cin, h, w]. Returns [1, cout, ho, wo].
     pub(super) fn run(&self, input: &[f32]) -> TractResult<Tensor> {
         let g = self.g;
-        ensure!(input.len() == self.cin * g.h * g.w, "conv input has {} values, expected {}", input.len(), self.cin * g.h * g.w);
+        ensure!(
+            input.len() == self.cin * g.h * g.w,
+            "conv input has {} values, expected {}",
+            input.len(),
+            self.cin * g.h * g.w
+        );
         let (ho, wo) = g.out_hw();
         let n = ho * wo;
         let mut guard = self.work.lock().unwrap_or_else(|p| p.into_inner());
@@ -187,8 +220,12 @@ impl ConvKernel {
         let barrier = Barrier::new(t);
         let k_offsets: &[u32] = k_offsets;
         let matmul = |ti: usize, m0: usize, m1: usize, n0: usize, n1: usize, b_base: usize| -> TractResult<()> {
-            let a = PanelView { base: self.a_base + (m0 / mr) * self.a_panel_bytes, panel_bytes: self.a_panel_bytes,
-                                mn: m1 - m0, fact: self.a_fact.clone() };
+            let a = PanelView {
+                base: self.a_base + (m0 / mr) * self.a_panel_bytes,
+                panel_bytes: self.a_panel_bytes,
+                mn: m1 - m0,
+                fact: self.a_fact.clone(),
+            };
             let b = PanelView { base: b_base, panel_bytes: self.b_panel_bytes, mn: n1 - n0, fact: self.b_fact.clone() };
             let int8 = matches!(self.precision, Precision::Int8 { .. });
             // SAFETY: [m0, m1) x [n0, n1) lies inside `out` ([cout, n] row-major), and each thread
@@ -196,9 +233,11 @@ impl ConvKernel {
             unsafe {
                 let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
                 let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
-                let mut ops: TVec<FusedSpec> = tvec![
-                    FusedSpec::AddMatMul { a: AsInputValue::Borrowed(&a), b: AsInputValue::Borrowed(&b), packing: self.packing },
-                ];
+                let mut ops: TVec<FusedSpec> = tvec![FusedSpec::AddMatMul {
+                    a: AsInputValue::Borrowed(&a),
+                    b: AsInputValue::Borrowed(&b),
+                    packing: self.packing
+                },];
                 // Float: bias and ReLU in the kernel. int8: the kernel stores i32 sums straight into
                 // the f32 output's memory; scale, bias and ReLU follow below, while the block is hot.
                 if !int8 {
@@ -227,8 +266,12 @@ impl ConvKernel {
                 // offsets k_offsets/columns were computed for.
                 unsafe {
                     match self.precision {
-                        Precision::Float(ConvPath::Bf16) => pack_panel_bf16(src, k_offsets, self.k, dst, pi, n, wo, wp, g.stride, nr),
-                        Precision::Int8 { act_scale } => pack_panel_i8(src, k_offsets, self.k, 1.0 / act_scale, dst, pi, n, wo, wp, g.stride, nr),
+                        Precision::Float(ConvPath::Bf16) => {
+                            pack_panel_bf16(src, k_offsets, self.k, dst, pi, n, wo, wp, g.stride, nr)
+                        }
+                        Precision::Int8 { act_scale } => {
+                            pack_panel_i8(src, k_offsets, self.k, 1.0 / act_scale, dst, pi, n, wo, wp, g.stride, nr)
+                        }
                         _ => pack_panel_f32(src, k_offsets, dst, pi, n, wo, wp, g.stride, nr),
                     }
                 }
@@ -238,7 +281,9 @@ impl ConvKernel {
             let (p0, p1) = (n_panels * ti / t, n_panels * (ti + 1) / t);
             if split_m {
                 // Every part reaches the barrier, even one whose packing panicked (then reported).
-                let packed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pack(p0, p1, ws_base + p0 * self.b_panel_bytes)));
+                let packed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    pack(p0, p1, ws_base + p0 * self.b_panel_bytes)
+                }));
                 barrier.wait();
                 ensure!(packed.is_ok(), "packing a convolution's input panicked");
                 let (q0, q1) = (m_panels * ti / t, m_panels * (ti + 1) / t);

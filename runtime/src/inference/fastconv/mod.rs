@@ -36,9 +36,9 @@ mod rewrite;
 pub mod team;
 
 #[cfg(test)]
-mod reference;
-#[cfg(test)]
 mod proptest;
+#[cfg(test)]
+mod reference;
 
 pub use kernel::ConvKernel;
 pub use op::FastConv;
@@ -101,15 +101,25 @@ impl ConvPath {
         match self {
             ConvPath::Tract => true,
             ConvPath::Fp32 => cpu_has_avx512() && kernel(F32_KERNEL).is_some(),
-            ConvPath::Bf16 => cpu_has_avx512() && std::arch::is_x86_feature_detected!("avx512bf16")
-                && tract_linalg::x86_64::amx_bf16::has_amx_bf16() && kernel(BF16_KERNEL).is_some(),
-            ConvPath::Int8 => cpu_has_avx512() && tract_linalg::x86_64::amx::has_amx_int8() && kernel(INT8_KERNEL).is_some(),
+            ConvPath::Bf16 => {
+                cpu_has_avx512()
+                    && std::arch::is_x86_feature_detected!("avx512bf16")
+                    && tract_linalg::x86_64::amx_bf16::has_amx_bf16()
+                    && kernel(BF16_KERNEL).is_some()
+            }
+            ConvPath::Int8 => {
+                cpu_has_avx512() && tract_linalg::x86_64::amx::has_amx_int8() && kernel(INT8_KERNEL).is_some()
+            }
         }
     }
 
     /// The float path an int8 model uses for its uncalibrated convolutions.
     fn float_fallback() -> Self {
-        if ConvPath::Bf16.available() { ConvPath::Bf16 } else { ConvPath::Fp32 }
+        if ConvPath::Bf16.available() {
+            ConvPath::Bf16
+        } else {
+            ConvPath::Fp32
+        }
     }
 }
 
@@ -140,6 +150,10 @@ impl Geometry {
 
     fn out_shape(&self, cout: usize) -> TVec<usize> {
         let (ho, wo) = self.out_hw();
-        if self.batched { tvec![1, cout, ho, wo] } else { tvec![cout, ho, wo] }
+        if self.batched {
+            tvec![1, cout, ho, wo]
+        } else {
+            tvec![cout, ho, wo]
+        }
     }
 }

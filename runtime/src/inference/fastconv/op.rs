@@ -17,9 +17,19 @@ pub struct FastConv {
 impl fmt::Debug for FastConv {
     fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
         let k = &self.kernel;
-        write!(f, "FastConv({:?}, {}->{} {}x{}/{} pad {}{}{})", k.precision, k.cin, k.cout, k.g.kh, k.g.kw, k.g.stride, k.g.pad,
-               if k.g.reflect { " reflect" } else { "" },
-               if k.relu { " +relu" } else { "" })
+        write!(
+            f,
+            "FastConv({:?}, {}->{} {}x{}/{} pad {}{}{})",
+            k.precision,
+            k.cin,
+            k.cout,
+            k.g.kh,
+            k.g.kw,
+            k.g.stride,
+            k.g.pad,
+            if k.g.reflect { " reflect" } else { "" },
+            if k.relu { " +relu" } else { "" }
+        )
     }
 }
 

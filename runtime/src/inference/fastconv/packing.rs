@@ -13,8 +13,10 @@ use tract_onnx::tract_core::internal::*;
 
 /// Weights [cout, k] packed once with the kernel's own A packer: (the owner of the packed
 /// panels, their base address, bytes per panel, their fact).
-pub(super) fn pack_weights(a_fmt: &dyn MMMInputFormat, weights: &Tensor)
-                           -> TractResult<(Box<dyn MMMInputValue>, usize, usize, PackedExoticFact)> {
+pub(super) fn pack_weights(
+    a_fmt: &dyn MMMInputFormat,
+    weights: &Tensor,
+) -> TractResult<(Box<dyn MMMInputValue>, usize, usize, PackedExoticFact)> {
     let a_packed = a_fmt.prepare_one(weights, 1, 0)?;
     let eager = a_packed.downcast_ref::<EagerPackedInput>().context("packed weights are not eager")?;
     let (a_base, a_panel_bytes, a_fact) = (eager.packed.as_ptr() as usize, eager.panel_bytes, eager.fact.clone());
@@ -22,8 +24,12 @@ pub(super) fn pack_weights(a_fmt: &dyn MMMInputFormat, weights: &Tensor)
 }
 
 /// Bytes of one packed B panel (nr output columns over the full K) for `precision`'s kernel.
-pub(super) fn b_panel_bytes(precision: Precision, mmm: &dyn MatMatMul, b_fmt: &dyn MMMInputFormat, k: usize)
-                            -> TractResult<usize> {
+pub(super) fn b_panel_bytes(
+    precision: Precision,
+    mmm: &dyn MatMatMul,
+    b_fmt: &dyn MMMInputFormat,
+    k: usize,
+) -> TractResult<usize> {
     Ok(match precision {
         Precision::Float(ConvPath::Fp32) => {
             let pf = b_fmt.downcast_ref::<PackedFormat>().context("f32 B packing")?;
@@ -42,10 +48,12 @@ pub(super) fn b_panel_bytes(precision: Precision, mmm: &dyn MatMatMul, b_fmt: &d
 pub(super) fn k_offsets(cin: usize, g: &Geometry) -> Vec<u32> {
     let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
     let k = cin * g.kh * g.kw;
-    (0..k).map(|i| {
-        let (c, r) = (i / (g.kh * g.kw), i % (g.kh * g.kw));
-        (c * hp * wp + (r / g.kw) * wp + r % g.kw) as u32
-    }).collect()
+    (0..k)
+        .map(|i| {
+            let (c, r) = (i / (g.kh * g.kw), i % (g.kh * g.kw));
+            (c * hp * wp + (r / g.kw) * wp + r % g.kw) as u32
+        })
+        .collect()
 }
 
 /// Writes `input` ([cin, h, w]) into the interior of `padded` ([cin, h + 2 pad, w + 2 pad]).
@@ -91,8 +99,17 @@ fn column_offsets(pi: usize, n: usize, wo: usize, wp: usize, stride: usize, nr: 
 /// f32 panel (PackedFormat f32, nr wide): for each k, nr consecutive columns.
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f")]
-pub(super) unsafe fn pack_panel_f32(src: &[f32], k_offsets: &[u32], dst: *mut u8, pi: usize, n: usize, wo: usize,
-                                    wp: usize, stride: usize, nr: usize) {
+pub(super) unsafe fn pack_panel_f32(
+    src: &[f32],
+    k_offsets: &[u32],
+    dst: *mut u8,
+    pi: usize,
+    n: usize,
+    wo: usize,
+    wp: usize,
+    stride: usize,
+    nr: usize,
+) {
     use std::arch::x86_64::*;
     let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
     let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
@@ -112,8 +129,18 @@ pub(super) unsafe fn pack_panel_f32(src: &[f32], k_offsets: &[u32], dst: *mut u8
 /// K padded with zeros to a multiple of 32.
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-pub(super) unsafe fn pack_panel_bf16(src: &[f32], k_offsets: &[u32], k: usize, dst: *mut u8, pi: usize, n: usize,
-                                     wo: usize, wp: usize, stride: usize, nr: usize) {
+pub(super) unsafe fn pack_panel_bf16(
+    src: &[f32],
+    k_offsets: &[u32],
+    k: usize,
+    dst: *mut u8,
+    pi: usize,
+    n: usize,
+    wo: usize,
+    wp: usize,
+    stride: usize,
+    nr: usize,
+) {
     use std::arch::x86_64::*;
     let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
     let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
@@ -146,8 +173,19 @@ pub(super) unsafe fn pack_panel_bf16(src: &[f32], k_offsets: &[u32], k: usize, d
 /// K padded with zeros to a multiple of 64. q = round_half_even(x * inv_scale) clamped to +-127.
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f,avx512bw")]
-pub(super) unsafe fn pack_panel_i8(src: &[f32], k_offsets: &[u32], k: usize, inv_scale: f32, dst: *mut u8, pi: usize,
-                                   n: usize, wo: usize, wp: usize, stride: usize, nr: usize) {
+pub(super) unsafe fn pack_panel_i8(
+    src: &[f32],
+    k_offsets: &[u32],
+    k: usize,
+    inv_scale: f32,
+    dst: *mut u8,
+    pi: usize,
+    n: usize,
+    wo: usize,
+    wp: usize,
+    stride: usize,
+    nr: usize,
+) {
     use std::arch::x86_64::*;
     let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
     let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);

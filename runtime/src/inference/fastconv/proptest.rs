@@ -89,12 +89,38 @@ impl Case {
 
 /// A plain case: one group, square stride, symmetric padding.
 #[allow(clippy::too_many_arguments)]
-fn plain(cin: usize, cout: usize, h: usize, w: usize, k: (usize, usize), stride: usize, pad: usize, reflect: usize,
-         relu: bool, seed: u64) -> Case {
+fn plain(
+    cin: usize,
+    cout: usize,
+    h: usize,
+    w: usize,
+    k: (usize, usize),
+    stride: usize,
+    pad: usize,
+    reflect: usize,
+    relu: bool,
+    seed: u64,
+) -> Case {
     Case {
-        spec: Spec { cin, cout, h, w, kh: k.0, kw: k.1, stride: [stride; 2], pad_before: [pad; 2], pad_after: [pad; 2],
-                     group: 1, reflect, relu, scalar_bias: false },
-        seed, input_scale: 1.0, headroom: 1.0, calibrated: true,
+        spec: Spec {
+            cin,
+            cout,
+            h,
+            w,
+            kh: k.0,
+            kw: k.1,
+            stride: [stride; 2],
+            pad_before: [pad; 2],
+            pad_after: [pad; 2],
+            group: 1,
+            reflect,
+            relu,
+            scalar_bias: false,
+        },
+        seed,
+        input_scale: 1.0,
+        headroom: 1.0,
+        calibrated: true,
     }
 }
 
@@ -102,30 +128,48 @@ fn cases() -> impl Strategy<Value = Case> {
     let shape = (1usize..=64, 1usize..=72, 1usize..=24, 1usize..=32, 1usize..=5, 1usize..=5);
     let conv = (1usize..=3, 0usize..=2, 0u8..8, 0usize..=2, any::<bool>());
     let values = (any::<u64>(), -2f32..1.0, 0.25f32..2.0, 0u8..8);
-    (shape, conv, values).prop_map(|((cin, cout, h, w, kh, kw), (stride, pad, variant, reflect, relu),
-                                     (seed, log_scale, headroom, uncalibrated))| {
-        let mut s = Spec { cin, cout, h, w, kh, kw, stride: [stride; 2], pad_before: [pad; 2], pad_after: [pad; 2],
-                           group: 1, reflect: 0, relu, scalar_bias: seed >> 61 == 0 };
-        // One case in eight each: what the lowering must leave to tract.
-        match variant {
-            0 if cin % 2 == 0 && cout % 2 == 0 => s.group = 2,
-            1 => s.stride[1] = stride % 3 + 1,
-            2 => s.pad_after[(seed % 2) as usize] += 1,
-            _ => {}
-        }
-        // A reflect Pad in one case in three (ONNX needs it narrower than the input).
-        if seed % 3 == 0 {
-            s.reflect = reflect.min(h - 1).min(w - 1);
-        }
-        let (hi, wi) = s.conv_input_hw();
-        s.kh = s.kh.min(hi + s.pad_before[0] + s.pad_after[0]);
-        s.kw = s.kw.min(wi + s.pad_before[1] + s.pad_after[1]);
-        let (ho, wo) = s.out_hw();
-        let k = cin / s.group * s.kh * s.kw;
-        let max_cout = (BUDGET / (ho * wo * k)).max(s.group) / s.group * s.group;
-        s.cout = s.cout.min(max_cout);
-        Case { spec: s, seed, input_scale: 10f32.powf(log_scale), headroom, calibrated: uncalibrated != 0 }
-    })
+    (shape, conv, values).prop_map(
+        |(
+            (cin, cout, h, w, kh, kw),
+            (stride, pad, variant, reflect, relu),
+            (seed, log_scale, headroom, uncalibrated),
+        )| {
+            let mut s = Spec {
+                cin,
+                cout,
+                h,
+                w,
+                kh,
+                kw,
+                stride: [stride; 2],
+                pad_before: [pad; 2],
+                pad_after: [pad; 2],
+                group: 1,
+                reflect: 0,
+                relu,
+                scalar_bias: seed >> 61 == 0,
+            };
+            // One case in eight each: what the lowering must leave to tract.
+            match variant {
+                0 if cin % 2 == 0 && cout % 2 == 0 => s.group = 2,
+                1 => s.stride[1] = stride % 3 + 1,
+                2 => s.pad_after[(seed % 2) as usize] += 1,
+                _ => {}
+            }
+            // A reflect Pad in one case in three (ONNX needs it narrower than the input).
+            if seed % 3 == 0 {
+                s.reflect = reflect.min(h - 1).min(w - 1);
+            }
+            let (hi, wi) = s.conv_input_hw();
+            s.kh = s.kh.min(hi + s.pad_before[0] + s.pad_after[0]);
+            s.kw = s.kw.min(wi + s.pad_before[1] + s.pad_after[1]);
+            let (ho, wo) = s.out_hw();
+            let k = cin / s.group * s.kh * s.kw;
+            let max_cout = (BUDGET / (ho * wo * k)).max(s.group) / s.group * s.group;
+            s.cout = s.cout.min(max_cout);
+            Case { spec: s, seed, input_scale: 10f32.powf(log_scale), headroom, calibrated: uncalibrated != 0 }
+        },
+    )
 }
 
 fn executor(threads: usize) -> RunOptions {
@@ -169,21 +213,35 @@ fn expected(c: &Case, x: &[f32], w: &[f32], b: &[f32], act_scale: f32) -> Expect
     let (sy, sx) = (1 + d[0] * (s.stride[0] - 1), 1 + d[1] * (s.stride[1] - 1));
     let (hd, wd) = (hi.div_ceil(sy), wi.div_ceil(sx));
     let mirror = Geometry { h: s.h, w: s.w, kh: 1, kw: 1, stride: 1, pad: s.reflect, batched: true, reflect: true };
-    let xr: Vec<f32> = (0..s.cin).flat_map(|ch| (0..hd).flat_map(move |y| (0..wd).map(move |xx| (ch, y, xx))))
-        .map(|(ch, y, xx)| padded(x, &mirror, ch, (y * sy) as isize, (xx * sx) as isize)).collect();
-    let g = Geometry { h: hd, w: wd, kh: s.kh, kw: s.kw, stride: c.strides()[0], pad: s.pad_before[0], batched: true,
-                       reflect: false };
+    let xr: Vec<f32> = (0..s.cin)
+        .flat_map(|ch| (0..hd).flat_map(move |y| (0..wd).map(move |xx| (ch, y, xx))))
+        .map(|(ch, y, xx)| padded(x, &mirror, ch, (y * sy) as isize, (xx * sx) as isize))
+        .collect();
+    let g = Geometry {
+        h: hd,
+        w: wd,
+        kh: s.kh,
+        kw: s.kw,
+        stride: c.strides()[0],
+        pad: s.pad_before[0],
+        batched: true,
+        reflect: false,
+    };
     let (cin, cout) = (s.cin, s.cout);
-    let want = reference(&xr, w, b, cin, cout, &g, s.relu, |_, t| t.iter().map(|&(a, v)| a as f64 * v as f64).sum::<f64>() as f32);
+    let want = reference(&xr, w, b, cin, cout, &g, s.relu, |_, t| {
+        t.iter().map(|&(a, v)| a as f64 * v as f64).sum::<f64>() as f32
+    });
     let abs_b: Vec<f32> = b.iter().map(|v| v.abs()).collect();
     let scale = reference(&xr, w, &abs_b, cin, cout, &g, false, |_, t| t.iter().map(|&(a, v)| (a * v).abs()).sum());
     let sw: Vec<f32> = w.chunks_exact(c.k()).map(|r| r.iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0).collect();
     let zeros = vec![0f32; cout];
     let quant = reference(&xr, w, &zeros, cin, cout, &g, false, |o, t| {
-        t.iter().map(|&(a, v)| {
-            let e = (act_scale / 2.0).max(v.abs() - 127.0 * act_scale);
-            e * (a.abs() + sw[o] / 2.0) + v.abs() * sw[o] / 2.0
-        }).sum()
+        t.iter()
+            .map(|&(a, v)| {
+                let e = (act_scale / 2.0).max(v.abs() - 127.0 * act_scale);
+                e * (a.abs() + sw[o] / 2.0) + v.abs() * sw[o] / 2.0
+            })
+            .sum()
     });
     let k = c.k() as f32;
     let bound_fp32 = scale.iter().map(|&s| (k + 4.0) * EPS * s).collect();
@@ -225,18 +283,28 @@ fn check(c: &Case) -> Result<(), TestCaseError> {
                 // The reflect Pad is absorbed into an unpadded convolution it feeds directly (ONNX
                 // keeps it narrower than the input, which is all the lowering needs).
                 let pad_left = model.nodes().iter().any(|n| n.name == "pad");
-                let absorbable = s.reflect > 0 && s.pad_before[0] == 0 && c.downsampled() == [false, false]
-                    && s.h > s.reflect && s.w > s.reflect;
+                let absorbable = s.reflect > 0
+                    && s.pad_before[0] == 0
+                    && c.downsampled() == [false, false]
+                    && s.h > s.reflect
+                    && s.w > s.reflect;
                 prop_assert_eq!(pad_left, s.reflect > 0 && !absorbable, "{:?}: reflect Pad left in the model", path);
             }
             outs.push(run(model, threads, &input).map_err(fail)?);
         }
-        prop_assert!(outs[0].iter().zip(&outs[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "{:?}: 1 and 2 threads differ",
-                     path);
+        prop_assert!(
+            outs[0].iter().zip(&outs[1]).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{:?}: 1 and 2 threads differ",
+            path
+        );
         let got = &outs[0];
         if !path.available() || !c.lowered() {
             // Tract's convolution, or the lowering left it to tract: exactly tract's.
-            prop_assert!(got.iter().zip(&tract).all(|(a, b)| a.to_bits() == b.to_bits()), "{:?}: not tract's output", path);
+            prop_assert!(
+                got.iter().zip(&tract).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{:?}: not tract's output",
+                path
+            );
         }
         let Some(e) = &expected else { continue };
         if !path.available() {
@@ -248,8 +316,17 @@ fn check(c: &Case) -> Result<(), TestCaseError> {
             _ => &e.bound_fp32,
         };
         for (i, ((&g, &r), &tol)) in got.iter().zip(&e.want).zip(bound).enumerate() {
-            prop_assert!((g - r).abs() <= tol, "{:?} (computed as {:?}) at {}: {} vs reference {} (|err| {:e} > bound {:e})",
-                         path, effective(path, c), i, g, r, (g - r).abs(), tol);
+            prop_assert!(
+                (g - r).abs() <= tol,
+                "{:?} (computed as {:?}) at {}: {} vs reference {} (|err| {:e} > bound {:e})",
+                path,
+                effective(path, c),
+                i,
+                g,
+                r,
+                (g - r).abs(),
+                tol
+            );
         }
     }
     Ok(())

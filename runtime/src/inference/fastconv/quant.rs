@@ -6,8 +6,10 @@
 /// clamped to [-127, 127].
 #[inline]
 #[target_feature(enable = "avx512f")]
-pub(super) unsafe fn quantize_lanes(v: std::arch::x86_64::__m512, inv_scale: std::arch::x86_64::__m512)
-                                    -> std::arch::x86_64::__m512i {
+pub(super) unsafe fn quantize_lanes(
+    v: std::arch::x86_64::__m512,
+    inv_scale: std::arch::x86_64::__m512,
+) -> std::arch::x86_64::__m512i {
     use std::arch::x86_64::*;
     let (lo, hi, byte) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0), _mm512_set1_epi32(0xFF));
     // Clamp in float first: the conversion turns anything past i32 (and +inf) into i32::MIN.
@@ -50,10 +52,10 @@ pub(super) fn quantize_weights(w: &[f32], cout: usize, k: usize) -> (Vec<i8>, Ve
 
 #[cfg(test)]
 mod tests {
+    use super::*;
     use crate::fastconv::kernel::{ConvKernel, Precision};
     use crate::fastconv::reference::{case, f32s, geometry, lacks, reference};
     use crate::fastconv::ConvPath;
-    use super::*;
 
     #[test]
     fn int8_matches_integer_arithmetic_exactly() {
@@ -69,10 +71,14 @@ mod tests {
         let inv = 1.0 / act_scale;
         let want = reference(&x, &w, &b, cin, cout, &g, true, |o, terms| {
             // The kernel's arithmetic: exact i32 sums of int8 products, then one f32 fma.
-            let acc: i32 = terms.iter().enumerate().map(|(i, &(_, v))| {
-                let qx = (v * inv).round_ties_even().clamp(-127.0, 127.0) as i32;
-                qx * qw[o * cin * 9 + i] as i32
-            }).sum();
+            let acc: i32 = terms
+                .iter()
+                .enumerate()
+                .map(|(i, &(_, v))| {
+                    let qx = (v * inv).round_ties_even().clamp(-127.0, 127.0) as i32;
+                    qx * qw[o * cin * 9 + i] as i32
+                })
+                .sum();
             (acc as f32).mul_add(sw[o] * act_scale, 0.0)
         });
         // The reference adds the bias after its own fma(acc, scale, 0); the kernel fuses it into

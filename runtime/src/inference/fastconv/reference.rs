@@ -12,10 +12,12 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 /// A small seeded input and weights (no rand dependency: a fixed LCG).
 pub(super) fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
     let mut s = seed;
-    (0..n).map(|_| {
-        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * scale
-    }).collect()
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * scale
+        })
+        .collect()
 }
 
 /// Input value at padded position (y, x) of channel c, for zero or reflect padding.
@@ -23,8 +25,20 @@ pub(super) fn padded(x: &[f32], g: &Geometry, c: usize, y: isize, xx: isize) -> 
     let (h, w, p) = (g.h as isize, g.w as isize, g.pad as isize);
     let (mut y, mut xx) = (y - p, xx - p);
     if g.reflect {
-        y = if y < 0 { -y } else if y >= h { 2 * h - 2 - y } else { y };
-        xx = if xx < 0 { -xx } else if xx >= w { 2 * w - 2 - xx } else { xx };
+        y = if y < 0 {
+            -y
+        } else if y >= h {
+            2 * h - 2 - y
+        } else {
+            y
+        };
+        xx = if xx < 0 {
+            -xx
+        } else if xx >= w {
+            2 * w - 2 - xx
+        } else {
+            xx
+        };
     } else if y < 0 || y >= h || xx < 0 || xx >= w {
         return 0.0;
     }
@@ -33,8 +47,16 @@ pub(super) fn padded(x: &[f32], g: &Geometry, c: usize, y: isize, xx: isize) -> 
 
 /// The convolution computed directly; `dot(o, [(weight, input)])` sums output channel o's terms.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn reference(x: &[f32], w: &[f32], b: &[f32], cin: usize, cout: usize, g: &Geometry, relu: bool,
-                        dot: impl Fn(usize, &[(f32, f32)]) -> f32) -> Vec<f32> {
+pub(super) fn reference(
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    cin: usize,
+    cout: usize,
+    g: &Geometry,
+    relu: bool,
+    dot: impl Fn(usize, &[(f32, f32)]) -> f32,
+) -> Vec<f32> {
     let (ho, wo) = g.out_hw();
     let mut out = vec![0f32; cout * ho * wo];
     for o in 0..cout {
@@ -62,7 +84,13 @@ pub(super) fn geometry(reflect: bool) -> Geometry {
 }
 
 /// Seeded input, weights and bias for a 3x3 convolution of `cin` -> `cout` channels.
-pub(super) fn case(cin: usize, cout: usize, g: &Geometry, seed: u64, input_scale: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+pub(super) fn case(
+    cin: usize,
+    cout: usize,
+    g: &Geometry,
+    seed: u64,
+    input_scale: f32,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     (values(cin * g.h * g.w, seed, input_scale), values(cout * cin * 9, seed + 1, 0.5), values(cout, seed + 2, 0.1))
 }
 
@@ -77,8 +105,21 @@ pub(super) fn lacks(path: ConvPath) -> bool {
         return false;
     }
     eprintln!("SKIPPED: {} path: this CPU has no {}", path.name(), path.requirement());
-    let s = Spec { cin: 2, cout: 3, h: 6, w: 7, kh: 3, kw: 3, stride: [1, 1], pad_before: [1, 1], pad_after: [1, 1],
-                   group: 1, reflect: 0, relu: false, scalar_bias: false };
+    let s = Spec {
+        cin: 2,
+        cout: 3,
+        h: 6,
+        w: 7,
+        kh: 3,
+        kw: 3,
+        stride: [1, 1],
+        pad_before: [1, 1],
+        pad_after: [1, 1],
+        group: 1,
+        reflect: 0,
+        relu: false,
+        scalar_bias: false,
+    };
     let mut model = conv_model(&s, &values(s.weights_len(), 1, 0.5), &values(s.cout, 2, 0.1)).unwrap();
     let scales = ActivationScales::from([("conv".to_string(), 0.01)]);
     assert_eq!(lower_convolutions(&mut model, path, 2, &scales).unwrap(), 0, "{path:?} lowered on a CPU without it");
@@ -118,8 +159,10 @@ impl Spec {
 
     pub fn out_hw(&self) -> (usize, usize) {
         let (h, w) = self.conv_input_hw();
-        ((h + self.pad_before[0] + self.pad_after[0] - self.kh) / self.stride[0] + 1,
-         (w + self.pad_before[1] + self.pad_after[1] - self.kw) / self.stride[1] + 1)
+        (
+            (h + self.pad_before[0] + self.pad_after[0] - self.kh) / self.stride[0] + 1,
+            (w + self.pad_before[1] + self.pad_after[1] - self.kw) / self.stride[1] + 1,
+        )
     }
 
     pub fn weights_len(&self) -> usize {
@@ -134,7 +177,8 @@ pub(super) fn conv_model(s: &Spec, w: &[f32], b: &[f32]) -> TractResult<TypedMod
     let mut x = model.add_source("x", f32::fact([1, s.cin, s.h, s.w]))?;
     if s.reflect > 0 {
         let r = s.reflect;
-        x = model.wire_node("pad", Pad { pads: vec![(0, 0), (0, 0), (r, r), (r, r)], mode: PadMode::Reflect }, &[x])?[0];
+        x = model.wire_node("pad", Pad { pads: vec![(0, 0), (0, 0), (r, r), (r, r)], mode: PadMode::Reflect }, &[x])?
+            [0];
     }
     let kernel = tensor1(w).into_shape(&[s.cout, s.cin / s.group, s.kh, s.kw])?;
     let kernel = model.add_const("w", kernel)?;

@@ -18,8 +18,12 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 /// dilation, square stride and symmetric padding) with [`FastConv`], fusing a following ReLU.
 /// Returns how many were replaced. `Tract`, or a CPU without the kernels, replaces none.
 /// `scales` is read by the int8 path only.
-pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize, scales: &ActivationScales)
-                          -> TractResult<usize> {
+pub fn lower_convolutions(
+    model: &mut TypedModel,
+    path: ConvPath,
+    threads: usize,
+    scales: &ActivationScales,
+) -> TractResult<usize> {
     if path == ConvPath::Tract || !path.available() {
         return Ok(0);
     }
@@ -37,8 +41,11 @@ pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize
             geometry = Geometry { h: geometry.h - 2 * pad, w: geometry.w - 2 * pad, pad, reflect: true, ..geometry };
             input = source;
         }
-        let (Some(w), Some(b)) = (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
-        else { continue };
+        let (Some(w), Some(b)) =
+            (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
+        else {
+            continue;
+        };
         if w.datum_type() != f32::datum_type() || b.datum_type() != f32::datum_type() {
             continue; // tract's to compute
         }
@@ -58,8 +65,16 @@ pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize
             },
             p => Precision::Float(p),
         };
-        let kernel = ConvKernel::new(w.try_as_plain_ram()?.as_slice::<f32>()?, &bias, cin, cout, geometry, relu.is_some(),
-                                     precision, team.clone())?;
+        let kernel = ConvKernel::new(
+            w.try_as_plain_ram()?.as_slice::<f32>()?,
+            &bias,
+            cin,
+            cout,
+            geometry,
+            relu.is_some(),
+            precision,
+            team.clone(),
+        )?;
         let out_node = relu.unwrap_or(id);
         let mut patch = TypedModelPatch::default();
         let x = patch.tap_model(model, input)?;
@@ -77,8 +92,11 @@ pub fn lower_convolutions(model: &mut TypedModel, path: ConvPath, threads: usize
 
 fn geometry(model: &TypedModel, node: &TypedNode, conv: &Conv) -> TractResult<Option<Geometry>> {
     let p = &conv.pool_spec;
-    let ok = conv.group == 1 && conv.q_params.is_none() && conv.kernel_fmt == KernelFormat::OIHW
-        && matches!(p.data_format, DataFormat::NCHW | DataFormat::CHW) && p.kernel_shape.len() == 2
+    let ok = conv.group == 1
+        && conv.q_params.is_none()
+        && conv.kernel_fmt == KernelFormat::OIHW
+        && matches!(p.data_format, DataFormat::NCHW | DataFormat::CHW)
+        && p.kernel_shape.len() == 2
         && p.dilations.as_ref().is_none_or(|d| d.iter().all(|&x| x == 1));
     let fact = model.outlet_fact(node.inputs[0])?;
     let Some(shape) = fact.shape.as_concrete() else { return Ok(None) };
@@ -95,13 +113,26 @@ fn geometry(model: &TypedModel, node: &TypedNode, conv: &Conv) -> TractResult<Op
     let strides = p.strides.clone().unwrap_or_else(|| tvec![1, 1]);
     let pad = match &p.padding {
         PaddingSpec::Valid => 0,
-        PaddingSpec::Explicit(a, b) | PaddingSpec::ExplicitOnnxPool(a, b, false) if a == b && a.len() == 2 && a[0] == a[1] => a[0],
+        PaddingSpec::Explicit(a, b) | PaddingSpec::ExplicitOnnxPool(a, b, false)
+            if a == b && a.len() == 2 && a[0] == a[1] =>
+        {
+            a[0]
+        }
         _ => return Ok(None),
     };
     if strides[0] != strides[1] {
         return Ok(None);
     }
-    let g = Geometry { h: shape[1], w: shape[2], kh: p.kernel_shape[0], kw: p.kernel_shape[1], stride: strides[0], pad, batched, reflect: false };
+    let g = Geometry {
+        h: shape[1],
+        w: shape[2],
+        kh: p.kernel_shape[0],
+        kw: p.kernel_shape[1],
+        stride: strides[0],
+        pad,
+        batched,
+        reflect: false,
+    };
     Ok((g.h + 2 * pad >= g.kh && g.w + 2 * pad >= g.kw).then_some(g))
 }
 
@@ -111,14 +142,20 @@ fn reflect_pad_before(model: &TypedModel, conv: &TypedNode, g: &Geometry) -> Tra
     use tract_onnx::tract_core::ops::array::{Pad, PadMode};
     let prev = model.node(conv.inputs[0].node);
     let Some(pad) = prev.op_as::<Pad>() else { return Ok(None) };
-    if g.pad != 0 || !matches!(pad.mode, PadMode::Reflect) || prev.outputs[0].successors.len() != 1
-        || model.output_outlets()?.contains(&conv.inputs[0]) {
+    if g.pad != 0
+        || !matches!(pad.mode, PadMode::Reflect)
+        || prev.outputs[0].successors.len() != 1
+        || model.output_outlets()?.contains(&conv.inputs[0])
+    {
         return Ok(None);
     }
     let spatial = pad.pads.len() - 2;
     let p = pad.pads[spatial].0;
-    let ok = pad.pads[..spatial].iter().all(|&x| x == (0, 0)) && pad.pads[spatial..].iter().all(|&x| x == (p, p))
-        && p > 0 && g.h > 3 * p && g.w > 3 * p;
+    let ok = pad.pads[..spatial].iter().all(|&x| x == (0, 0))
+        && pad.pads[spatial..].iter().all(|&x| x == (p, p))
+        && p > 0
+        && g.h > 3 * p
+        && g.w > 3 * p;
     Ok(ok.then_some((p, prev.inputs[0])))
 }
 
@@ -134,7 +171,10 @@ fn relu_after(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
         return Ok(None);
     }
     let other = next.inputs[1 - succ[0].slot];
-    let zero = model.outlet_fact(other)?.konst.as_ref()
+    let zero = model
+        .outlet_fact(other)?
+        .konst
+        .as_ref()
         .is_some_and(|k| k.len() == 1 && k.cast_to_scalar::<f32>().is_ok_and(|v| v == 0.0));
     Ok(zero.then_some(next.id))
 }

@@ -62,7 +62,9 @@ impl Team {
         for part in 1..size.max(1) {
             let shared = team.shared.clone();
             // On an error, dropping `team` stops and joins the workers started so far.
-            team.workers.push(std::thread::Builder::new().name(format!("ppgeo-conv-{part}")).spawn(move || work(&shared, part))?);
+            team.workers.push(
+                std::thread::Builder::new().name(format!("ppgeo-conv-{part}")).spawn(move || work(&shared, part))?,
+            );
         }
         Ok(team)
     }
@@ -82,7 +84,9 @@ impl Team {
         let busy = self.busy.lock().unwrap_or_else(|p| p.into_inner());
         // SAFETY: only the lifetime is erased; this function waits below until no worker holds
         // the job any more.
-        let job = Job(unsafe { std::mem::transmute::<*const (dyn Fn(usize) + Sync + '_), *const (dyn Fn(usize) + Sync + 'static)>(f) });
+        let job = Job(unsafe {
+            std::mem::transmute::<*const (dyn Fn(usize) + Sync + '_), *const (dyn Fn(usize) + Sync + 'static)>(f)
+        });
         {
             let mut s = self.shared.lock();
             s.epoch += 1;
