@@ -1,6 +1,6 @@
 //! Parts 2 and 3 of `ppgeo-bench`, the live run: `ppgeo run` and `ppgeo camera` as child processes
 //! on a bench-private config (camera service, iceoryx2 prefix, zenoh prefix and port), this process
-//! subscribed over zenoh to <prefix>/control and <prefix>/health with the receive time
+//! subscribed over zenoh to `<prefix>/control` and `<prefix>/health` with the receive time
 //! (CLOCK_MONOTONIC). Warm-up until the first policy control, then the soak clock; the daemon's
 //! memory (VmRSS, RssAnon, RssShmem) every second; SIGTERM at the end. Collects the raw messages; e2e.rs turns them into figures.
 
@@ -44,7 +44,7 @@ pub struct Live {
     pub problems: Vec<String>,
 }
 
-/// One sample of /proc/<pid>/status, KiB: VmRSS = private (RssAnon) + file-backed + shared memory
+/// One sample of `/proc/<pid>/status`, KiB: VmRSS = private (RssAnon) + file-backed + shared memory
 /// (RssShmem: the pages of the camera's iceoryx2 sample pool this process has touched).
 #[derive(Clone, Copy, Debug)]
 pub struct Rss {

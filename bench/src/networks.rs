@@ -48,7 +48,10 @@ impl Row {
 }
 
 /// Golden inputs for `file`, by input name.
-fn inputs(index: &Index, file: &str) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>, String> {
+/// A network input: its name, shape and values.
+type NamedInput = (String, Vec<usize>, Vec<f32>);
+
+fn inputs(index: &Index, file: &str) -> Result<Vec<NamedInput>, String> {
     let fx = &index.fixtures[0];
     let e = |x: ppgeo_runtime::Error| x.to_string();
     let enc = &fx.outputs["encoder"];

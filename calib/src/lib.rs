@@ -21,8 +21,11 @@ pub mod verify;
 use ppgeo_runtime::camera::{frame_from, CameraHeader};
 use ppgeo_runtime::{Manifest, Preprocessor};
 
+/// Network inputs of a frame sequence, and the frames' (width, height).
+pub type NetworkInputs = (Vec<Vec<f32>>, (u32, u32));
+
 /// Preprocess every frame into a network input; all frames must have one resolution.
-pub fn network_inputs(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)]) -> Result<(Vec<Vec<f32>>, (u32, u32)), String> {
+pub fn network_inputs(m: &Manifest, frames: &[(CameraHeader, Vec<u8>)]) -> Result<NetworkInputs, String> {
     let first = frames.first().ok_or("no frames")?.0;
     let mut pre = Preprocessor::new(&m.preprocessing);
     let mut out = Vec::with_capacity(frames.len());

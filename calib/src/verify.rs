@@ -17,7 +17,7 @@ pub struct VerifyOptions<'a> {
     /// Check every n-th target frame.
     pub every: usize,
     pub threads: Compute,
-    /// Write verify_<t>.png (target | t-1 warped into t | error map) for the first target here.
+    /// Write `verify_<t>.png` (target | t-1 warped into t | error map) for the first target here.
     pub png_dir: Option<&'a Path>,
 }
 

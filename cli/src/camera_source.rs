@@ -38,7 +38,7 @@ pub struct Args {
     /// Publish as BGR8 instead of RGB8.
     #[arg(long)]
     bgr: bool,
-    /// Also publish <prefix>/vehicle_state with this speed (m/s) at the frame rate.
+    /// Also publish `<prefix>/vehicle_state` with this speed (m/s) at the frame rate.
     #[arg(long)]
     speed: Option<f32>,
     #[arg(long, default_value = "LANE_FOLLOW", value_parser = crate::parse_command)]

@@ -84,7 +84,7 @@ fn camera_killed_gives_failsafe_then_recovers_after_restart() {
     // camera_stale failsafe there is no gap of more than max_frame_age + 2 ticks.
     let controls = listener.of_type("control");
     let first_stale = controls.iter().position(|c| c["reason"] == "camera_stale").unwrap();
-    let last_ok = controls[..first_stale].iter().rposition(|c| is_policy_control(c)).unwrap();
+    let last_ok = controls[..first_stale].iter().rposition(is_policy_control).unwrap();
     let gap_ms = (controls[first_stale]["publish_ns"].as_u64().unwrap()
         - controls[last_ok]["capture_ns"].as_u64().unwrap()) as f64
         / 1e6;

@@ -176,7 +176,7 @@ impl Manifest {
                     ));
                 }
                 if t.shape.is_empty()
-                    || t.shape.iter().any(|&d| d == 0)
+                    || t.shape.contains(&0)
                     || t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).is_none_or(|n| n > 1 << 26)
                 {
                     return Err(format!("files.{file}: tensor {} has an unusable shape {:?}", t.name, t.shape));

@@ -124,7 +124,7 @@ impl<L: Lane> Driver<L> {
                 msgs.lane_arrived = true;
                 take_lane_result(&mut self.engine, &mut msgs, result, now_ns);
             }
-            let due = self.tick % self.lane_every as u64 == 0;
+            let due = self.tick.is_multiple_of(self.lane_every as u64);
             if due
                 && msgs.policy_ran
                 && self.have_prev

@@ -186,7 +186,7 @@ impl GeometryLane {
         self
     }
 
-    /// PoseNet over [a, b] (preprocessed [1,3,H,W] inputs): motion and intrinsics.
+    /// PoseNet over [a, b] (preprocessed \[1,3,H,W\] inputs): motion and intrinsics.
     pub fn pose(
         &mut self,
         a: &[f32],
@@ -219,7 +219,7 @@ impl GeometryLane {
         &self.depth_map
     }
 
-    /// `prev` and `cur` are preprocessed [1,3,H,W] inputs.
+    /// `prev` and `cur` are preprocessed \[1,3,H,W\] inputs.
     pub fn run(&mut self, prev: &[f32], cur: &[f32]) -> Result<LaneOutput> {
         let (motion, intrinsics) = self.pose(prev, cur)?;
         let depth = self.depth(cur)?;

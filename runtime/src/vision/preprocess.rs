@@ -3,7 +3,7 @@
 //!
 //! Steps, as the manifest says (PPGeo: any size -> 320x180, rows 10..170): antialiased bilinear
 //! resize bit-exact with PIL's BILINEAR (see [`crate::resize`]) into a preallocated u8 image,
-//! then crop, channel order fix-up and u8 -> [0,1]. The resampler is rebuilt only when the
+//! then crop, channel order fix-up and u8 -> \[0,1\]. The resampler is rebuilt only when the
 //! camera's frame size changes.
 
 use crate::error::FrameError;
@@ -122,7 +122,7 @@ impl Preprocessor {
         Ok(())
     }
 
-    /// Crop, reorder to RGB and scale the resized image into `out` ([1,3,H,W] f32 in [0,1]).
+    /// Crop, reorder to RGB and scale the resized image into `out` (\[1,3,H,W\] f32 in \[0,1\]).
     pub fn write_tensor(&self, format: PixelFormat, out: &mut [f32]) {
         assert_eq!(out.len(), self.output_len(), "output tensor size");
         let (w, h) = (self.out_width as usize, self.out_height as usize);

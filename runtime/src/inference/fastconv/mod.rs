@@ -8,7 +8,7 @@
 //!   packed-B panel layout, in L2-sized chunks that the kernel consumes at once;
 //! - the kernel runs with bias and ReLU fused, storing straight into the output;
 //! - work is split by output columns (or rows, when there are few columns) over the network's
-//!   worker [`Team`]. Each output element is one kernel dot product over the full K in a fixed
+//!   worker [`Team`](team::Team). Each output element is one kernel dot product over the full K in a fixed
 //!   order, whatever the split, so results are bit-identical for any thread count.
 //!
 //! Precision: `Fp32` uses the AVX-512 f32 kernel (`avx512_mmm_f32_16x12`, the same arithmetic as
