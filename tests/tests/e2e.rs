@@ -415,7 +415,7 @@ fn a_recorded_live_run_replays_field_by_field() {
         let listener = env.listener();
         let log = env.dir.join("ticks.bin");
         let _camera = env.spawn("camera", &["camera", "--rate", "7", "--speed", "4.5", "--command", "RIGHT"]);
-        let mut daemon = env.spawn("daemon", &["run", "--ticks", "30", "--record", log.to_str().unwrap()]);
+        let mut daemon = env.spawn("daemon", &["run", "--ticks", "40", "--record", log.to_str().unwrap()]);
         let status = wait_exit(&mut daemon, 90 * SEC).expect("the daemon stops after --ticks");
         assert!(status.success(), "{name}: daemon failed: {}", daemon.log_text());
         std::thread::sleep(Duration::from_millis(300)); // the last messages in flight
@@ -454,7 +454,11 @@ fn a_recorded_live_run_replays_field_by_field() {
             .collect();
         let live: Vec<serde_json::Value> = listener.messages.lock().unwrap().iter().map(|(_, v)| v.clone()).collect();
         let live_ticks: std::collections::BTreeSet<u64> = live.iter().map(|v| v["tick"].as_u64().unwrap()).collect();
-        assert!(live_ticks.len() >= 25, "{name}: the listener heard only ticks {live_ticks:?}");
+        // The listener's session may connect some ticks after the daemon starts publishing.
+        assert!(
+            live_ticks.len() >= 20 && live_ticks.contains(&40),
+            "{name}: the listener heard only ticks {live_ticks:?}"
+        );
         for v in live {
             let k = key(&v);
             let twin = replayed.get(&k).unwrap_or_else(|| panic!("{name}: replay has no {k:?}"));
