@@ -89,38 +89,10 @@ pub fn parse_command(s: &str) -> Result<NavCommand, String> {
     NavCommand::from_name(s).ok_or_else(|| format!("{s:?} is not one of LEFT, RIGHT, STRAIGHT, LANE_FOLLOW"))
 }
 
-struct StderrLogger;
-
-impl log::Log for StderrLogger {
-    fn enabled(&self, m: &log::Metadata) -> bool {
-        m.target().starts_with("ppgeo")
-    }
-    fn log(&self, r: &log::Record) {
-        if self.enabled(r.metadata()) {
-            eprintln!("[ppgeo {}] {}", r.level().as_str().to_lowercase(), r.args());
-        }
-    }
-    fn flush(&self) {}
-}
-
-static LOGGER: StderrLogger = StderrLogger;
-
-fn load_config(cli: &Cli) -> Result<Config, String> {
-    let mut c = match &cli.config {
-        Some(p) => Config::load(p).map_err(|e| e.to_string())?,
-        None => Config::embedded_default(),
-    };
-    if let Some(m) = &cli.models {
-        c.models.dir = m.display().to_string();
-    }
-    Ok(c)
-}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let _ = log::set_logger(&LOGGER);
-    log::set_max_level(cli.log);
-    let config = match load_config(&cli) {
+    ppgeo_runtime::daemon::logging::log_to_stderr("ppgeo", cli.log);
+    let config = match Config::resolve(cli.config.as_deref(), cli.models.as_deref()) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("ppgeo: invalid config: {e}");

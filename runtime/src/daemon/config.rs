@@ -100,6 +100,19 @@ impl Config {
         Self::parse(&text, &name)
     }
 
+    /// The config as the tools take it: the file given (else the embedded default), with the
+    /// models folder overridden when one is given.
+    pub fn resolve(file: Option<&std::path::Path>, models: Option<&std::path::Path>) -> Result<Self, ConfigError> {
+        let mut c = match file {
+            Some(p) => Self::load(p)?,
+            None => Self::embedded_default(),
+        };
+        if let Some(m) = models {
+            c.models.dir = m.display().to_string();
+        }
+        Ok(c)
+    }
+
     /// Parse and validate; `source_name` names the file in errors.
     pub fn parse(text: &str, source_name: &str) -> Result<Self, ConfigError> {
         let c: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {

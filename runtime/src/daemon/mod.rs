@@ -8,7 +8,7 @@
 //! - [`record`]: camera recordings and the daemon's tick logs
 //! - [`replay`]: a tick log or camera frames through the tick driver, as JSON lines
 //! - [`clock`]: CLOCK_MONOTONIC, absolute-deadline sleep, real-time set-up
-//! - [`signal`]: SIGINT/SIGTERM as a stop request
+//! - [`signal`]: SIGINT/SIGTERM as a stop request; [`logging`]: the tools' log on stderr
 //! - [`error`]: the daemon's errors
 //!
 //! The transports (iceoryx2, zenoh: `shm`, `bus`, `live`) come with the `transport` feature (on by
@@ -22,6 +22,7 @@ pub mod config;
 pub mod error;
 #[cfg(feature = "transport")]
 pub mod live;
+pub mod logging;
 pub mod messages;
 pub mod record;
 pub mod replay;
