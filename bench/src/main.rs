@@ -92,20 +92,7 @@ const HANDOFF_FRAMES: u64 = 400;
 const ICEORYX_PREFIX: &str = "ppgeo_bench_";
 const RSS_LIMIT_KIB: i64 = 1024;
 
-pub struct Stats {
-    pub n: usize,
-    pub median: f64,
-    pub p99: f64,
-    pub max: f64,
-}
-
-/// Median, p99 (nearest rank) and max of the finite values in `v`; None when there are none.
-pub fn stats(v: &[f64]) -> Option<Stats> {
-    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    s.sort_by(f64::total_cmp);
-    let at = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
-    (!s.is_empty()).then(|| Stats { n: s.len(), median: s[s.len() / 2], p99: at(0.99), max: s[s.len() - 1] })
-}
+pub use ppgeo_runtime::daemon::stats::stats;
 
 pub fn stats_json(v: &[f64]) -> Value {
     match stats(v) {

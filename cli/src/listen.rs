@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use ppgeo_runtime::clock::monotonic_ns;
 use ppgeo_runtime::config::Config;
+use ppgeo_runtime::daemon::stats::stats;
 use zenoh::Wait;
 
 #[derive(clap::Args)]
@@ -28,13 +29,9 @@ pub struct Args {
 }
 
 /// (median, p99 by nearest rank) of the finite values, as ppgeo-bench computes them; NaN without values.
+/// Median and p99 of the finite samples (NaN without any).
 fn median_p99(v: &[f64]) -> (f64, f64) {
-    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if s.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    s.sort_by(f64::total_cmp);
-    (s[s.len() / 2], s[((s.len() - 1) as f64 * 0.99).round() as usize])
+    stats(v).map_or((f64::NAN, f64::NAN), |s| (s.median, s.p99))
 }
 
 pub fn run(config: &Config, args: Args) -> Result<(), String> {

@@ -9,7 +9,7 @@
 //! - [`replay`]: a tick log or camera frames through the tick driver, as JSON lines
 //! - [`clock`]: CLOCK_MONOTONIC, absolute-deadline sleep, real-time set-up
 //! - [`signal`]: SIGINT/SIGTERM as a stop request; [`logging`]: the tools' log on stderr
-//! - [`error`]: the daemon's errors
+//! - [`error`]: the daemon's errors; [`stats`]: latency summaries for the tools
 //!
 //! The transports (iceoryx2, zenoh: `shm`, `bus`, `live`) come with the `transport` feature (on by
 //! default); without it the crate still reads recordings, replays and validates frames.
@@ -29,6 +29,7 @@ pub mod replay;
 #[cfg(feature = "transport")]
 pub mod shm;
 pub mod signal;
+pub mod stats;
 
 pub use error::DaemonError;
 #[cfg(feature = "transport")]
