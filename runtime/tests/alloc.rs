@@ -91,8 +91,9 @@ fn our_code_allocates_nothing_per_tick() {
 /// remain.
 #[test]
 fn the_daemons_tick_path_allocates_only_inside_tract() {
+    use ppgeo_runtime::camera::Drained;
     use ppgeo_runtime::config::Config;
-    use ppgeo_runtime::driver::{CameraCounts, Driver, TickInput};
+    use ppgeo_runtime::driver::{Driver, TickInput};
     use ppgeo_runtime::engine::{Engine, FrameInput, VehicleInput};
     use ppgeo_runtime::lane::InlineLane;
     use ppgeo_runtime::messages::{encode, MAX_MESSAGE_BYTES};
@@ -113,7 +114,7 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
         let input = TickInput {
             now_ns: 1_000 * i,
             frame: FrameInput::Frame { view: frame(), sequence: i, capture_ns: 1_000 * i },
-            camera: CameraCounts { received: true, superseded: 1, drops: 0 },
+            camera: Drained { received: true, superseded: 1, drops: 0 },
             vehicle: Some(VehicleInput { speed_mps: 5.0, command: Command::LaneFollow, received_ns: 1_000 * i }),
             vehicle_malformed: 0,
         };

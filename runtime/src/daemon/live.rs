@@ -10,7 +10,7 @@ use crate::bus::{self, Outputs};
 use crate::camera::{frame_from, CameraSample, CameraSubscriber};
 use crate::clock::{monotonic_ns, realtime_setup, sleep_until_ns};
 use crate::config::Config;
-use crate::driver::{self, CameraCounts, Driver, TickInput};
+use crate::driver::{self, Driver, TickInput};
 use crate::engine::{FrameInput, TickMessages};
 use crate::lane::ThreadLane;
 use crate::messages::*;
@@ -49,7 +49,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
         }
         None => None,
     };
-    let loaded = driver::load(config, manifest, compute, known_k)?;
+    let loaded = driver::load(config, &manifest, compute, known_k)?;
     let input_len = loaded.engine.policy.image().len();
     let lane = match loaded.lane {
         Some(l) => Some(
@@ -98,8 +98,6 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             log::error!("{e}");
             Default::default()
         });
-        let camera_counts =
-            CameraCounts { received: drained.received, superseded: drained.superseded, drops: drained.drops };
         let frame = match &held {
             None => FrameInput::Absent,
             Some(s) => match frame_from(s.user_header(), s.payload()) {
@@ -116,8 +114,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             let v = vehicle.lock().unwrap_or_else(|p| p.into_inner());
             (v.latest, v.malformed)
         };
-        let input =
-            TickInput { now_ns: t_start, frame, camera: camera_counts, vehicle: vehicle_now, vehicle_malformed };
+        let input = TickInput { now_ns: t_start, frame, camera: drained, vehicle: vehicle_now, vehicle_malformed };
         let mut msgs: TickMessages = driver.tick(input, &clock);
 
         let t_end = monotonic_ns();
@@ -133,7 +130,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
         publish_failures += publish(&outputs, &mut msgs, monotonic_ns(), &mut buf);
 
         if let Some(w) = log_writer.as_mut() {
-            let (frame, payload) = match (&held, camera_counts.received) {
+            let (frame, payload) = match (&held, drained.received) {
                 (None, _) => (FrameRecord::Absent, &[][..]),
                 (Some(_), false) => (FrameRecord::Held, &[][..]),
                 (Some(s), true) => (FrameRecord::New { header: *s.user_header(), payload: vec![] }, s.payload()),
@@ -141,7 +138,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             let record = TickRecord {
                 tick: msgs.control.stamp.tick,
                 now_ns: t_start,
-                camera: camera_counts,
+                camera: drained,
                 frame,
                 vehicle: vehicle_now,
                 vehicle_malformed,

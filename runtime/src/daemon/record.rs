@@ -18,8 +18,7 @@ use std::io::{BufRead, BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 
-use crate::camera::{header_bytes, header_from_bytes, CameraHeader};
-use crate::driver::CameraCounts;
+use crate::camera::{header_bytes, header_from_bytes, CameraHeader, Drained};
 use crate::engine::VehicleInput;
 use crate::fastconv::ConvPath;
 use crate::geometry::Intrinsics;
@@ -144,7 +143,7 @@ pub enum FrameRecord {
 pub struct TickRecord {
     pub tick: u64,
     pub now_ns: u64,
-    pub camera: CameraCounts,
+    pub camera: Drained,
     pub frame: FrameRecord,
     pub vehicle: Option<VehicleInput>,
     pub vehicle_malformed: u64,
@@ -328,7 +327,7 @@ impl<R: BufRead> Reader<'_, R> {
         }
         let tick = self.u64()?;
         let now_ns = self.u64()?;
-        let camera = CameraCounts { received: self.flag("received")?, superseded: self.u64()?, drops: self.u64()? };
+        let camera = Drained { received: self.flag("received")?, superseded: self.u64()?, drops: self.u64()? };
         // A new frame's payload follows the record's fixed part.
         let new_frame = match self.u8()? {
             0 => None,
@@ -519,7 +518,7 @@ mod tests {
             TickRecord {
                 tick: 0,
                 now_ns: 100,
-                camera: CameraCounts::default(),
+                camera: Drained::default(),
                 frame: FrameRecord::Absent,
                 vehicle: None,
                 vehicle_malformed: 0,
@@ -530,7 +529,7 @@ mod tests {
             TickRecord {
                 tick: 1,
                 now_ns: 200,
-                camera: CameraCounts { received: true, superseded: 2, drops: 1 },
+                camera: Drained { received: true, superseded: 2, drops: 1 },
                 frame: FrameRecord::New { header: h, payload: vec![9, 8, 7] },
                 vehicle,
                 vehicle_malformed: 3,
@@ -541,7 +540,7 @@ mod tests {
             TickRecord {
                 tick: 2,
                 now_ns: 300,
-                camera: CameraCounts::default(),
+                camera: Drained::default(),
                 frame: FrameRecord::Held,
                 vehicle,
                 vehicle_malformed: 3,

@@ -13,9 +13,9 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use crate::camera::{frame_from, CameraHeader};
+use crate::camera::{frame_from, CameraHeader, Drained};
 use crate::config::Config;
-use crate::driver::{self, CameraCounts, Driver, TickInput};
+use crate::driver::{self, Driver, TickInput};
 use crate::engine::{FrameInput, TickMessages, VehicleInput};
 use crate::lane::InlineLane;
 use crate::messages::*;
@@ -84,8 +84,12 @@ pub fn load_frames(
     }
 }
 
+fn write_line(out: &mut dyn Write, bytes: &[u8]) -> std::io::Result<()> {
+    out.write_all(bytes).and_then(|_| out.write_all(b"\n"))
+}
+
 fn write_tick(msgs: &TickMessages, buf: &mut Buffer, out: &mut dyn Write) -> std::io::Result<()> {
-    let mut line = |bytes: &[u8]| out.write_all(bytes).and_then(|_| out.write_all(b"\n"));
+    let mut line = |bytes: &[u8]| write_line(out, bytes);
     line(encode(&msgs.control, buf))?;
     if let Some(t) = &msgs.trajectory {
         line(encode(t, buf))?;
@@ -117,7 +121,7 @@ pub fn replay_frames(
     let compute = config.compute(config.models.threads, &manifest);
     let known_k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)
         .map_err(DaemonError::Config)?;
-    let loaded = driver::load(config, manifest, compute, known_k)?;
+    let loaded = driver::load(config, &manifest, compute, known_k)?;
     let mut driver = Driver::new(loaded.engine, loaded.lane.map(InlineLane::new), config.rate.lane_every);
     let mut buf: Buffer = [0; MAX_MESSAGE_BYTES];
     let mut last_seq = None;
@@ -132,7 +136,7 @@ pub fn replay_frames(
         let input = TickInput {
             now_ns,
             frame,
-            camera: CameraCounts { received: true, superseded: 0, drops },
+            camera: Drained { received: true, superseded: 0, drops },
             vehicle: Some(VehicleInput { speed_mps, command, received_ns: now_ns }),
             vehicle_malformed: 0,
         };
@@ -171,7 +175,7 @@ pub fn replay_log(log: &TickLog, models_dir: Option<&Path>, out: &mut dyn Write)
         )));
     }
     let compute = Compute { threads: Threads(h.threads as usize), conv: h.conv };
-    let loaded = driver::load(&config, manifest, compute, h.known_k)?;
+    let loaded = driver::load(&config, &manifest, compute, h.known_k)?;
     let mut driver = Driver::new(loaded.engine, loaded.lane.map(InlineLane::new), config.rate.lane_every);
     let mut buf: Buffer = [0; MAX_MESSAGE_BYTES];
     let mut held: Option<(&CameraHeader, &[u8])> = None;
@@ -218,8 +222,7 @@ pub fn replay_log(log: &TickLog, models_dir: Option<&Path>, out: &mut dyn Write)
     }
     let end_ns = log.ticks.last().map_or(0, |t| t.now_ns);
     let (control, health) = driver.shutdown(end_ns);
-    for bytes in [encode(&control, &mut buf).to_vec(), encode(&health, &mut buf).to_vec()] {
-        out.write_all(&bytes).and_then(|_| out.write_all(b"\n")).map_err(write_error)?;
-    }
+    write_line(out, encode(&control, &mut buf)).map_err(write_error)?;
+    write_line(out, encode(&health, &mut buf)).map_err(write_error)?;
     Ok(driver.ticks())
 }

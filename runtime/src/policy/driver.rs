@@ -8,6 +8,7 @@
 //! hand the lane its next (previous, current) pair when due, then [`Driver::finish`] applies an
 //! overrun and the publish failures to the counters.
 
+use crate::camera::Drained;
 use crate::config::Config;
 use crate::engine::{Engine, FrameInput, TickMessages, VehicleInput};
 use crate::geometry::Intrinsics;
@@ -18,23 +19,13 @@ use crate::model::{Compute, Threads};
 use crate::pipeline::{GeometryLane, Policy};
 use crate::preprocess::Preprocessor;
 
-/// What the camera side delivered to this tick.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct CameraCounts {
-    /// A new sample is held for this tick (not the one of an earlier tick).
-    pub received: bool,
-    /// Samples received and released unused because a newer one followed before the tick.
-    pub superseded: u64,
-    /// Sequence numbers skipped between consecutive received samples.
-    pub drops: u64,
-}
-
 /// Everything a tick consumes from outside the driver.
 pub struct TickInput<'a> {
     /// The tick's start (CLOCK_MONOTONIC ns live; the recorded value in replay).
     pub now_ns: u64,
     pub frame: FrameInput<'a>,
-    pub camera: CameraCounts,
+    /// What the camera's drain before this tick found.
+    pub camera: Drained,
     pub vehicle: Option<VehicleInput>,
     /// vehicle_state messages refused so far (unparsable, unknown fields, non-finite speed).
     pub vehicle_malformed: u64,
@@ -52,9 +43,6 @@ pub struct Driver<L: Lane> {
 
 /// The networks of a run, loaded as the daemon and replay both load them.
 pub struct Loaded {
-    pub manifest: Manifest,
-    /// The policy's compute settings; the lane runs the same convolution path on one thread.
-    pub compute: Compute,
     pub engine: Engine,
     pub lane: Option<GeometryLane>,
 }
@@ -63,22 +51,22 @@ pub struct Loaded {
 /// camera's calibrated K in network-input pixels for the photometric check, if there is one.
 pub fn load(
     config: &Config,
-    manifest: Manifest,
+    manifest: &Manifest,
     compute: Compute,
     known_k: Option<Intrinsics>,
 ) -> crate::Result<Loaded> {
-    let policy = Policy::load(&manifest, compute)?;
+    let policy = Policy::load(manifest, compute)?;
     let lane = if config.rate.lane_every > 0 {
         let lane_compute = Compute { threads: Threads(1), conv: compute.conv };
         Some(
-            GeometryLane::load(&manifest, lane_compute)?
+            GeometryLane::load(manifest, lane_compute)?
                 .with_photometric_check(config.perception.photometric_every, known_k),
         )
     } else {
         None
     };
     let engine = Engine::new(config, Preprocessor::new(&manifest.preprocessing), policy, manifest.untrained);
-    Ok(Loaded { manifest, compute, engine, lane })
+    Ok(Loaded { engine, lane })
 }
 
 impl<L: Lane> Driver<L> {
