@@ -23,6 +23,14 @@ export PPGEO_FUZZ_SECS="${PPGEO_FUZZ_SECS:-60}"
 build_rust
 log "Rust tests (unit, parity, determinism, allocation, end-to-end over iceoryx2 + zenoh)"
 cargo test --release --workspace --locked
+# The same machine as a lower tier: PPGEO_ISA caps our kernels (avx512: no AMX; avx2: no AVX-512
+# either, tract's lowering and the scalar resize), so a change that breaks a lower tier fails here.
+# --nocapture shows each test's SKIPPED line for the paths the tier lacks.
+for tier in avx512 avx2; do
+    log "runtime tests with our kernels capped at $tier (PPGEO_ISA=$tier)"
+    PPGEO_ISA=$tier cargo test --release -p ppgeo-runtime --locked --lib --test parity --test determinism \
+        --test reduced_precision --test alloc -- --nocapture 2>&1 | grep -E "SKIPPED|test result|FAILED|panicked"
+done
 log "Bench, short mode: per network vs onnxruntime, end to end, 60 s soak (fails on a deadline miss or memory growth)"
 "$PPGEO_BENCH" --models "$PPGEO_TEST_MODELS" --ppgeo "$PPGEO" --short --check --accuracy-frames "$PPGEO_TEST_DASHCAM" \
     --out "$REPO/target-models/bench-report"

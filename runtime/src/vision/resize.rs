@@ -128,7 +128,7 @@ impl Resampler {
         };
         let temp = vec![0u8; (last_row - first_row) * dst_width * 3];
         let acc = vec![0; dst_width * 3];
-        let simd = std::arch::is_x86_feature_detected!("avx512f") && src_width * 3 < i32::MAX as usize;
+        let simd = crate::inference::isa::avx512() && src_width * 3 < i32::MAX as usize;
         let lanes = horiz.as_ref().filter(|_| simd).map(|h| Lanes::new(h, dst_width));
         let row = vec![0u8; if lanes.is_some() { src_width * 3 + 4 } else { 0 }];
         Resampler {
@@ -251,7 +251,7 @@ mod tests {
 
     #[test]
     fn simd_and_scalar_horizontal_passes_are_identical() {
-        if !std::arch::is_x86_feature_detected!("avx512f") {
+        if !crate::inference::isa::avx512() {
             eprintln!("SKIPPED: AVX-512 horizontal resize pass: this CPU has no AVX-512");
             // Absent: the resampler takes the scalar pass.
             assert!(Resampler::new(1280, 720, 320, 180).lanes.is_none());

@@ -24,10 +24,6 @@ pub(super) const INT8_KERNEL: &str = "avx512amx_mmm_i32_16x16";
 /// Packed B per chunk and thread: stays in L2 (2 MB per core on the target Xeon) with the weights.
 const CHUNK_BYTES: usize = 256 * 1024;
 
-pub(super) fn cpu_has_avx512() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw")
-}
-
 pub(super) fn kernel(name: &str) -> Option<Box<dyn MatMatMul>> {
     MmmDispatch::native().runnable().iter().find(|k| k.name() == name).cloned()
 }

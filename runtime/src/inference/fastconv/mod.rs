@@ -44,7 +44,8 @@ pub use kernel::ConvKernel;
 pub use op::FastConv;
 pub use rewrite::lower_convolutions;
 
-use kernel::{cpu_has_avx512, kernel, BF16_KERNEL, F32_KERNEL, INT8_KERNEL};
+use crate::inference::isa;
+use kernel::{kernel, BF16_KERNEL, F32_KERNEL, INT8_KERNEL};
 use tract_onnx::prelude::*;
 
 /// Which arithmetic the lowered convolutions use.
@@ -96,19 +97,19 @@ impl ConvPath {
         }
     }
 
-    /// Whether this CPU can run the path (tract's is always available).
+    /// Whether this CPU can run the path, within the `PPGEO_ISA` cap (tract's is always available).
     pub fn available(self) -> bool {
         match self {
             ConvPath::Tract => true,
-            ConvPath::Fp32 => cpu_has_avx512() && kernel(F32_KERNEL).is_some(),
+            ConvPath::Fp32 => isa::avx512() && kernel(F32_KERNEL).is_some(),
             ConvPath::Bf16 => {
-                cpu_has_avx512()
+                isa::amx_allowed()
                     && std::arch::is_x86_feature_detected!("avx512bf16")
                     && tract_linalg::x86_64::amx_bf16::has_amx_bf16()
                     && kernel(BF16_KERNEL).is_some()
             }
             ConvPath::Int8 => {
-                cpu_has_avx512() && tract_linalg::x86_64::amx::has_amx_int8() && kernel(INT8_KERNEL).is_some()
+                isa::amx_allowed() && tract_linalg::x86_64::amx::has_amx_int8() && kernel(INT8_KERNEL).is_some()
             }
         }
     }
