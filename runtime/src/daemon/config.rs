@@ -196,9 +196,10 @@ impl Config {
 
     /// The compute path for the networks of `manifest`: `models.conv` resolved for this CPU and
     /// these models. "auto" is the fastest path within the accuracy bound: int8 where the export
-    /// calibrated it and found it within the bound (manifest `int8`), else bf16 on AMX, else fp32
-    /// on AVX-512, else tract's own. A named path this CPU (or, for int8, the manifest) lacks
-    /// falls back to the next slower one, with a warning.
+    /// calibrated it and found it within the bound (manifest `int8`) and the CPU multiplies 8-bit
+    /// values natively (VNNI or AMX), else bf16 on AMX, else fp32 (AVX-512 or AVX2 FMA), else
+    /// tract's own. A named path this CPU (or, for int8, the manifest) lacks falls back to the
+    /// next slower one, with a warning.
     pub fn compute(&self, threads: usize, manifest: &Manifest) -> Compute {
         let order = [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract];
         let auto = self.models.conv == "auto";
@@ -207,7 +208,7 @@ impl Config {
         let usable = |p: ConvPath| {
             p.available()
                 && (p != ConvPath::Int8
-                    || manifest.int8_within_bound()
+                    || (auto && manifest.int8_within_bound() && ConvPath::native_int8())
                     || (!auto && manifest.files.values().any(|e| e.int8.is_some())))
         };
         let conv = order[start..].iter().copied().find(|&p| usable(p)).unwrap_or(ConvPath::Tract);

@@ -27,7 +27,7 @@ pub fn lacks(path: ConvPath) -> bool {
     if path.available() {
         return false;
     }
-    eprintln!("SKIPPED: {} path: this CPU has no {}", path.name(), path.requirement());
+    eprintln!("SKIPPED: {} path: {}", path.name(), path.unavailable_reason());
     true
 }
 

@@ -4,29 +4,21 @@
 use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
-use super::packing::{
-    b_panel_bytes, k_offsets, pack_panel_bf16, pack_panel_f32, pack_panel_i8, pack_weights, pad_input,
-};
-use super::quant::{dequantize_row, quantize_weights};
+use super::packing::{b_panel_bytes, dequantize_row, k_offsets, pack_panel, pack_weights, pad_input, Im2col};
+use super::quant::quantize_weights;
+use super::table::{self, KernelChoice};
 use super::team::Team;
 use super::{ConvPath, Geometry};
 
 use tract_linalg::mmm::{
-    AsInputValue, FusedSpec, MMMInputFormat, MMMInputValue, MatMatMul, MmmDispatch, PackedExoticFact, ScratchSpace,
+    AsInputValue, FusedSpec, MMMInputFormat, MMMInputValue, MatMatMul, PackedExoticFact, ScratchSpace,
 };
 use tract_linalg::BinOp;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
-pub(super) const F32_KERNEL: &str = "avx512_mmm_f32_16x12";
-pub(super) const BF16_KERNEL: &str = "avx512amx_mmm_f32_16x16";
-pub(super) const INT8_KERNEL: &str = "avx512amx_mmm_i32_16x16";
 /// Packed B per chunk and thread: stays in L2 (2 MB per core on the target Xeon) with the weights.
 const CHUNK_BYTES: usize = 256 * 1024;
-
-pub(super) fn kernel(name: &str) -> Option<Box<dyn MatMatMul>> {
-    MmmDispatch::native().runnable().iter().find(|k| k.name() == name).cloned()
-}
 
 /// A window over packed panels (pointer + panel stride): lets a thread give the kernel panels
 /// i0..i1 of A or B without copying, and lets us write B's panels ourselves.
@@ -100,9 +92,8 @@ pub struct ConvKernel {
     team: Option<Arc<Team>>,
     /// The kernel's scratch space, one per part of the team.
     scratch: Vec<Mutex<Box<dyn ScratchSpace>>>,
-    k: usize,
+    pub(super) choice: KernelChoice,
     mmm: Box<dyn MatMatMul>,
-    packing: usize,
     _a_packed: Box<dyn MMMInputValue>, // owns the packed weights that a_base points into
     a_base: usize,
     a_panel_bytes: usize,
@@ -131,15 +122,31 @@ impl ConvKernel {
         precision: Precision,
         team: Option<Arc<Team>>,
     ) -> TractResult<Self> {
+        let path = match precision {
+            Precision::Float(p) => p,
+            Precision::Int8 { .. } => ConvPath::Int8,
+        };
+        let choice = table::choose(path).with_context(|| format!("no {} kernel on this CPU", path.name()))?;
+        Self::with_kernel(choice, w, bias, cin, cout, g, relu, precision, team)
+    }
+
+    /// As [`new`](Self::new), on a given kernel of the table (tests compare the kernels).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn with_kernel(
+        choice: KernelChoice,
+        w: &[f32],
+        bias: &[f32],
+        cin: usize,
+        cout: usize,
+        g: Geometry,
+        relu: bool,
+        precision: Precision,
+        team: Option<Arc<Team>>,
+    ) -> TractResult<Self> {
         let k = cin * g.kh * g.kw;
         ensure!(w.len() == cout * k, "conv weights: {} values for {cout}x{k}", w.len());
-        let (mmm, packing) = match precision {
-            Precision::Float(ConvPath::Fp32) => (kernel(F32_KERNEL).context("no f32 kernel")?, 0),
-            Precision::Float(ConvPath::Bf16) => (kernel(BF16_KERNEL).context("no AMX bf16 kernel")?, 1),
-            Precision::Int8 { .. } => (kernel(INT8_KERNEL).context("no AMX int8 kernel")?, 1),
-            Precision::Float(p) => bail!("{p:?} has no ConvKernel"),
-        };
-        let (a_fmt, b_fmt) = &mmm.packings()[packing];
+        let mmm = table::kernel(choice.name).context("kernel table names a kernel tract-linalg lacks")?;
+        let (a_fmt, b_fmt) = &mmm.packings()[choice.packing];
         let (weights, dequant) = match precision {
             Precision::Int8 { act_scale } => {
                 let (q, scales) = quantize_weights(w, cout, k);
@@ -148,7 +155,7 @@ impl ConvKernel {
             Precision::Float(_) => (tensor1(w).into_shape(&[cout, k])?, vec![]),
         };
         let (a_packed, a_base, a_panel_bytes, a_fact) = pack_weights(&**a_fmt, &weights)?;
-        let b_panel_bytes = b_panel_bytes(precision, &*mmm, &**b_fmt, k)?;
+        let b_panel_bytes = b_panel_bytes(&choice, &*mmm, &**b_fmt, k)?;
         let b_fact = PackedExoticFact { format: b_fmt.clone(), mn: 0.to_dim(), k };
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
         let k_offsets = k_offsets(cin, &g);
@@ -164,9 +171,8 @@ impl ConvKernel {
             dequant,
             team,
             scratch,
-            k,
+            choice,
             mmm,
-            packing,
             _a_packed: a_packed,
             a_base,
             a_panel_bytes,
@@ -232,7 +238,7 @@ impl ConvKernel {
                 let mut ops: TVec<FusedSpec> = tvec![FusedSpec::AddMatMul {
                     a: AsInputValue::Borrowed(&a),
                     b: AsInputValue::Borrowed(&b),
-                    packing: self.packing
+                    packing: self.choice.packing
                 },];
                 // Float: bias and ReLU in the kernel. int8: the kernel stores i32 sums straight into
                 // the f32 output's memory; scale, bias and ReLU follow below, while the block is hot.
@@ -249,28 +255,29 @@ impl ConvKernel {
                     let base = out.as_ptr_unchecked::<f32>() as *mut f32;
                     let bias = self.bias.as_slice_unchecked::<f32>();
                     for m in m0..m1 {
-                        dequantize_row(base.add(m * n + n0), n1 - n0, self.dequant[m], bias[m], self.relu);
+                        dequantize_row(
+                            self.choice.simd,
+                            base.add(m * n + n0),
+                            n1 - n0,
+                            self.dequant[m],
+                            bias[m],
+                            self.relu,
+                        );
                     }
                 }
             }
             Ok(())
         };
+        let im2col = Im2col { src, k_offsets, n, wo, wp, stride: g.stride };
+        let inv_scale = match self.precision {
+            Precision::Int8 { act_scale } => 1.0 / act_scale,
+            Precision::Float(_) => 1.0,
+        };
         let pack = |pa: usize, pb: usize, b_base: usize| {
             for pi in pa..pb {
                 let dst = (b_base + (pi - pa) * self.b_panel_bytes) as *mut u8;
-                // SAFETY: dst has b_panel_bytes for this panel; src is the padded input whose
-                // offsets k_offsets/columns were computed for.
-                unsafe {
-                    match self.precision {
-                        Precision::Float(ConvPath::Bf16) => {
-                            pack_panel_bf16(src, k_offsets, self.k, dst, pi, n, wo, wp, g.stride, nr)
-                        }
-                        Precision::Int8 { act_scale } => {
-                            pack_panel_i8(src, k_offsets, self.k, 1.0 / act_scale, dst, pi, n, wo, wp, g.stride, nr)
-                        }
-                        _ => pack_panel_f32(src, k_offsets, dst, pi, n, wo, wp, g.stride, nr),
-                    }
-                }
+                // SAFETY: dst has b_panel_bytes for this panel; the offsets were computed for src.
+                unsafe { pack_panel(&self.choice, nr, &im2col, inv_scale, pi, dst) }
             }
         };
         let work = |ti: usize| -> TractResult<()> {

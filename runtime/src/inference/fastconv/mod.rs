@@ -11,28 +11,36 @@
 //!   worker [`Team`](team::Team). Each output element is one kernel dot product over the full K in a fixed
 //!   order, whatever the split, so results are bit-identical for any thread count.
 //!
-//! Precision: `Fp32` uses the AVX-512 f32 kernel (`avx512_mmm_f32_16x12`, the same arithmetic as
-//! tract's); `Bf16` rounds weights and im2col values to bf16 (round to nearest even) and
-//! accumulates in f32 on AMX (`avx512amx_mmm_f32_16x16`); `Int8` quantises weights per output
-//! channel and the input with the export's calibrated per-tensor scale (symmetric, [-127, 127]),
-//! accumulates in i32 on AMX (`avx512amx_mmm_i32_16x16`) and turns the i32 block into f32 with
-//! scale, bias and ReLU in one pass while it is in cache. tract stays the graph engine and loader:
+//! Precision (the kernel per CPU tier is `table`'s): `Fp32` runs tract's f32 kernels (AVX-512 or
+//! FMA, the same arithmetic as tract's); `Bf16` rounds weights and im2col values to bf16 (round to
+//! nearest even) and accumulates in f32 on AMX; `Int8` quantises weights per output channel and
+//! the input with the export's calibrated per-tensor scale (symmetric, [-127, 127]), accumulates
+//! exact i32 sums (AMX, AVX-512 VNNI, AVX-VNNI, or AVX2 widening to 16 bits: the same sums on
+//! every tier) and turns the i32 block into f32 with scale, bias and ReLU in one pass while it is
+//! in cache. tract stays the graph engine and loader:
 //! [`lower_convolutions`] is a model transform on its typed graph, and every convolution it cannot
 //! take (groups, dilation, asymmetric padding, another CPU) stays tract's.
 //!
 //! Files, one job each:
 //! - `rewrite`: the model transform that finds the convolutions we can take and replaces them
 //! - `packing`: input padding, im2col into the kernels' B panels, weight (A) packing
-//! - `kernel`: the tract-linalg kernel per path, and one convolution's run split over the team
+//! - `table`: tract-linalg's kernels per path and ISA tier, best first
+//! - `avx512`, `avx2`: the SIMD of packing and requantisation at each vector width
+//! - `kernel`: one convolution's packed weights and its run, split over the team
 //! - `quant`: int8 quantisation (weights per channel, activations per tensor) and requantisation
 //! - `op`: [`FastConv`], the tract op standing in for a lowered convolution
 //! - [`team`]: the worker threads a network's convolutions are split over
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 mod kernel;
 mod op;
 mod packing;
 mod quant;
 mod rewrite;
+mod table;
 pub mod team;
 
 #[cfg(test)]
@@ -44,8 +52,6 @@ pub use kernel::ConvKernel;
 pub use op::FastConv;
 pub use rewrite::lower_convolutions;
 
-use crate::inference::isa;
-use kernel::{kernel, BF16_KERNEL, F32_KERNEL, INT8_KERNEL};
 use tract_onnx::prelude::*;
 
 /// Which arithmetic the lowered convolutions use.
@@ -55,11 +61,11 @@ pub enum ConvPath {
     /// tract's own lowering (the reference).
     #[default]
     Tract,
-    /// Ours, f32 AVX-512.
+    /// Ours, f32 (AVX-512 or AVX2 FMA).
     Fp32,
     /// Ours, bf16 inputs and weights with f32 accumulation on AMX.
     Bf16,
-    /// Ours, int8 on AMX: per-output-channel symmetric weights, per-tensor symmetric activations
+    /// Ours, int8 (AMX, AVX-512 VNNI, AVX-VNNI or AVX2): per-output-channel symmetric weights, per-tensor symmetric activations
     /// with the scale calibrated at export (the manifest's int8 table). A convolution without a
     /// calibrated scale runs on bf16 (or fp32 where bf16 is not available).
     Int8,
@@ -86,32 +92,40 @@ impl ConvPath {
         }
     }
 
-    /// What the CPU needs for the path, for messages ("this CPU has no ..."); empty for tract's,
-    /// which runs anywhere.
+    /// What the CPU needs for the path, for messages; empty for tract's, which runs anywhere.
     pub fn requirement(self) -> &'static str {
         match self {
             ConvPath::Tract => "",
-            ConvPath::Fp32 => "AVX-512",
+            ConvPath::Fp32 => "AVX2 + FMA",
             ConvPath::Bf16 => "AMX bf16",
-            ConvPath::Int8 => "AMX int8",
+            ConvPath::Int8 => "AVX2 + FMA",
+        }
+    }
+
+    /// Why the path is not available here, for messages ("this CPU has no ...", or the cap).
+    pub fn unavailable_reason(self) -> String {
+        let cap = crate::inference::isa::cap();
+        if cap == crate::inference::isa::Tier::Amx {
+            format!("this CPU has no {}", self.requirement())
+        } else {
+            format!("this CPU within PPGEO_ISA={} has no {}", cap.name(), self.requirement())
         }
     }
 
     /// Whether this CPU can run the path, within the `PPGEO_ISA` cap (tract's is always available).
     pub fn available(self) -> bool {
-        match self {
-            ConvPath::Tract => true,
-            ConvPath::Fp32 => isa::avx512() && kernel(F32_KERNEL).is_some(),
-            ConvPath::Bf16 => {
-                isa::amx_allowed()
-                    && std::arch::is_x86_feature_detected!("avx512bf16")
-                    && tract_linalg::x86_64::amx_bf16::has_amx_bf16()
-                    && kernel(BF16_KERNEL).is_some()
-            }
-            ConvPath::Int8 => {
-                isa::amx_allowed() && tract_linalg::x86_64::amx::has_amx_int8() && kernel(INT8_KERNEL).is_some()
-            }
-        }
+        self == ConvPath::Tract || table::choose(self).is_some()
+    }
+
+    /// tract-linalg's matrix kernel the path runs on here (None for tract's own lowering, or a
+    /// path the CPU lacks).
+    pub fn kernel(self) -> Option<&'static str> {
+        table::choose(self).map(|k| k.name)
+    }
+
+    /// The path multiplies in 8 bits natively here (VNNI or AMX), not by widening to 16 bits.
+    pub fn native_int8() -> bool {
+        table::choose(ConvPath::Int8).is_some_and(|k| k.native_int8)
     }
 
     /// The float path an int8 model uses for its uncalibrated convolutions.

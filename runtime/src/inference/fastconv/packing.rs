@@ -2,9 +2,8 @@
 //! padded once per run (zeros, or its own mirror), and im2col written straight into the kernel's
 //! B panel layout, one panel of nr output columns at a time.
 
-use super::kernel::Precision;
-use super::quant::quantize_lanes;
-use super::{ConvPath, Geometry};
+use super::table::{BLayout, KernelChoice, Simd};
+use super::Geometry;
 
 use tract_linalg::mmm::{EagerPackedInput, MMMInputFormat, MMMInputValue, MatMatMul, PackedExoticFact};
 use tract_linalg::pack::PackedFormat;
@@ -23,24 +22,36 @@ pub(super) fn pack_weights(
     Ok((a_packed, a_base, a_panel_bytes, a_fact))
 }
 
-/// Bytes of one packed B panel (nr output columns over the full K) for `precision`'s kernel.
+/// K as B panels hold it: padded to the layout's block (4 for int8 K4, 2 for bf16 pairs) and to
+/// the kernel's tile (`k_tile`), with zeros.
+pub(super) fn padded_k(choice: &KernelChoice, k: usize) -> usize {
+    let block = match choice.b {
+        BLayout::F32 | BLayout::I8 => 1,
+        BLayout::Bf16K2 => 2,
+        BLayout::I8K4 => 4,
+    };
+    let step = block.max(choice.k_tile);
+    k.div_ceil(step) * step
+}
+
+/// Bytes of one packed B panel (nr output columns over the full K) for `choice`'s kernel.
 pub(super) fn b_panel_bytes(
-    precision: Precision,
+    choice: &KernelChoice,
     mmm: &dyn MatMatMul,
     b_fmt: &dyn MMMInputFormat,
     k: usize,
 ) -> TractResult<usize> {
-    Ok(match precision {
-        Precision::Float(ConvPath::Fp32) => {
-            let pf = b_fmt.downcast_ref::<PackedFormat>().context("f32 B packing")?;
+    Ok(match choice.b {
+        // tract's own panel length (with the record its kernels may read past K).
+        BLayout::F32 | BLayout::I8 => {
+            let pf = b_fmt.downcast_ref::<PackedFormat>().context("B packing is not a PackedFormat")?;
             ensure!(pf.r == mmm.nr(), "B packing width");
-            pf.single_panel_len(k) * 4
+            pf.single_panel_len(k) * if choice.b == BLayout::F32 { 4 } else { 1 }
         }
-        // The AMX kernels read whole K tiles of B (32 deep for bf16, 64 for int8) while their
-        // packers pad K only to 2 or 4: pad to the tile with zeros so that the last tile never
-        // reads the next panel.
-        Precision::Float(_) => k.div_ceil(32) * 32 * mmm.nr() * 2,
-        Precision::Int8 { .. } => k.div_ceil(64) * 64 * mmm.nr(),
+        // The AMX kernels read whole K tiles of B while their packers pad K only to 2 or 4: the
+        // panel holds the tile's zeros so that the last tile never reads the next panel.
+        BLayout::Bf16K2 => padded_k(choice, k) * mmm.nr() * 2,
+        BLayout::I8K4 => padded_k(choice, k) * mmm.nr(),
     })
 }
 
@@ -82,9 +93,10 @@ pub(super) fn pad_input(input: &[f32], padded: &mut [f32], cin: usize, g: &Geome
     }
 }
 
-/// Per-column source offsets of panel `pi` (columns past `n` repeat the last one: never stored).
+/// Per-column source offsets of panel `pi` in the padded input (columns past `n` repeat the
+/// last one: read, never stored), and whether the panel's columns are one contiguous run.
 #[inline(always)]
-fn column_offsets(pi: usize, n: usize, wo: usize, wp: usize, stride: usize, nr: usize) -> ([i32; 16], bool, u16) {
+pub(super) fn column_offsets(pi: usize, n: usize, wo: usize, wp: usize, stride: usize, nr: usize) -> ([i32; 16], bool) {
     let n0 = pi * nr;
     let width = nr.min(n - n0);
     let mut col = [0i32; 16];
@@ -93,124 +105,57 @@ fn column_offsets(pi: usize, n: usize, wo: usize, wp: usize, stride: usize, nr: 
         *c = ((nn / wo) * stride * wp + (nn % wo) * stride) as i32;
     }
     let contiguous = width == nr && stride == 1 && n0 / wo == (n0 + nr - 1) / wo;
-    (col, contiguous, if nr >= 16 { 0xFFFF } else { ((1u32 << nr) - 1) as u16 })
+    (col, contiguous)
 }
 
-/// f32 panel (PackedFormat f32, nr wide): for each k, nr consecutive columns.
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx512f")]
-pub(super) unsafe fn pack_panel_f32(
-    src: &[f32],
-    k_offsets: &[u32],
-    dst: *mut u8,
-    pi: usize,
-    n: usize,
-    wo: usize,
-    wp: usize,
-    stride: usize,
-    nr: usize,
-) {
-    use std::arch::x86_64::*;
-    let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
-    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
-    let dst = dst as *mut f32;
-    for (kk, &off) in k_offsets.iter().enumerate() {
-        let base = src.as_ptr().add(off as usize);
-        let v = if contiguous {
-            _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
-        } else {
-            _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
-        };
-        _mm512_mask_storeu_ps(dst.add(kk * nr), mask, v);
-    }
+/// Where one run's im2col panels come from: the padded input, the offset of each im2col row k,
+/// and the output geometry that maps a column to its input position.
+pub(super) struct Im2col<'a> {
+    pub src: &'a [f32],
+    pub k_offsets: &'a [u32],
+    pub n: usize,
+    pub wo: usize,
+    pub wp: usize,
+    pub stride: usize,
 }
 
-/// bf16 panel (PackedBf16K2(16)): per pair of k, 16 columns x (bf16 B[2kb, j], bf16 B[2kb+1, j]),
-/// K padded with zeros to a multiple of 32.
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-pub(super) unsafe fn pack_panel_bf16(
-    src: &[f32],
-    k_offsets: &[u32],
-    k: usize,
-    dst: *mut u8,
-    pi: usize,
-    n: usize,
-    wo: usize,
-    wp: usize,
-    stride: usize,
-    nr: usize,
-) {
-    use std::arch::x86_64::*;
-    let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
-    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
-    let row = |kk: usize| -> __m512 {
-        if kk >= k {
-            return _mm512_setzero_ps();
+/// Writes B panel `pi` (nr columns over the full K) at `dst` in `choice`'s layout; int8 values
+/// are quantised with `inv_scale`.
+///
+/// # Safety
+/// `dst` has the panel's bytes (`b_panel_bytes`), and the offsets were computed for `src`.
+pub(super) unsafe fn pack_panel(choice: &KernelChoice, nr: usize, x: &Im2col, inv_scale: f32, pi: usize, dst: *mut u8) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use super::{avx2, avx512};
+        let kp = padded_k(choice, x.k_offsets.len());
+        match (choice.b, choice.simd) {
+            (BLayout::F32, Simd::Avx512) => avx512::pack_f32(x, pi, nr, dst),
+            (BLayout::F32, Simd::Avx2) => avx2::pack_f32(x, pi, nr, dst),
+            (BLayout::Bf16K2, Simd::Avx512) => avx512::pack_bf16_k2(x, pi, kp, dst),
+            (BLayout::I8K4, Simd::Avx512) => avx512::pack_i8_k4(x, pi, kp, inv_scale, dst),
+            (BLayout::I8K4, Simd::Avx2) => avx2::pack_i8_k4(x, pi, kp, inv_scale, dst),
+            (BLayout::I8, Simd::Avx2) => avx2::pack_i8(x, pi, inv_scale, dst),
+            (b, s) => unreachable!("no {s:?} packing for {b:?}: the kernel table names only written ones"),
         }
-        let base = src.as_ptr().add(*k_offsets.get_unchecked(kk) as usize);
-        if contiguous {
-            _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
-        } else {
-            _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
-        }
-    };
-    let mut idx = [0i16; 32];
-    for j in 0..16 {
-        idx[2 * j] = j as i16;
-        idx[2 * j + 1] = 16 + j as i16;
     }
-    let vidx = _mm512_loadu_si512(idx.as_ptr() as *const _);
-    let dst = dst as *mut __m512i;
-    for kb in 0..k.div_ceil(32) * 16 {
-        // Low 16 bf16 = row 2kb, high 16 = row 2kb+1 (round to nearest even), then interleave.
-        let cv: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(row(2 * kb + 1), row(2 * kb)));
-        _mm512_storeu_si512(dst.add(kb) as *mut _, _mm512_permutexvar_epi16(vidx, cv));
-    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no kernels of ours on this architecture: {choice:?} {nr} {inv_scale} {pi} {dst:?} {}", x.n)
 }
 
-/// int8 panel (PackedI8K4(16)): per block of 4 k, 16 columns x (q[4kb..4kb+4, j]) as 4 bytes,
-/// K padded with zeros to a multiple of 64. q = round_half_even(x * inv_scale) clamped to +-127.
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx512f,avx512bw")]
-pub(super) unsafe fn pack_panel_i8(
-    src: &[f32],
-    k_offsets: &[u32],
-    k: usize,
-    inv_scale: f32,
-    dst: *mut u8,
-    pi: usize,
-    n: usize,
-    wo: usize,
-    wp: usize,
-    stride: usize,
-    nr: usize,
-) {
-    use std::arch::x86_64::*;
-    let (col, contiguous, mask) = column_offsets(pi, n, wo, wp, stride, nr);
-    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
-    let vinv = _mm512_set1_ps(inv_scale);
-    let row = |kk: usize| -> __m512i {
-        if kk >= k {
-            return _mm512_setzero_si512();
-        }
-        let base = src.as_ptr().add(*k_offsets.get_unchecked(kk) as usize);
-        let v = if contiguous {
-            _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
-        } else {
-            _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
-        };
-        quantize_lanes(v, vinv)
-    };
-    let dst = dst as *mut __m512i;
-    for kb in 0..k.div_ceil(64) * 16 {
-        // Column j's dword holds rows 4kb..4kb+4 as bytes 0..4 (little-endian).
-        let d = _mm512_or_si512(
-            _mm512_or_si512(row(4 * kb), _mm512_slli_epi32::<8>(row(4 * kb + 1))),
-            _mm512_or_si512(_mm512_slli_epi32::<16>(row(4 * kb + 2)), _mm512_slli_epi32::<24>(row(4 * kb + 3))),
-        );
-        _mm512_storeu_si512(dst.add(kb) as *mut _, d);
+/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), then ReLU if asked. The
+/// same arithmetic at every width, so int8 outputs are bit-identical across kernels.
+///
+/// # Safety
+/// `p` has `len` values.
+pub(super) unsafe fn dequantize_row(simd: Simd, p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
+    #[cfg(target_arch = "x86_64")]
+    match simd {
+        Simd::Avx512 => super::avx512::dequantize_row(p, len, scale, bias, relu),
+        Simd::Avx2 => super::avx2::dequantize_row(p, len, scale, bias, relu),
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no kernels of ours on this architecture: {simd:?} {p:?} {len} {scale} {bias} {relu}")
 }
 
 #[cfg(test)]

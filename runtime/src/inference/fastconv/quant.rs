@@ -1,41 +1,7 @@
-//! int8 quantisation: symmetric weights per output channel (at load), symmetric activations per
-//! tensor with the export's calibrated scale (while packing), and the i32 accumulators back to
-//! f32 with scale, bias and ReLU.
-
-/// 16 activations to int8, each in the low byte of its i32 lane: round_half_even(x * inv_scale)
-/// clamped to [-127, 127].
-#[inline]
-#[target_feature(enable = "avx512f")]
-pub(super) unsafe fn quantize_lanes(
-    v: std::arch::x86_64::__m512,
-    inv_scale: std::arch::x86_64::__m512,
-) -> std::arch::x86_64::__m512i {
-    use std::arch::x86_64::*;
-    let (lo, hi, byte) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0), _mm512_set1_epi32(0xFF));
-    // Clamp in float first: the conversion turns anything past i32 (and +inf) into i32::MIN.
-    // (NaN is not expected here: the network's own outputs are checked for it.)
-    let x = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(v, inv_scale), lo), hi);
-    let q = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
-    _mm512_and_si512(q, byte)
-}
-
-/// `len` i32 accumulators at `p`, in place: f32 = acc * scale + bias, then ReLU if asked.
-#[target_feature(enable = "avx512f")]
-pub(super) unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
-    use std::arch::x86_64::*;
-    let (vs, vb, zero) = (_mm512_set1_ps(scale), _mm512_set1_ps(bias), _mm512_setzero_ps());
-    let mut i = 0;
-    while i < len {
-        let m: u16 = if len - i >= 16 { 0xFFFF } else { ((1u32 << (len - i)) - 1) as u16 };
-        let acc = _mm512_maskz_loadu_epi32(m, p.add(i) as *const i32);
-        let mut y = _mm512_fmadd_ps(_mm512_cvtepi32_ps(acc), vs, vb);
-        if relu {
-            y = _mm512_max_ps(y, zero);
-        }
-        _mm512_mask_storeu_ps(p.add(i), m, y);
-        i += 16;
-    }
-}
+//! int8 quantisation: symmetric weights per output channel (at load, here), symmetric activations
+//! per tensor with the export's calibrated scale (while packing: `avx512`/`avx2`), and the i32
+//! accumulators back to f32 with scale, bias and ReLU (`packing::dequantize_row`). Every int8
+//! kernel computes the same exact i32 sums, so int8 outputs are the same on every tier.
 
 /// Symmetric per-output-channel int8 weights: scale = max|w| / 127 (1 for an all-zero channel).
 pub(super) fn quantize_weights(w: &[f32], cout: usize, k: usize) -> (Vec<i8>, Vec<f32>) {

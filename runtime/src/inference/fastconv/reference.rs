@@ -104,7 +104,7 @@ pub(super) fn lacks(path: ConvPath) -> bool {
     if path.available() {
         return false;
     }
-    eprintln!("SKIPPED: {} path: this CPU has no {}", path.name(), path.requirement());
+    eprintln!("SKIPPED: {} path: {}", path.name(), path.unavailable_reason());
     let s = Spec {
         cin: 2,
         cout: 3,

@@ -1,0 +1,114 @@
+//! 512-bit packing and requantisation: im2col panels of up to 16 columns (one zmm per k), int8
+//! quantisation of 16 values at once, and the i32 -> f32 pass after an int8 kernel.
+
+use std::arch::x86_64::*;
+
+use super::packing::{column_offsets, Im2col};
+
+/// The panel's nr columns of im2col row `kk`, as 16 lanes (lanes past nr are zero).
+#[inline(always)]
+unsafe fn row(x: &Im2col, kk: usize, col: &[i32; 16], vcol: __m512i, contiguous: bool, mask: u16) -> __m512 {
+    let base = x.src.as_ptr().add(*x.k_offsets.get_unchecked(kk) as usize);
+    if contiguous {
+        _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
+    } else {
+        _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
+    }
+}
+
+fn lanes(nr: usize) -> u16 {
+    if nr >= 16 {
+        0xFFFF
+    } else {
+        ((1u32 << nr) - 1) as u16
+    }
+}
+
+/// f32 panel (tract's PackedFormat f32, nr <= 16 wide): for each k, nr consecutive columns.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn pack_f32(x: &Im2col, pi: usize, nr: usize, dst: *mut u8) {
+    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, nr);
+    let (vcol, mask) = (_mm512_loadu_si512(col.as_ptr() as *const _), lanes(nr));
+    let dst = dst as *mut f32;
+    for kk in 0..x.k_offsets.len() {
+        _mm512_mask_storeu_ps(dst.add(kk * nr), mask, row(x, kk, &col, vcol, contiguous, mask));
+    }
+}
+
+/// bf16 panel (PackedBf16K2(16)): per pair of k, 16 columns x (bf16 B[2kb, j], bf16 B[2kb+1, j]),
+/// K padded with zeros to `kp`. Rounded to nearest even.
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+pub(super) unsafe fn pack_bf16_k2(x: &Im2col, pi: usize, kp: usize, dst: *mut u8) {
+    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, 16);
+    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
+    let k = x.k_offsets.len();
+    let get = |kk: usize| if kk < k { row(x, kk, &col, vcol, contiguous, 0xFFFF) } else { _mm512_setzero_ps() };
+    let mut idx = [0i16; 32];
+    for j in 0..16 {
+        idx[2 * j] = j as i16;
+        idx[2 * j + 1] = 16 + j as i16;
+    }
+    let vidx = _mm512_loadu_si512(idx.as_ptr() as *const _);
+    let dst = dst as *mut __m512i;
+    for kb in 0..kp / 2 {
+        // Low 16 bf16 = row 2kb, high 16 = row 2kb+1, then interleave.
+        let cv: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(get(2 * kb + 1), get(2 * kb)));
+        _mm512_storeu_si512(dst.add(kb) as *mut _, _mm512_permutexvar_epi16(vidx, cv));
+    }
+}
+
+/// 16 activations to int8, each in the low byte of its i32 lane: round_half_even(x * inv_scale)
+/// clamped to [-127, 127].
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn quantize_lanes(v: __m512, inv_scale: __m512) -> __m512i {
+    let (lo, hi, byte) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0), _mm512_set1_epi32(0xFF));
+    // Clamp in float first: the conversion turns anything past i32 (and +inf) into i32::MIN.
+    // (NaN is not expected here: the network's own outputs are checked for it.)
+    let x = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(v, inv_scale), lo), hi);
+    let q = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
+    _mm512_and_si512(q, byte)
+}
+
+/// int8 panel (PackedI8K4(16)): per block of 4 k, 16 columns x (q[4kb..4kb+4, j]) as 4 bytes,
+/// K padded with zeros to `kp`.
+#[target_feature(enable = "avx512f,avx512bw")]
+pub(super) unsafe fn pack_i8_k4(x: &Im2col, pi: usize, kp: usize, inv_scale: f32, dst: *mut u8) {
+    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, 16);
+    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
+    let vinv = _mm512_set1_ps(inv_scale);
+    let k = x.k_offsets.len();
+    let get = |kk: usize| {
+        if kk < k {
+            quantize_lanes(row(x, kk, &col, vcol, contiguous, 0xFFFF), vinv)
+        } else {
+            _mm512_setzero_si512()
+        }
+    };
+    let dst = dst as *mut __m512i;
+    for kb in 0..kp / 4 {
+        // Column j's dword holds rows 4kb..4kb+4 as bytes 0..4 (little-endian).
+        let d = _mm512_or_si512(
+            _mm512_or_si512(get(4 * kb), _mm512_slli_epi32::<8>(get(4 * kb + 1))),
+            _mm512_or_si512(_mm512_slli_epi32::<16>(get(4 * kb + 2)), _mm512_slli_epi32::<24>(get(4 * kb + 3))),
+        );
+        _mm512_storeu_si512(dst.add(kb) as *mut _, d);
+    }
+}
+
+/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), then ReLU if asked.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
+    let (vs, vb, zero) = (_mm512_set1_ps(scale), _mm512_set1_ps(bias), _mm512_setzero_ps());
+    let mut i = 0;
+    while i < len {
+        let m = lanes(len - i);
+        let acc = _mm512_maskz_loadu_epi32(m, p.add(i) as *const i32);
+        let mut y = _mm512_fmadd_ps(_mm512_cvtepi32_ps(acc), vs, vb);
+        if relu {
+            y = _mm512_max_ps(y, zero);
+        }
+        _mm512_mask_storeu_ps(p.add(i), m, y);
+        i += 16;
+    }
+}

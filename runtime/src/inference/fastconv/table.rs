@@ -1,0 +1,202 @@
+//! The kernel table: for each convolution path, tract-linalg's matrix kernels in order of
+//! preference, each with the ISA it needs and the B (im2col) panel layout it reads. The first
+//! entry the running CPU has (within the `PPGEO_ISA` cap) and tract-linalg was built with is the
+//! one a convolution uses. This is the only place that names kernels or tiers; an architecture
+//! without entries runs every convolution on tract's own lowering.
+
+use super::ConvPath;
+use crate::inference::isa;
+
+/// How the kernel reads B, the panel of im2col columns our packing writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum BLayout {
+    /// f32, for each k the panel's `nr` columns (tract's `PackedFormat` f32).
+    F32,
+    /// bf16, per pair of k the 16 columns' two values (`PackedBf16K2(16)`).
+    Bf16K2,
+    /// int8, per block of 4 k each column's 4 bytes (`PackedI8K4(nr)`).
+    I8K4,
+    /// int8, for each k the panel's `nr` bytes (`PackedFormat` i8).
+    I8,
+}
+
+/// The vector width our packing and requantisation use beside the kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Simd {
+    /// 512-bit (AVX-512 F/BW): panels up to 16 columns.
+    Avx512,
+    /// 256-bit (AVX2 + FMA): panels up to 8 columns.
+    Avx2,
+}
+
+/// One kernel of the table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) struct KernelChoice {
+    /// tract-linalg's name of the kernel.
+    pub name: &'static str,
+    /// Which of the kernel's packings (its `packings()` index) it runs with.
+    pub packing: usize,
+    pub b: BLayout,
+    pub simd: Simd,
+    /// B panels hold K padded to a multiple of this, with zeros (the AMX tiles read 64 int8 or
+    /// 32 bf16 values of K at once; the other kernels take their packer's own padding: 1).
+    pub k_tile: usize,
+    /// The kernel multiplies 8-bit values natively (VNNI, AMX). tract's AVX2 int8 kernel widens
+    /// to 16 bits and is slower than the fp32 FMA kernel: "auto" does not pick int8 on it.
+    pub native_int8: bool,
+}
+
+const fn entry(name: &'static str, packing: usize, b: BLayout, simd: Simd, k_tile: usize) -> KernelChoice {
+    KernelChoice { name, packing, b, simd, k_tile, native_int8: true }
+}
+
+/// The kernels of `path`, best first, each with the ISA query that allows it.
+#[cfg(target_arch = "x86_64")]
+fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
+    use BLayout::*;
+    use Simd::*;
+    // The zmm 16x16 VNNI tile pays only on cores with two 512-bit FMA ports (tract's probe).
+    let dual_fma = || isa::avx512_vnni() && tract_linalg::x86_64::fma_width::has_dual_avx512_fma();
+    match path {
+        ConvPath::Tract => vec![],
+        ConvPath::Fp32 => vec![
+            (isa::avx512, entry("avx512_mmm_f32_16x12", 0, F32, Avx512, 1)),
+            (isa::avx2, entry("fma_mmm_f32_16x6", 0, F32, Avx2, 1)),
+        ],
+        ConvPath::Bf16 => vec![(isa::amx_bf16, entry("avx512amx_mmm_f32_16x16", 1, Bf16K2, Avx512, 32))],
+        ConvPath::Int8 => vec![
+            (isa::amx_int8, entry("avx512amx_mmm_i32_16x16", 1, I8K4, Avx512, 64)),
+            (dual_fma, entry("avx512vnni_mmm_i32_16x16", 1, I8K4, Avx512, 1)),
+            (isa::avx512_vnni, entry("avx512vnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
+            (isa::avx_vnni, entry("avxvnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
+            (isa::avx2, KernelChoice { native_int8: false, ..entry("avx2_mmm_i32_8x8", 1, I8, Avx2, 1) }),
+        ],
+    }
+}
+
+/// No kernels of ours outside x86-64 yet (tract-linalg's NEON kernels would go here, with
+/// packing of their own): every convolution stays tract's.
+#[cfg(not(target_arch = "x86_64"))]
+fn candidates(_: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
+    vec![]
+}
+
+/// The kernel `path` uses on this CPU, if it has one.
+pub(super) fn choose(path: ConvPath) -> Option<KernelChoice> {
+    candidates(path).into_iter().find(|(allowed, k)| allowed() && kernel(k.name).is_some()).map(|(_, k)| k)
+}
+
+/// Every kernel of `path`'s table this CPU runs, ignoring the `PPGEO_ISA` cap (for tests that
+/// compare the tiers in one process).
+#[cfg(test)]
+pub(super) fn all_runnable(path: ConvPath) -> Vec<KernelChoice> {
+    candidates(path).into_iter().map(|(_, k)| k).filter(|k| kernel(k.name).is_some()).collect()
+}
+
+/// tract-linalg's kernel of that name, if it was built in and this CPU runs it.
+pub(super) fn kernel(name: &str) -> Option<Box<dyn tract_linalg::mmm::MatMatMul>> {
+    tract_linalg::mmm::MmmDispatch::native().runnable().iter().find(|k| k.name() == name).cloned()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fastconv::kernel::{ConvKernel, Precision};
+    use crate::fastconv::reference::{case, f32s, geometry, reference};
+    use crate::inference::isa::Tier;
+
+    /// What each path resolves to under the cap, from the CPU's own feature flags.
+    #[test]
+    fn each_path_takes_the_best_kernel_the_cpu_has_within_the_cap() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let has = |f: &str| match f {
+                "avx2" => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+                "avx512" => {
+                    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw")
+                }
+                "avx512vnni" => std::arch::is_x86_feature_detected!("avx512vnni"),
+                "avxvnni" => std::arch::is_x86_feature_detected!("avxvnni"),
+                "amx" => tract_linalg::x86_64::amx::has_amx_int8(),
+                _ => unreachable!(),
+            };
+            let cap = isa::cap();
+            let fp32 = choose(ConvPath::Fp32).map(|k| k.name);
+            let int8 = choose(ConvPath::Int8).map(|k| k.name);
+            eprintln!("PPGEO_ISA cap {}: fp32 {fp32:?}, int8 {int8:?}, bf16 {:?}", cap.name(), choose(ConvPath::Bf16));
+            let want_fp32 = if cap >= Tier::Avx512 && has("avx512") {
+                Some("avx512_mmm_f32_16x12")
+            } else if has("avx2") {
+                Some("fma_mmm_f32_16x6")
+            } else {
+                None
+            };
+            assert_eq!(fp32, want_fp32);
+            let int8_tier = if cap >= Tier::Amx && has("amx") {
+                "amx"
+            } else if cap >= Tier::Avx512 && has("avx512") && has("avx512vnni") {
+                "avx512vnni"
+            } else if cap >= Tier::AvxVnni && has("avxvnni") {
+                "avxvnni"
+            } else if has("avx2") {
+                "avx2"
+            } else {
+                "none"
+            };
+            let prefix = int8.map(|n| n.split("_mmm").next().unwrap().replace("avx512amx", "amx"));
+            assert_eq!(prefix.as_deref().unwrap_or("none"), int8_tier);
+            assert_eq!(choose(ConvPath::Bf16).is_some(), isa::amx_bf16());
+            assert_eq!(ConvPath::native_int8(), !matches!(int8_tier, "avx2" | "none"));
+        }
+    }
+
+    /// Every int8 kernel computes the same exact i32 sums, and the requantisation is the same at
+    /// each width: the outputs agree bit for bit across tiers. The f32 kernels each match the
+    /// reference.
+    #[test]
+    fn int8_is_bit_identical_across_kernels_and_fp32_matches_on_each() {
+        let (cin, cout) = (7, 21);
+        for reflect in [false, true] {
+            let g = geometry(reflect);
+            let (x, w, b) = case(cin, cout, &g, 3, 2.0);
+            let int8 = all_runnable(ConvPath::Int8);
+            if int8.is_empty() {
+                eprintln!("SKIPPED: no int8 kernel on this CPU");
+            }
+            let mut first: Option<(&str, Vec<f32>)> = None;
+            for k in int8 {
+                let conv = ConvKernel::with_kernel(
+                    k,
+                    &w,
+                    &b,
+                    cin,
+                    cout,
+                    g,
+                    true,
+                    Precision::Int8 { act_scale: 2.0 / 127.0 },
+                    None,
+                )
+                .unwrap();
+                let got = f32s(&conv.run(&x).unwrap()).to_vec();
+                eprintln!("int8 kernel {} ran", k.name);
+                match &first {
+                    None => first = Some((k.name, got)),
+                    Some((name, want)) => {
+                        assert!(want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "{} vs {name}", k.name)
+                    }
+                }
+            }
+            let want = reference(&x, &w, &b, cin, cout, &g, false, |_, t| t.iter().map(|(a, b)| a * b).sum());
+            for k in all_runnable(ConvPath::Fp32) {
+                let conv =
+                    ConvKernel::with_kernel(k, &w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None)
+                        .unwrap();
+                let got = conv.run(&x).unwrap();
+                for (a, e) in f32s(&got).iter().zip(&want) {
+                    assert!((a - e).abs() <= 1e-5 * e.abs().max(1.0), "{}: {a} vs {e}", k.name);
+                }
+                eprintln!("fp32 kernel {} ran", k.name);
+            }
+        }
+    }
+}
