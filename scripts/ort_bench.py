@@ -1,8 +1,12 @@
 """onnxruntime latency on the exported models and their golden inputs, for `ppgeo-bench`.
 
-Prints JSON: {file: {"1": {"median_ms", "p99_ms"}, "2": {...}}, "policy": {...}} on stdout. When the
-export wrote int8 copies (`<net>.int8.onnx`, onnxruntime QDQ), they are timed too, under their own
-file names, and "policy.int8" is the policy tick with the int8 encoder.
+Times each fp32 network and, where the export wrote them, the u8s8 QDQ copies (`<net>.u8s8.onnx`:
+uint8 activations, int8 weights per channel, onnxruntime's fast x86 int8 layout), at 1 and 2
+threads, with onnxruntime's default thread spinning and with spinning off. "policy" is the policy
+tick (encoder + cilrs + planner + motion), "policy.u8s8" the same with the u8s8 encoder.
+
+Prints JSON on stdout: {"spin": {file: {"1": {"median_ms", "p99_ms"}, "2": {...}}, ...},
+"nospin": {...}, "onnxruntime": version}.
 """
 import argparse
 import json
@@ -32,13 +36,14 @@ def golden_inputs(models):
     }
 
 
-def session(path, threads):
+def session(path, threads, spin):
     o = ort.SessionOptions()
     o.intra_op_num_threads = threads
     o.inter_op_num_threads = 1
     o.log_severity_level = 3
-    # Several sessions run back to back (the policy tick): spinning pools would fight for the cores.
-    o.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # onnxruntime spins its pool's threads between runs by default (faster for one session in a
+    # loop, but spinning pools of sessions run back to back compete for the cores): both are timed.
+    o.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     return ort.InferenceSession(path, o, providers=["CPUExecutionProvider"])
 
 
@@ -61,23 +66,26 @@ def main():
     a = p.parse_args()
     ins = golden_inputs(a.models)
     for f in list(ins):
-        q = f[:-len(".onnx")] + ".int8.onnx"
+        q = f[:-len(".onnx")] + ".u8s8.onnx"
         if os.path.exists(os.path.join(a.models, q)):
             ins[q] = ins[f]
-    out = {}
-    for threads in (1, 2):
-        sess = {f: session(os.path.join(a.models, f), threads) for f in ins}
-        for f, x in ins.items():
-            out.setdefault(f, {})[str(threads)] = timed(lambda: sess[f].run(None, x), a.runs)
+    out = {"onnxruntime": ort.__version__}
+    for mode, spin in (("spin", True), ("nospin", False)):
+        res = out[mode] = {}
+        for threads in (1, 2):
+            sess = {f: session(os.path.join(a.models, f), threads, spin) for f in ins}
+            for f, x in ins.items():
+                res.setdefault(f, {})[str(threads)] = timed(lambda: sess[f].run(None, x), a.runs)
 
-        def policy(encoder):
-            feat, fmap = sess[encoder].run(None, ins["encoder.onnx"])
-            sess["cilrs.onnx"].run(None, {**ins["cilrs.onnx"], "feature": feat})
-            sess["planner.onnx"].run(None, {"feature": feat})
-            sess["motion.onnx"].run(None, {"feature_map": fmap})
-        out.setdefault("policy", {})[str(threads)] = timed(lambda: policy("encoder.onnx"), a.runs)
-        if "encoder.int8.onnx" in sess:
-            out.setdefault("policy.int8", {})[str(threads)] = timed(lambda: policy("encoder.int8.onnx"), a.runs)
+            def policy(encoder):
+                feat, fmap = sess[encoder].run(None, ins["encoder.onnx"])
+                sess["cilrs.onnx"].run(None, {**ins["cilrs.onnx"], "feature": feat})
+                sess["planner.onnx"].run(None, {"feature": feat})
+                sess["motion.onnx"].run(None, {"feature_map": fmap})
+            res.setdefault("policy", {})[str(threads)] = timed(lambda: policy("encoder.onnx"), a.runs)
+            if "encoder.u8s8.onnx" in sess:
+                res.setdefault("policy.u8s8", {})[str(threads)] = timed(lambda: policy("encoder.u8s8.onnx"), a.runs)
+            del sess
     print(json.dumps(out))
 
 

@@ -23,10 +23,11 @@ export PPGEO_FUZZ_SECS="${PPGEO_FUZZ_SECS:-60}"
 build_rust
 log "Rust tests (unit, parity, determinism, allocation, end-to-end over iceoryx2 + zenoh)"
 cargo test --release --workspace --locked
-# The same machine as a lower tier: PPGEO_ISA caps our kernels (avx512: no AMX; avx2: no AVX-512
-# either, tract's lowering and the scalar resize), so a change that breaks a lower tier fails here.
-# --nocapture shows each test's SKIPPED line for the paths the tier lacks.
-for tier in avx512 avx2; do
+# The same machine as each lower tier it has: PPGEO_ISA caps our kernels (avx512: no AMX; avxvnni:
+# no AVX-512 either; avx2: no 8-bit dot product either, and the scalar resize), so a change that
+# breaks a lower tier fails here. --nocapture shows each test's SKIPPED line for the paths the
+# tier lacks.
+for tier in $(lower_isa_tiers); do
     log "runtime tests with our kernels capped at $tier (PPGEO_ISA=$tier)"
     PPGEO_ISA=$tier cargo test --release -p ppgeo-runtime --locked --lib --test parity --test determinism \
         --test reduced_precision --test alloc -- --nocapture 2>&1 | grep -E "SKIPPED|test result|FAILED|panicked"

@@ -59,8 +59,12 @@ pub struct Args {
     #[arg(long)]
     check: bool,
     /// Only the live run and the soak (parts 2 and 3): for finding the rate a machine holds.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "networks_only")]
     soak_only: bool,
+    /// Only the per-network latency and the accuracy (part 1): for comparing CPU tiers
+    /// (PPGEO_ISA=avx2|avxvnni|avx512|amx caps our kernels at a tier).
+    #[arg(long)]
+    networks_only: bool,
     /// Image folder for the camera of the live run (default: a synthetic 1280x720 pattern).
     #[arg(long)]
     frames: Option<PathBuf>,
@@ -210,10 +214,13 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     let machine = report::machine();
     let r = &config.rate;
     let heading = format!(
-        "ppgeo-bench: {} ({} CPUs, kernel {}), models {}{}; {} Hz, lane every {} ticks, {} policy thread(s), conv {}",
+        "ppgeo-bench: {} ({} CPUs, kernel {}; our kernels may use: {}{}), models {}{}; {} Hz, lane every {} ticks, \
+         {} policy thread(s), conv {}",
         machine["cpu"].as_str().unwrap_or(""),
         machine["nproc"],
         machine["kernel"].as_str().unwrap_or(""),
+        machine["isa"].as_str().unwrap_or(""),
+        machine["isa_cap"].as_str().map_or(String::new(), |c| format!(", capped by PPGEO_ISA={c}")),
         models.display(),
         if manifest.untrained { " (UNTRAINED weights)" } else { "" },
         r.rate_hz,
@@ -237,6 +244,23 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     let accuracy_table = networks::accuracy_table(&accuracy, &bound);
     if !args.soak_only {
         print!("{}{}", net_table.text(), accuracy_table.text());
+    }
+    let config_json = json!({"rate_hz": r.rate_hz, "lane_every": r.lane_every, "threads": config.models.threads,
+        "conv": config.models.conv, "conv_resolved": networks::conv_name(config.compute(1, &manifest).conv)});
+    if args.networks_only {
+        let doc = json!({
+            "machine": machine,
+            "models": {"dir": models.display().to_string(), "untrained": manifest.untrained},
+            "config": config_json,
+            "networks": networks::json(&nets, runs),
+            "accuracy": networks::accuracy_json(&accuracy, &bound),
+            "wall_s": began.elapsed().as_secs_f64(),
+        });
+        let md = format!("# ppgeo-bench report\n\n{heading}\n\n{}{}", net_table.markdown(), accuracy_table.markdown());
+        let json = serde_json::to_string_pretty(&doc).expect("JSON values serialise") + "\n";
+        report::write(&args.out, &[("report.json", json), ("report.md", md)])?;
+        log::info!("report in {} (--networks-only)", args.out.display());
+        return Ok(());
     }
 
     log::info!("part 2: iceoryx2 hand-off in-process ({HANDOFF_FRAMES} frames)");
@@ -267,8 +291,7 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     let doc = json!({
         "machine": machine,
         "models": {"dir": models.display().to_string(), "untrained": manifest.untrained},
-        "config": {"rate_hz": r.rate_hz, "lane_every": r.lane_every, "threads": config.models.threads,
-                   "conv": config.models.conv, "conv_resolved": networks::conv_name(config.compute(1, &manifest).conv)},
+        "config": config_json,
         "networks": networks::json(&nets, runs),
         "accuracy": networks::accuracy_json(&accuracy, &bound),
         "end_to_end_ms": e2e::split_json(&split),

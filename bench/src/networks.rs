@@ -2,8 +2,10 @@
 //! the config resolves to on this CPU (`models.conv`, as the daemon loads it) and on every other
 //! path the CPU has (tract's own, the reference, last), and of onnxruntime on the same ONNX files and golden inputs
 //! measured in the same run (scripts/ort_bench.py), as ratios: against onnxruntime fp32, and against
-//! onnxruntime int8 (the export's QDQ copies) where the network has one. Also the accuracy of each
-//! reduced-precision path against fp32 (runtime/src/inference/accuracy.rs).
+//! onnxruntime int8 (the export's u8s8 QDQ copies, onnxruntime's fast int8 layout) where the network
+//! has one, each at the faster of onnxruntime's two thread-pool settings (spinning on, its
+//! default, and off). Also the accuracy of each reduced-precision path against fp32
+//! (runtime/src/inference/accuracy.rs).
 
 use std::path::Path;
 use std::time::Instant;
@@ -21,29 +23,45 @@ use crate::stats;
 
 const NETWORKS: [&str; 6] = ["encoder.onnx", "cilrs.onnx", "planner.onnx", "motion.onnx", "depth.onnx", "pose.onnx"];
 
+/// onnxruntime's (median, p99) ms with its pool threads spinning between runs (its default) and not.
+#[derive(Clone, Copy, Debug)]
+pub struct Peer {
+    pub spin: (f64, f64),
+    pub nospin: (f64, f64),
+}
+
+impl Peer {
+    /// The faster median of the two: the setting a user tuning onnxruntime would keep.
+    pub fn best(&self) -> f64 {
+        self.spin.0.min(self.nospin.0)
+    }
+}
+
 /// One network at one thread count and convolution path: (median, p99) ms of tract and of onnxruntime.
 pub struct Row {
     pub network: String,
     pub threads: usize,
     pub conv: String,
+    /// tract-linalg's matrix kernel of the path here ("-" for tract's own lowering).
+    pub kernel: String,
     pub tract: (f64, f64),
-    pub ort: (f64, f64),
-    /// onnxruntime on the network's int8 QDQ copy, if the export calibrated one.
-    pub ort_int8: Option<(f64, f64)>,
+    pub ort: Peer,
+    /// onnxruntime on the network's u8s8 QDQ copy, if the export calibrated one.
+    pub ort_u8s8: Option<Peer>,
 }
 
 /// The config's name of a convolution path (models.conv).
 pub fn conv_name(p: ConvPath) -> String {
-    format!("{p:?}").to_lowercase()
+    p.name().into()
 }
 
 impl Row {
     pub fn ratio(&self) -> f64 {
-        self.tract.0 / self.ort.0
+        self.tract.0 / self.ort.best()
     }
 
-    pub fn ratio_int8(&self) -> Option<f64> {
-        self.ort_int8.map(|o| self.tract.0 / o.0)
+    pub fn ratio_u8s8(&self) -> Option<f64> {
+        self.ort_u8s8.map(|o| self.tract.0 / o.best())
     }
 }
 
@@ -141,15 +159,18 @@ pub fn measure(
 ) -> Result<Vec<Row>, String> {
     let index = Index::load(models).map_err(|e| e.to_string())?;
     let ort = ort(python, ort_script, models, runs)?;
-    let ort_of = |key: &str, threads: usize| -> Option<(f64, f64)> {
-        let o = &ort[key][threads.to_string()];
-        Some((o["median_ms"].as_f64()?, o["p99_ms"].as_f64()?))
+    let ort_of = |key: &str, threads: usize| -> Option<Peer> {
+        let at = |mode: &str| {
+            let o = &ort[mode][key][threads.to_string()];
+            Some((o["median_ms"].as_f64()?, o["p99_ms"].as_f64()?))
+        };
+        Some(Peer { spin: at("spin")?, nospin: at("nospin")? })
     };
     let ort_fp32 = |key: &str, threads: usize| {
         ort_of(key, threads).ok_or_else(|| format!("onnxruntime bench output has no {key} at {threads} threads"))
     };
-    let int8_key =
-        |key: &str| key.strip_suffix(".onnx").map_or(format!("{key}.int8"), |stem| format!("{stem}.int8.onnx"));
+    let u8s8_key =
+        |key: &str| key.strip_suffix(".onnx").map_or(format!("{key}.u8s8"), |stem| format!("{stem}.u8s8.onnx"));
     // The path the daemon runs first, then every other one this CPU has (tract's own last).
     let configured = config.compute(1, m).conv;
     let mut paths = vec![configured];
@@ -168,9 +189,10 @@ pub fn measure(
                     network: network.into(),
                     threads,
                     conv: name.clone(),
+                    kernel: conv.kernel().unwrap_or("-").into(),
                     tract,
                     ort: ort_fp32(key, threads)?,
-                    ort_int8: ort_of(&int8_key(key), threads),
+                    ort_u8s8: ort_of(&u8s8_key(key), threads),
                 })
             };
             for file in NETWORKS {
@@ -184,6 +206,7 @@ pub fn measure(
 }
 
 pub fn table(rows: &[Row], runs: usize) -> Table {
+    let peer = |p: Option<Peer>| p.map_or(["-".into(), "-".into()], |p| [ms(p.spin.0), ms(p.nospin.0)]);
     Table {
         title: format!("Per network ({runs} timed runs each, ms)"),
         header: [
@@ -192,43 +215,68 @@ pub fn table(rows: &[Row], runs: usize) -> Table {
             "conv",
             "tract median",
             "tract p99",
-            "ort median",
-            "ort p99",
-            "tract/ort",
-            "ort int8 median",
-            "tract/ort int8",
+            "ort fp32 spin",
+            "ort fp32 no spin",
+            "tract/ort fp32",
+            "ort u8s8 spin",
+            "ort u8s8 no spin",
+            "tract/ort u8s8",
         ]
         .map(String::from)
         .to_vec(),
         rows: rows
             .iter()
             .map(|r| {
+                let [f_spin, f_nospin] = peer(Some(r.ort));
+                let [q_spin, q_nospin] = peer(r.ort_u8s8);
                 vec![
                     r.network.clone(),
                     r.threads.to_string(),
                     r.conv.clone(),
                     ms(r.tract.0),
                     ms(r.tract.1),
-                    ms(r.ort.0),
-                    ms(r.ort.1),
+                    f_spin,
+                    f_nospin,
                     format!("{:.2}", r.ratio()),
-                    r.ort_int8.map_or("-".into(), |o| ms(o.0)),
-                    r.ratio_int8().map_or("-".into(), |x| format!("{x:.2}")),
+                    q_spin,
+                    q_nospin,
+                    r.ratio_u8s8().map_or("-".into(), |x| format!("{x:.2}")),
                 ]
             })
             .collect(),
-        note: "policy tick = encoder + cilrs + planner + motion (one encoder pass); conv = the convolution path \
-               (models.conv as resolved on this CPU first, then the others); tract/ort = ratio of medians against \
-               onnxruntime fp32; ort int8 = onnxruntime on the export's int8 QDQ copy (policy tick: int8 encoder)"
-            .into(),
+        note: format!(
+            "policy tick = encoder + cilrs + planner + motion (one encoder pass); conv = the convolution path \
+             (models.conv as resolved on this CPU first, then the others), on {}; medians; ort = onnxruntime \
+             with its thread pool spinning (its default) and not; tract/ort = our median over the faster of the \
+             two; ort u8s8 = onnxruntime on the export's QDQ copy with uint8 activations and int8 per-channel \
+             weights (policy tick: u8s8 encoder)",
+            kernels(rows)
+        ),
     }
 }
 
+/// "int8 = avx512amx_mmm_i32_16x16, ..." for the paths of `rows`.
+fn kernels(rows: &[Row]) -> String {
+    let mut seen: Vec<String> = vec![];
+    for r in rows {
+        let k = format!("{} = {}", r.conv, r.kernel);
+        if !seen.contains(&k) {
+            seen.push(k);
+        }
+    }
+    seen.join(", ")
+}
+
 pub fn json(rows: &[Row], runs: usize) -> Value {
-    json!({"runs": runs, "rows": rows.iter().map(|r| json!({"network": r.network, "threads": r.threads, "conv": r.conv,
-        "tract_median_ms": r.tract.0, "tract_p99_ms": r.tract.1, "ort_median_ms": r.ort.0, "ort_p99_ms": r.ort.1,
-        "ratio_tract_over_ort": r.ratio(), "ort_int8_median_ms": r.ort_int8.map(|o| o.0),
-        "ort_int8_p99_ms": r.ort_int8.map(|o| o.1), "ratio_tract_over_ort_int8": r.ratio_int8()})).collect::<Vec<_>>()})
+    let peer = |p: &Peer| {
+        json!({"spin_median_ms": p.spin.0, "spin_p99_ms": p.spin.1, "nospin_median_ms": p.nospin.0,
+               "nospin_p99_ms": p.nospin.1})
+    };
+    json!({"runs": runs, "rows": rows.iter().map(|r| json!({"network": r.network, "threads": r.threads,
+        "conv": r.conv, "kernel": r.kernel, "tract_median_ms": r.tract.0, "tract_p99_ms": r.tract.1,
+        "ort_fp32": peer(&r.ort), "ratio_tract_over_ort_fp32": r.ratio(),
+        "ort_u8s8": r.ort_u8s8.as_ref().map(peer), "ratio_tract_over_ort_u8s8": r.ratio_u8s8()}))
+        .collect::<Vec<_>>()})
 }
 
 /// The accuracy of every reduced-precision path this CPU has against fp32, on the golden frames

@@ -88,6 +88,8 @@ pub fn machine() -> Value {
         "nproc": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
         "mem_total_kib": mem_kib,
         "kernel": std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default().trim(),
+        "isa": ppgeo_runtime::isa::features(),
+        "isa_cap": std::env::var("PPGEO_ISA").ok().filter(|v| !v.is_empty()),
     })
 }
 

@@ -3,10 +3,14 @@
 For every fp32 file with convolutions, onnxruntime's static quantiser (MinMax over the calibration
 frames) writes a QDQ copy, `<stem>.int8.onnx`: symmetric int8 activations per tensor, symmetric
 int8 weights per output channel, only the convolutions quantised. That copy is the int8 reference
-the runtime's bench measures against. The activation scale that copy uses at each convolution's
-input is read back from it and recorded in the manifest, so that ppgeo-rt's own int8 path
-quantises exactly where and how onnxruntime does (weights are re-quantised per channel at load,
-from the fp32 file, by the same symmetric rule).
+the reference of the runtime's own int8 arithmetic. The activation scale that copy uses at each
+convolution's input is read back from it and recorded in the manifest, so that ppgeo-rt's own int8
+path quantises exactly where and how onnxruntime does (weights are re-quantised per channel at
+load, from the fp32 file, by the same symmetric rule).
+
+A second QDQ copy, `<stem>.u8s8.onnx`, calibrated on the same frames, has asymmetric uint8
+activations (s8 weights per channel as before): the layout onnxruntime's x86 kernels run fastest,
+so it is the int8 peer a user of onnxruntime would pick, and the one `ppgeo-bench` times.
 """
 from __future__ import annotations
 
@@ -25,6 +29,8 @@ from .ort import ort_session
 
 SCHEME = ("onnxruntime quantize_static, QDQ, MinMax calibration; activations int8 symmetric per "
           "tensor, weights int8 symmetric per output channel; Conv only")
+SCHEME_U8S8 = ("onnxruntime quantize_static, QDQ, MinMax calibration; activations uint8 asymmetric per "
+               "tensor, weights int8 symmetric per output channel; Conv only")
 
 
 def calibration_inputs(file: str, frames: list[tuple[str, np.ndarray]]) -> list[dict[str, np.ndarray]] | None:
@@ -48,8 +54,10 @@ class _Reader:
         return next(self._it, None)
 
 
-def quantize(fp32_path: str, int8_path: str, inputs: list[dict[str, np.ndarray]]) -> dict[str, float]:
-    """Write the QDQ copy of `fp32_path` calibrated on `inputs`; return {conv node: input scale}."""
+def quantize(fp32_path: str, int8_path: str, inputs: list[dict[str, np.ndarray]],
+             u8_activations: bool = False) -> dict[str, float] | None:
+    """Write the QDQ copy of `fp32_path` calibrated on `inputs`; return {conv node: input scale}
+    for the symmetric scheme (None for u8 activations, whose zero points are not ours)."""
     import logging
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     # Its advice to pre-process (shape inference) concerns dynamic shapes; ours are static.
@@ -63,12 +71,13 @@ def quantize(fp32_path: str, int8_path: str, inputs: list[dict[str, np.ndarray]]
         try:
             quantize_static(fp32_path, int8_path, _Reader(inputs), quant_format=QuantFormat.QDQ,
                             op_types_to_quantize=["Conv"], per_channel=True,
-                            activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                            activation_type=QuantType.QUInt8 if u8_activations else QuantType.QInt8,
+                            weight_type=QuantType.QInt8,
                             calibrate_method=CalibrationMethod.MinMax,
-                            extra_options={"ActivationSymmetric": True, "WeightSymmetric": True})
+                            extra_options={"ActivationSymmetric": not u8_activations, "WeightSymmetric": True})
         finally:
             os.chdir(cwd)
-    return conv_input_scales(int8_path)
+    return None if u8_activations else conv_input_scales(int8_path)
 
 
 def conv_input_scales(int8_path: str) -> dict[str, float]:
@@ -93,7 +102,7 @@ def conv_input_scales(int8_path: str) -> dict[str, float]:
 
 def calibrate_int8(out_dir: str, files: dict, frames: list[tuple[str, np.ndarray]], log=print) -> None:
     """Add each conv network's int8 calibration to its manifest entry, and its onnxruntime QDQ
-    copy as a file entry of its own (precision int8)."""
+    copies as file entries of their own (precision int8, and u8s8 for the bench's peer)."""
     for file in list(files):
         inputs = calibration_inputs(file, frames)
         if inputs is None:
@@ -103,11 +112,14 @@ def calibrate_int8(out_dir: str, files: dict, frames: list[tuple[str, np.ndarray
         scales = quantize(os.path.join(out_dir, file), os.path.join(out_dir, ref), inputs)
         files[file]["int8"] = {"reference": ref, "scheme": SCHEME,
                                "calibration_frames": [n for n, _ in frames], "activation_scales": scales}
-        files[ref] = {**{k: files[file][k] for k in ("inputs", "outputs", "weights")},
-                      "sha256": sha256_file(os.path.join(out_dir, ref)),
-                      "bytes": os.path.getsize(os.path.join(out_dir, ref)),
-                      "precision": "int8", "quantized_from": file}
-        log(f"int8: {file} -> {ref}, {len(scales)} convolutions calibrated on {len(frames)} frames "
+        u8s8 = file[:-len(".onnx")] + ".u8s8.onnx"
+        quantize(os.path.join(out_dir, file), os.path.join(out_dir, u8s8), inputs, u8_activations=True)
+        for copy, precision, scheme in ((ref, "int8", SCHEME), (u8s8, "u8s8", SCHEME_U8S8)):
+            files[copy] = {**{k: files[file][k] for k in ("inputs", "outputs", "weights")},
+                           "sha256": sha256_file(os.path.join(out_dir, copy)),
+                           "bytes": os.path.getsize(os.path.join(out_dir, copy)),
+                           "precision": precision, "scheme": scheme, "quantized_from": file}
+        log(f"int8: {file} -> {ref} and {u8s8}, {len(scales)} convolutions calibrated on {len(frames)} frames "
             f"({time.monotonic() - t:.1f} s)")
 
 

@@ -4,6 +4,7 @@ import os
 
 import numpy as np
 import onnx
+from onnx import numpy_helper
 import onnxruntime as ort
 import pytest
 
@@ -72,6 +73,24 @@ def test_int8_copies_are_recorded_with_their_precision(calibrated):
         assert ops.count("QuantizeLinear") >= ops.count("Conv") > 0
         assert any(t.data_type == onnx.TensorProto.INT8 for t in m.graph.initializer)
     assert "int8" not in files["cilrs.onnx"] and "int8" not in files["planner.onnx"]
+
+
+def test_u8s8_copies_have_asymmetric_uint8_activations(calibrated):
+    """The bench's onnxruntime int8 peer: uint8 activations with zero points, int8 weights."""
+    out, files, _, _ = calibrated
+    for f in ("encoder.onnx", "depth.onnx", "pose.onnx"):
+        copy = f.replace(".onnx", ".u8s8.onnx")
+        e = files[copy]
+        assert e["precision"] == "u8s8" and e["quantized_from"] == f
+        assert e["sha256"] == sha256_file(os.path.join(out, copy))
+        m = onnx.load(os.path.join(out, copy))
+        inits = {t.name: t for t in m.graph.initializer}
+        quants = [n for n in m.graph.node if n.op_type == "QuantizeLinear"]
+        assert quants and all(inits[n.input[2]].data_type == onnx.TensorProto.UINT8 for n in quants)
+        assert any(t.data_type == onnx.TensorProto.INT8 for t in m.graph.initializer)
+        # Asymmetric: some activation has a zero point other than 128 (ReLU outputs start at 0).
+        zeros = [int(numpy_helper.to_array(inits[n.input[2]])) for n in quants]
+        assert any(z != 128 for z in zeros), zeros
 
 
 def test_activation_scales_are_the_calibration_frames_max_abs(calibrated):

@@ -47,5 +47,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for ((_, name, op), ms) in rows.iter().take(25) {
         println!("{ms:8.3} ms  {name}  {op}");
     }
+    // And by kind of op: what the convolutions leave to tract's single thread.
+    let mut by_op: BTreeMap<&str, (f64, usize)> = BTreeMap::new();
+    for ((_, _, op), ms) in &rows {
+        let e = by_op.entry(op.split(' ').next().unwrap_or("")).or_default();
+        e.0 += ms;
+        e.1 += 1;
+    }
+    let mut by_op: Vec<_> = by_op.into_iter().collect();
+    by_op.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0));
+    println!("by op:");
+    for (op, (ms, n)) in by_op {
+        println!("{ms:8.3} ms  {op} ({n} nodes)");
+    }
     Ok(())
 }

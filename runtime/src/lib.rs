@@ -25,7 +25,7 @@ pub mod vision;
 pub use daemon::bus;
 pub use daemon::{camera, clock, config, messages, record, replay};
 pub use inference::fastconv::team;
-pub use inference::{accuracy, fastconv, golden, manifest, model};
+pub use inference::{accuracy, fastconv, golden, isa, manifest, model};
 pub use policy::{driver, engine, lane, outputs, pipeline};
 pub use vision::{calibration, geometry, photometric, preprocess, resize};
 

@@ -258,7 +258,10 @@ mod tests {
     fn auto_takes_int8_only_when_the_export_found_it_within_the_bound() {
         let c = Config::embedded_default();
         let float = [ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract].into_iter().find(|p| p.available()).unwrap();
-        let best = if ConvPath::Int8.available() { ConvPath::Int8 } else { float };
+        // Only where the CPU multiplies 8 bits natively (VNNI, AMX): tract's AVX2 int8 kernel
+        // widens to 16 bits and loses to fp32.
+        let best = if ConvPath::Int8.available() && ConvPath::native_int8() { ConvPath::Int8 } else { float };
+        let named_int8 = if ConvPath::Int8.available() { ConvPath::Int8 } else { float };
         assert_eq!(c.compute(1, &manifest(true, Some(true))).conv, best);
         assert_eq!(c.compute(1, &manifest(true, Some(false))).conv, float);
         assert_eq!(c.compute(1, &manifest(true, None)).conv, float);
@@ -266,7 +269,7 @@ mod tests {
         // Named explicitly, int8 runs wherever a calibration exists (with a warning if unchecked).
         let mut named = c.clone();
         named.models.conv = "int8".into();
-        assert_eq!(named.compute(1, &manifest(true, Some(false))).conv, best);
+        assert_eq!(named.compute(1, &manifest(true, Some(false))).conv, named_int8);
         assert_eq!(named.compute(1, &manifest(false, None)).conv, float);
     }
 

@@ -71,7 +71,8 @@ pub struct FileEntry {
     pub sha256: String,
     pub inputs: Vec<TensorSpec>,
     pub outputs: Vec<TensorSpec>,
-    /// "fp32" for the networks, "int8" for onnxruntime's quantised reference copies.
+    /// "fp32" for the networks; "int8" and "u8s8" for onnxruntime's quantised copies (the int8
+    /// reference, and the int8 peer of the bench).
     #[serde(default = "fp32")]
     pub precision: String,
     pub weights: Weights,

@@ -9,8 +9,9 @@ use crate::error::{Error, Result};
 use crate::fastconv::{lower_convolutions, ConvPath};
 use crate::manifest::Manifest;
 
-/// How many threads tract's matrix kernels may use. Results are bit-identical for any count:
-/// tract splits work by output tiles, never the reduction, so no sum is reordered.
+/// How many threads a network may use: its lowered convolutions' team, or tract's pool where
+/// none was lowered. Results are bit-identical for any count: the work is split by output
+/// tiles, never the reduction, so no sum is reordered.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Threads(pub usize);
 
@@ -127,7 +128,11 @@ impl Network {
                 return Err(Error::MissingTensor { file: file.into(), name: spec.name.clone() });
             }
         }
-        let plan = typed.into_runnable_with_options(&threads.run_options()).map_err(|e| Error::tract(file, e))?;
+        // Where our convolutions took the network, their team is its parallelism: tract's own pool
+        // for the few ops left (pooling, adds, the heads' matmuls) would be a second set of
+        // spinning threads on the same cores, and it costs the team a third of its speed-up.
+        let tract_threads = if lowered > 0 { Threads(1) } else { threads };
+        let plan = typed.into_runnable_with_options(&tract_threads.run_options()).map_err(|e| Error::tract(file, e))?;
         let state = plan.spawn().map_err(|e| Error::tract(file, e))?;
         Ok(Network { file: file.to_string(), state, input_names, output_names })
     }

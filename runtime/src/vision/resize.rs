@@ -252,7 +252,7 @@ mod tests {
     #[test]
     fn simd_and_scalar_horizontal_passes_are_identical() {
         if !crate::inference::isa::avx512() {
-            eprintln!("SKIPPED: AVX-512 horizontal resize pass: this CPU has no AVX-512");
+            eprintln!("SKIPPED: AVX-512 horizontal resize pass: this CPU (within PPGEO_ISA) has no AVX-512");
             // Absent: the resampler takes the scalar pass.
             assert!(Resampler::new(1280, 720, 320, 180).lanes.is_none());
             return;

@@ -7,10 +7,37 @@
 //! threads at once, and each network's work must not queue behind the other's. A job is split
 //! into fixed parts (part 0 on the caller), so which thread computes what never changes the
 //! result.
+//!
+//! Why spin before parking: a network's convolutions come back to back, tens of microseconds
+//! apart, and waking a parked thread costs about as much again (a futex wake, and on a VM the
+//! hypervisor's wake of an idle vCPU). So after a job the workers, and the caller waiting for
+//! them, spin for up to [`SPIN`] watching the state's atomic mirror before they park on the
+//! condvar; past that (between ticks) they sleep and cost nothing.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// How long a worker watches for the next job, and the caller for the parts' end, before parking.
+const SPIN: Duration = Duration::from_micros(200);
+
+/// Spin until `done()` or [`SPIN`] has passed; whether `done()` became true.
+fn spin_until(done: impl Fn() -> bool) -> bool {
+    let start = Instant::now();
+    loop {
+        for _ in 0..64 {
+            if done() {
+                return true;
+            }
+            std::hint::spin_loop();
+        }
+        if start.elapsed() > SPIN {
+            return done();
+        }
+    }
+}
 
 /// A borrowed job, lifetime erased: [`Team::run`] does not return before every part has finished
 /// with it.
@@ -33,6 +60,10 @@ struct Shared {
     state: Mutex<State>,
     start: Condvar,
     done: Condvar,
+    /// Mirrors of `State::epoch` and `State::pending`, written under the lock, read while
+    /// spinning. The mutex and condvars stay the protocol: a spin that sees nothing parks.
+    epoch: AtomicU64,
+    pending: AtomicUsize,
 }
 
 impl Shared {
@@ -57,6 +88,8 @@ impl Team {
             state: Mutex::new(State { epoch: 0, job: None, parts: 0, pending: 0, panicked: false, shutdown: false }),
             start: Condvar::new(),
             done: Condvar::new(),
+            epoch: AtomicU64::new(0),
+            pending: AtomicUsize::new(0),
         });
         let mut team = Team { shared, workers: vec![], busy: Mutex::new(()) };
         for part in 1..size.max(1) {
@@ -94,9 +127,12 @@ impl Team {
             s.parts = parts;
             s.pending = parts - 1;
             s.panicked = false;
+            self.shared.pending.store(parts - 1, Ordering::Release);
+            self.shared.epoch.store(s.epoch, Ordering::Release);
         }
         self.shared.start.notify_all();
         let mine = catch_unwind(AssertUnwindSafe(|| f(0))).is_ok();
+        spin_until(|| self.shared.pending.load(Ordering::Acquire) == 0);
         let mut s = self.shared.lock();
         while s.pending > 0 {
             s = self.shared.done.wait(s).unwrap_or_else(|p| p.into_inner());
@@ -110,6 +146,7 @@ impl Team {
 fn work(shared: &Shared, part: usize) {
     let mut seen = 0;
     loop {
+        spin_until(|| shared.epoch.load(Ordering::Acquire) != seen);
         let job = {
             let mut s = shared.lock();
             while s.epoch == seen && !s.shutdown {
@@ -129,6 +166,7 @@ fn work(shared: &Shared, part: usize) {
         let mut s = shared.lock();
         s.panicked |= !ok;
         s.pending -= 1;
+        shared.pending.store(s.pending, Ordering::Release);
         if s.pending == 0 {
             shared.done.notify_one();
         }
@@ -137,7 +175,13 @@ fn work(shared: &Shared, part: usize) {
 
 impl Drop for Team {
     fn drop(&mut self) {
-        self.shared.lock().shutdown = true;
+        {
+            let mut s = self.shared.lock();
+            s.shutdown = true;
+            // A spinning worker looks at the epoch: make it look at the state.
+            s.epoch += 1;
+            self.shared.epoch.store(s.epoch, Ordering::Release);
+        }
         self.shared.start.notify_all();
         for w in self.workers.drain(..) {
             let _ = w.join();
