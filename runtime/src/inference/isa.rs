@@ -112,7 +112,8 @@ pub fn amx_bf16() -> bool {
 
 /// The ISA features our kernels may use here, for reports ("avx2 fma avx512f ..."), within the cap.
 pub fn features() -> String {
-    let all: [(&str, fn() -> bool); 6] = [
+    type Query = fn() -> bool;
+    let all: [(&str, Query); 6] = [
         ("avx2+fma", avx2),
         ("avx-vnni", avx_vnni),
         ("avx512f+bw", avx512),

@@ -11,7 +11,7 @@
 //! Why spin before parking: a network's convolutions come back to back, tens of microseconds
 //! apart, and waking a parked thread costs about as much again (a futex wake, and on a VM the
 //! hypervisor's wake of an idle vCPU). So after a job the workers, and the caller waiting for
-//! them, spin for up to [`SPIN`] watching the state's atomic mirror before they park on the
+//! them, spin for up to `SPIN` (200 µs) watching the state's atomic mirror before they park on the
 //! condvar; past that (between ticks) they sleep and cost nothing.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
