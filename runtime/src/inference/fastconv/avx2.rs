@@ -4,7 +4,7 @@
 
 use std::arch::x86_64::*;
 
-use super::packing::{column_offsets, Im2col};
+use super::packing::Im2col;
 
 /// Lanes 0..n all ones, the others zero: AVX2's load/store mask.
 #[inline(always)]
@@ -28,7 +28,7 @@ unsafe fn row(x: &Im2col, kk: usize, col: &[i32; 16], vcol: __m256i, contiguous:
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn pack_f32(x: &Im2col, pi: usize, nr: usize, dst: *mut u8) {
     debug_assert!(nr <= 8);
-    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, nr);
+    let (col, contiguous) = x.column_offsets(pi, nr);
     let (vcol, mask) = (_mm256_loadu_si256(col.as_ptr() as *const _), lanes(nr));
     let dst = dst as *mut f32;
     for kk in 0..x.k_offsets.len() {
@@ -51,7 +51,7 @@ unsafe fn quantize_lanes(v: __m256, inv_scale: __m256) -> __m256i {
 /// padded with zeros to `kp`.
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn pack_i8_k4(x: &Im2col, pi: usize, kp: usize, inv_scale: f32, dst: *mut u8) {
-    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, 8);
+    let (col, contiguous) = x.column_offsets(pi, 8);
     let (vcol, all, byte) = (_mm256_loadu_si256(col.as_ptr() as *const _), lanes(8), _mm256_set1_epi32(0xFF));
     let vinv = _mm256_set1_ps(inv_scale);
     let k = x.k_offsets.len();
@@ -76,7 +76,7 @@ pub(super) unsafe fn pack_i8_k4(x: &Im2col, pi: usize, kp: usize, inv_scale: f32
 /// int8 panel (tract's PackedFormat i8, 8 wide): for each k, the 8 columns' bytes.
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn pack_i8(x: &Im2col, pi: usize, inv_scale: f32, dst: *mut u8) {
-    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, 8);
+    let (col, contiguous) = x.column_offsets(pi, 8);
     let (vcol, all) = (_mm256_loadu_si256(col.as_ptr() as *const _), lanes(8));
     let vinv = _mm256_set1_ps(inv_scale);
     for kk in 0..x.k_offsets.len() {

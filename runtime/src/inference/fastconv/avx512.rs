@@ -3,7 +3,7 @@
 
 use std::arch::x86_64::*;
 
-use super::packing::{column_offsets, Im2col};
+use super::packing::Im2col;
 
 /// The panel's nr columns of im2col row `kk`, as 16 lanes (lanes past nr are zero).
 #[inline(always)]
@@ -27,7 +27,7 @@ fn lanes(nr: usize) -> u16 {
 /// f32 panel (tract's PackedFormat f32, nr <= 16 wide): for each k, nr consecutive columns.
 #[target_feature(enable = "avx512f")]
 pub(super) unsafe fn pack_f32(x: &Im2col, pi: usize, nr: usize, dst: *mut u8) {
-    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, nr);
+    let (col, contiguous) = x.column_offsets(pi, nr);
     let (vcol, mask) = (_mm512_loadu_si512(col.as_ptr() as *const _), lanes(nr));
     let dst = dst as *mut f32;
     for kk in 0..x.k_offsets.len() {
@@ -39,7 +39,7 @@ pub(super) unsafe fn pack_f32(x: &Im2col, pi: usize, nr: usize, dst: *mut u8) {
 /// K padded with zeros to `kp`. Rounded to nearest even.
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
 pub(super) unsafe fn pack_bf16_k2(x: &Im2col, pi: usize, kp: usize, dst: *mut u8) {
-    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, 16);
+    let (col, contiguous) = x.column_offsets(pi, 16);
     let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
     let k = x.k_offsets.len();
     let get = |kk: usize| if kk < k { row(x, kk, &col, vcol, contiguous, 0xFFFF) } else { _mm512_setzero_ps() };
@@ -74,7 +74,7 @@ unsafe fn quantize_lanes(v: __m512, inv_scale: __m512) -> __m512i {
 /// K padded with zeros to `kp`.
 #[target_feature(enable = "avx512f,avx512bw")]
 pub(super) unsafe fn pack_i8_k4(x: &Im2col, pi: usize, kp: usize, inv_scale: f32, dst: *mut u8) {
-    let (col, contiguous) = column_offsets(pi, x.n, x.wo, x.wp, x.stride, 16);
+    let (col, contiguous) = x.column_offsets(pi, 16);
     let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
     let vinv = _mm512_set1_ps(inv_scale);
     let k = x.k_offsets.len();

@@ -4,8 +4,8 @@
 use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
-use super::packing::{b_panel_bytes, dequantize_row, k_offsets, pack_panel, pack_weights, pad_input, Im2col};
-use super::quant::quantize_weights;
+use super::packing::{b_panel_bytes, k_offsets, pack_panel, pack_weights, pad_input, Im2col};
+use super::quant::{dequantize_row, quantize_weights};
 use super::table::{self, KernelChoice};
 use super::team::Team;
 use super::{ConvPath, Geometry};
@@ -80,6 +80,16 @@ pub(super) enum Precision {
     Int8 { act_scale: f32 },
 }
 
+impl Precision {
+    /// The path whose kernel computes it.
+    pub(super) fn path(self) -> ConvPath {
+        match self {
+            Precision::Float(p) => p,
+            Precision::Int8 { .. } => ConvPath::Int8,
+        }
+    }
+}
+
 /// One lowered convolution: packed weights, kernel, geometry, workspace.
 pub struct ConvKernel {
     pub(super) cin: usize,
@@ -111,28 +121,9 @@ unsafe impl Sync for ConvKernel {}
 unsafe impl Send for ConvKernel {}
 
 impl ConvKernel {
+    /// One convolution on `choice`'s kernel (the table's, for `precision.path()`).
     #[allow(clippy::too_many_arguments)]
     pub(super) fn new(
-        w: &[f32],
-        bias: &[f32],
-        cin: usize,
-        cout: usize,
-        g: Geometry,
-        relu: bool,
-        precision: Precision,
-        team: Option<Arc<Team>>,
-    ) -> TractResult<Self> {
-        let path = match precision {
-            Precision::Float(p) => p,
-            Precision::Int8 { .. } => ConvPath::Int8,
-        };
-        let choice = table::choose(path).with_context(|| format!("no {} kernel on this CPU", path.name()))?;
-        Self::with_kernel(choice, w, bias, cin, cout, g, relu, precision, team)
-    }
-
-    /// As [`new`](Self::new), on a given kernel of the table (tests compare the kernels).
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn with_kernel(
         choice: KernelChoice,
         w: &[f32],
         bias: &[f32],

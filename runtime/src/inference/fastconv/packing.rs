@@ -93,21 +93,6 @@ pub(super) fn pad_input(input: &[f32], padded: &mut [f32], cin: usize, g: &Geome
     }
 }
 
-/// Per-column source offsets of panel `pi` in the padded input (columns past `n` repeat the
-/// last one: read, never stored), and whether the panel's columns are one contiguous run.
-#[inline(always)]
-pub(super) fn column_offsets(pi: usize, n: usize, wo: usize, wp: usize, stride: usize, nr: usize) -> ([i32; 16], bool) {
-    let n0 = pi * nr;
-    let width = nr.min(n - n0);
-    let mut col = [0i32; 16];
-    for (j, c) in col.iter_mut().enumerate() {
-        let nn = n0 + j.min(width - 1);
-        *c = ((nn / wo) * stride * wp + (nn % wo) * stride) as i32;
-    }
-    let contiguous = width == nr && stride == 1 && n0 / wo == (n0 + nr - 1) / wo;
-    (col, contiguous)
-}
-
 /// Where one run's im2col panels come from: the padded input, the offset of each im2col row k,
 /// and the output geometry that maps a column to its input position.
 pub(super) struct Im2col<'a> {
@@ -117,6 +102,24 @@ pub(super) struct Im2col<'a> {
     pub wo: usize,
     pub wp: usize,
     pub stride: usize,
+}
+
+impl Im2col<'_> {
+    /// Per-column source offsets of panel `pi` (nr columns) in the padded input (columns past `n`
+    /// repeat the last one: read, never stored), and whether the panel's columns are one
+    /// contiguous run.
+    #[inline(always)]
+    pub fn column_offsets(&self, pi: usize, nr: usize) -> ([i32; 16], bool) {
+        let n0 = pi * nr;
+        let width = nr.min(self.n - n0);
+        let mut col = [0i32; 16];
+        for (j, c) in col.iter_mut().enumerate() {
+            let nn = n0 + j.min(width - 1);
+            *c = ((nn / self.wo) * self.stride * self.wp + (nn % self.wo) * self.stride) as i32;
+        }
+        let contiguous = width == nr && self.stride == 1 && n0 / self.wo == (n0 + nr - 1) / self.wo;
+        (col, contiguous)
+    }
 }
 
 /// Writes B panel `pi` (nr columns over the full K) at `dst` in `choice`'s layout; int8 values
@@ -143,26 +146,11 @@ pub(super) unsafe fn pack_panel(choice: &KernelChoice, nr: usize, x: &Im2col, in
     unreachable!("no kernels of ours on this architecture: {choice:?} {nr} {inv_scale} {pi} {dst:?} {}", x.n)
 }
 
-/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), then ReLU if asked. The
-/// same arithmetic at every width, so int8 outputs are bit-identical across kernels.
-///
-/// # Safety
-/// `p` has `len` values.
-pub(super) unsafe fn dequantize_row(simd: Simd, p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
-    #[cfg(target_arch = "x86_64")]
-    match simd {
-        Simd::Avx512 => super::avx512::dequantize_row(p, len, scale, bias, relu),
-        Simd::Avx2 => super::avx2::dequantize_row(p, len, scale, bias, relu),
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("no kernels of ours on this architecture: {simd:?} {p:?} {len} {scale} {bias} {relu}")
-}
-
 #[cfg(test)]
 mod tests {
     use crate::fastconv::kernel::{ConvKernel, Precision};
     use crate::fastconv::reference::{case, f32s, geometry, lacks, reference};
-    use crate::fastconv::ConvPath;
+    use crate::fastconv::{table, ConvPath};
 
     #[test]
     fn reflect_padding_matches_a_mirrored_input() {
@@ -171,7 +159,8 @@ mod tests {
         }
         let (cin, cout, g) = (4, 17, geometry(true));
         let (x, w, b) = case(cin, cout, &g, 4, 1.0);
-        let k = ConvKernel::new(&w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None).unwrap();
+        let choice = table::choose(ConvPath::Fp32).unwrap();
+        let k = ConvKernel::new(choice, &w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None).unwrap();
         let want = reference(&x, &w, &b, cin, cout, &g, false, |_, t| t.iter().map(|(a, b)| a * b).sum());
         // Twice: the border is rewritten on every run, not only at the first.
         for _ in 0..2 {

@@ -1,7 +1,24 @@
 //! int8 quantisation: symmetric weights per output channel (at load, here), symmetric activations
 //! per tensor with the export's calibrated scale (while packing: `avx512`/`avx2`), and the i32
-//! accumulators back to f32 with scale, bias and ReLU (`packing::dequantize_row`). Every int8
+//! accumulators back to f32 with scale, bias and ReLU (here, at the kernel's vector width). Every int8
 //! kernel computes the same exact i32 sums, so int8 outputs are the same on every tier.
+
+use super::table::Simd;
+
+/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), then ReLU if asked. The
+/// same arithmetic at every width, so int8 outputs are bit-identical across kernels.
+///
+/// # Safety
+/// `p` has `len` values.
+pub(super) unsafe fn dequantize_row(simd: Simd, p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
+    #[cfg(target_arch = "x86_64")]
+    match simd {
+        Simd::Avx512 => super::avx512::dequantize_row(p, len, scale, bias, relu),
+        Simd::Avx2 => super::avx2::dequantize_row(p, len, scale, bias, relu),
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no kernels of ours on this architecture: {simd:?} {p:?} {len} {scale} {bias} {relu}")
+}
 
 /// Symmetric per-output-channel int8 weights: scale = max|w| / 127 (1 for an all-zero channel).
 pub(super) fn quantize_weights(w: &[f32], cout: usize, k: usize) -> (Vec<i8>, Vec<f32>) {
@@ -21,7 +38,7 @@ mod tests {
     use super::*;
     use crate::fastconv::kernel::{ConvKernel, Precision};
     use crate::fastconv::reference::{case, f32s, geometry, lacks, reference};
-    use crate::fastconv::ConvPath;
+    use crate::fastconv::{table, ConvPath};
 
     #[test]
     fn int8_matches_integer_arithmetic_exactly() {
@@ -31,7 +48,8 @@ mod tests {
         let (cin, cout, g) = (5, 19, geometry(false));
         let (x, w, b) = case(cin, cout, &g, 1, 3.0);
         let act_scale = 3.0 / 127.0;
-        let k = ConvKernel::new(&w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, None).unwrap();
+        let choice = table::choose(ConvPath::Int8).unwrap();
+        let k = ConvKernel::new(choice, &w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, None).unwrap();
         let got = k.run(&x).unwrap();
         let (qw, sw) = quantize_weights(&w, cout, cin * 9);
         let inv = 1.0 / act_scale;

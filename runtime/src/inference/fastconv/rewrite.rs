@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use super::kernel::{ConvKernel, Precision};
 use super::op::FastConv;
+use super::table;
 use super::team::Team;
 use super::{ActivationScales, ConvPath, Geometry};
 
@@ -65,7 +66,10 @@ pub fn lower_convolutions(
             },
             p => Precision::Float(p),
         };
+        let choice = table::choose(precision.path())
+            .ok_or_else(|| TractError::msg(format!("no {} kernel on this CPU", precision.path().name())))?;
         let kernel = ConvKernel::new(
+            choice,
             w.try_as_plain_ram()?.as_slice::<f32>()?,
             &bias,
             cin,

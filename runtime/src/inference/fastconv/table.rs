@@ -4,6 +4,8 @@
 //! one a convolution uses. This is the only place that names kernels or tiers; an architecture
 //! without entries runs every convolution on tract's own lowering.
 
+use std::sync::OnceLock;
+
 use super::ConvPath;
 use crate::inference::isa;
 
@@ -81,9 +83,16 @@ fn candidates(_: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
     vec![]
 }
 
-/// The kernel `path` uses on this CPU, if it has one.
+/// The kernel `path` uses on this CPU, if it has one. The CPU and the cap do not change while
+/// the process runs: the table is read once.
 pub(super) fn choose(path: ConvPath) -> Option<KernelChoice> {
-    candidates(path).into_iter().find(|(allowed, k)| allowed() && kernel(k.name).is_some()).map(|(_, k)| k)
+    static CHOSEN: OnceLock<Vec<(ConvPath, Option<KernelChoice>)>> = OnceLock::new();
+    let first =
+        |p| candidates(p).into_iter().find(|(allowed, k)| allowed() && kernel(k.name).is_some()).map(|(_, k)| k);
+    let chosen = CHOSEN.get_or_init(|| {
+        [ConvPath::Tract, ConvPath::Fp32, ConvPath::Bf16, ConvPath::Int8].into_iter().map(|p| (p, first(p))).collect()
+    });
+    chosen.iter().find(|(p, _)| *p == path).and_then(|(_, k)| *k)
 }
 
 /// Every kernel of `path`'s table this CPU runs, ignoring the `PPGEO_ISA` cap (for tests that
@@ -165,18 +174,9 @@ mod tests {
             }
             let mut first: Option<(&str, Vec<f32>)> = None;
             for k in int8 {
-                let conv = ConvKernel::with_kernel(
-                    k,
-                    &w,
-                    &b,
-                    cin,
-                    cout,
-                    g,
-                    true,
-                    Precision::Int8 { act_scale: 2.0 / 127.0 },
-                    None,
-                )
-                .unwrap();
+                let conv =
+                    ConvKernel::new(k, &w, &b, cin, cout, g, true, Precision::Int8 { act_scale: 2.0 / 127.0 }, None)
+                        .unwrap();
                 let got = f32s(&conv.run(&x).unwrap()).to_vec();
                 eprintln!("int8 kernel {} ran", k.name);
                 match &first {
@@ -189,8 +189,7 @@ mod tests {
             let want = reference(&x, &w, &b, cin, cout, &g, false, |_, t| t.iter().map(|(a, b)| a * b).sum());
             for k in all_runnable(ConvPath::Fp32) {
                 let conv =
-                    ConvKernel::with_kernel(k, &w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None)
-                        .unwrap();
+                    ConvKernel::new(k, &w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None).unwrap();
                 let got = conv.run(&x).unwrap();
                 for (a, e) in f32s(&got).iter().zip(&want) {
                     assert!((a - e).abs() <= 1e-5 * e.abs().max(1.0), "{}: {a} vs {e}", k.name);

@@ -23,18 +23,15 @@ use std::time::{Duration, Instant};
 /// How long a worker watches for the next job, and the caller for the parts' end, before parking.
 const SPIN: Duration = Duration::from_micros(200);
 
-/// Spin until `done()` or [`SPIN`] has passed; whether `done()` became true.
-fn spin_until(done: impl Fn() -> bool) -> bool {
+/// Spin until `done()` or [`SPIN`] has passed (the caller then checks the state under the lock).
+fn spin_until(done: impl Fn() -> bool) {
     let start = Instant::now();
-    loop {
+    while start.elapsed() <= SPIN {
         for _ in 0..64 {
             if done() {
-                return true;
+                return;
             }
             std::hint::spin_loop();
-        }
-        if start.elapsed() > SPIN {
-            return done();
         }
     }
 }
