@@ -6,7 +6,7 @@ threads, with onnxruntime's default thread spinning and with spinning off. "poli
 tick (encoder + cilrs + planner + motion), "policy.u8s8" the same with the u8s8 encoder.
 
 Prints JSON on stdout: {"spin": {file: {"1": {"median_ms", "p99_ms"}, "2": {...}}, ...},
-"nospin": {...}, "onnxruntime": version}.
+"nospin": {...}}.
 """
 import argparse
 import json
@@ -69,7 +69,7 @@ def main():
         q = f[:-len(".onnx")] + ".u8s8.onnx"
         if os.path.exists(os.path.join(a.models, q)):
             ins[q] = ins[f]
-    out = {"onnxruntime": ort.__version__}
+    out = {}
     for mode, spin in (("spin", True), ("nospin", False)):
         res = out[mode] = {}
         for threads in (1, 2):

@@ -213,6 +213,7 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let machine = report::machine();
     let r = &config.rate;
+    let conv = config.compute(1, &manifest).conv;
     let heading = format!(
         "ppgeo-bench: {} ({} CPUs, kernel {}; our kernels may use: {}{}), models {}{}; {} Hz, lane every {} ticks, \
          {} policy thread(s), conv {}",
@@ -226,7 +227,7 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
         r.rate_hz,
         r.lane_every,
         config.models.threads,
-        networks::conv_name(config.compute(1, &manifest).conv)
+        conv.name()
     );
     println!("{heading}");
 
@@ -235,7 +236,7 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
         Some(script) => {
             log::info!("part 1: per-network latency, onnxruntime then tract ({runs} timed runs each)");
             (
-                networks::measure(config, &manifest, models, runs, &python(&args), script)?,
+                networks::measure(conv, &manifest, models, runs, &python(&args), script)?,
                 networks::accuracy(&manifest, args.accuracy_frames.as_deref())?,
             )
         }
@@ -245,18 +246,18 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     if !args.soak_only {
         print!("{}{}", net_table.text(), accuracy_table.text());
     }
-    let config_json = json!({"rate_hz": r.rate_hz, "lane_every": r.lane_every, "threads": config.models.threads,
-        "conv": config.models.conv, "conv_resolved": networks::conv_name(config.compute(1, &manifest).conv)});
+    let mut doc = json!({
+        "machine": machine,
+        "models": {"dir": models.display().to_string(), "untrained": manifest.untrained},
+        "config": {"rate_hz": r.rate_hz, "lane_every": r.lane_every, "threads": config.models.threads,
+                   "conv": config.models.conv, "conv_resolved": conv.name()},
+        "networks": networks::json(&nets, runs),
+        "accuracy": networks::accuracy_json(&accuracy, &bound),
+    });
+    let mut md = format!("# ppgeo-bench report\n\n{heading}\n\n");
     if args.networks_only {
-        let doc = json!({
-            "machine": machine,
-            "models": {"dir": models.display().to_string(), "untrained": manifest.untrained},
-            "config": config_json,
-            "networks": networks::json(&nets, runs),
-            "accuracy": networks::accuracy_json(&accuracy, &bound),
-            "wall_s": began.elapsed().as_secs_f64(),
-        });
-        let md = format!("# ppgeo-bench report\n\n{heading}\n\n{}{}", net_table.markdown(), accuracy_table.markdown());
+        doc["wall_s"] = json!(began.elapsed().as_secs_f64());
+        md += &(net_table.markdown() + &accuracy_table.markdown());
         let json = serde_json::to_string_pretty(&doc).expect("JSON values serialise") + "\n";
         report::write(&args.out, &[("report.json", json), ("report.md", md)])?;
         log::info!("report in {} (--networks-only)", args.out.display());
@@ -277,7 +278,7 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     if soak.ticks == 0 {
         problems.push("no ticks arrived from the daemon during the soak".into());
     }
-    let verdicts = verdicts(&soak, &networks::conv_name(config.compute(1, &manifest).conv), &accuracy, &bound);
+    let verdicts = verdicts(&soak, conv.name(), &accuracy, &bound);
     let verdict_lines: Vec<String> =
         verdicts.iter().map(|v| format!("{} {}: {}", if v.pass { "PASS" } else { "FAIL" }, v.name, v.figure)).collect();
     println!();
@@ -288,21 +289,13 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     problems.iter().for_each(|p| println!("PROBLEM {p}"));
 
     let wall_s = began.elapsed().as_secs_f64();
-    let doc = json!({
-        "machine": machine,
-        "models": {"dir": models.display().to_string(), "untrained": manifest.untrained},
-        "config": config_json,
-        "networks": networks::json(&nets, runs),
-        "accuracy": networks::accuracy_json(&accuracy, &bound),
-        "end_to_end_ms": e2e::split_json(&split),
-        "iceoryx2_handoff_in_process": handoff::json(&handoff),
-        "soak": e2e::soak_json(&soak, &live),
-        "verdicts": verdicts.iter().map(|v| json!({"name": v.name, "pass": v.pass, "figure": v.figure})).collect::<Vec<_>>(),
-        "check": args.check,
-        "problems": problems,
-        "wall_s": wall_s,
-    });
-    let mut md = format!("# ppgeo-bench report\n\n{heading}\n\n");
+    doc["end_to_end_ms"] = e2e::split_json(&split);
+    doc["iceoryx2_handoff_in_process"] = handoff::json(&handoff);
+    doc["soak"] = e2e::soak_json(&soak, &live);
+    doc["verdicts"] = verdicts.iter().map(|v| json!({"name": v.name, "pass": v.pass, "figure": v.figure})).collect();
+    doc["check"] = json!(args.check);
+    doc["problems"] = json!(problems);
+    doc["wall_s"] = json!(wall_s);
     tables.iter().for_each(|t| md += &t.markdown());
     md += &format!(
         "### Verdicts\n\n{}\n",

@@ -11,7 +11,6 @@ use std::path::Path;
 use std::time::Instant;
 
 use ppgeo_runtime::accuracy::{compare, evaluation_frames, Accuracy, Bound};
-use ppgeo_runtime::config::Config;
 use ppgeo_runtime::golden::Index;
 use ppgeo_runtime::model::InputTensor;
 use ppgeo_runtime::{Command as NavCommand, Compute, ConvPath, Manifest, Network, Policy, Threads};
@@ -48,11 +47,6 @@ pub struct Row {
     pub ort: Peer,
     /// onnxruntime on the network's u8s8 QDQ copy, if the export calibrated one.
     pub ort_u8s8: Option<Peer>,
-}
-
-/// The config's name of a convolution path (models.conv).
-pub fn conv_name(p: ConvPath) -> String {
-    p.name().into()
 }
 
 impl Row {
@@ -148,9 +142,10 @@ fn ort(python: &Path, script: &Path, models: &Path, runs: usize) -> Result<Value
     serde_json::from_slice(&out.stdout).map_err(|e| format!("onnxruntime bench output: {e}"))
 }
 
-/// Measure onnxruntime (a Python child), then tract, one network at a time.
+/// Measure onnxruntime (a Python child), then tract, one network at a time: on `configured` (the
+/// path the config resolves to) first.
 pub fn measure(
-    config: &Config,
+    configured: ConvPath,
     m: &Manifest,
     models: &Path,
     runs: usize,
@@ -172,7 +167,6 @@ pub fn measure(
     let u8s8_key =
         |key: &str| key.strip_suffix(".onnx").map_or(format!("{key}.u8s8"), |stem| format!("{stem}.u8s8.onnx"));
     // The path the daemon runs first, then every other one this CPU has (tract's own last).
-    let configured = config.compute(1, m).conv;
     let mut paths = vec![configured];
     paths.extend(
         [ConvPath::Int8, ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract]
@@ -181,7 +175,7 @@ pub fn measure(
     );
     let mut rows = vec![];
     for conv in paths {
-        let name = conv_name(conv);
+        let name = conv.name().to_string();
         for threads in [1, 2] {
             let compute = Compute { threads: Threads(threads), conv };
             let row = |network: &str, key: &str, tract| -> Result<Row, String> {
@@ -289,7 +283,7 @@ pub fn accuracy(m: &Manifest, frames: Option<&Path>) -> Result<Vec<(String, Accu
     log::info!("accuracy of conv {:?} against fp32 on {} frames", paths, inputs.len());
     let candidates: Vec<Compute> = paths.iter().map(|&conv| Compute { threads: Threads(1), conv }).collect();
     let acc = compare(m, &candidates, &inputs).map_err(|e| e.to_string())?;
-    Ok(paths.into_iter().map(conv_name).zip(acc).collect())
+    Ok(paths.into_iter().map(|p| p.name().to_string()).zip(acc).collect())
 }
 
 pub fn accuracy_table(rows: &[(String, Accuracy)], b: &Bound) -> Table {
