@@ -52,6 +52,17 @@ pub struct Preprocessing {
     pub crop: Crop,
 }
 
+/// The export's preprocessing, for unit tests: 320x180, then rows 10..170.
+#[cfg(test)]
+impl Preprocessing {
+    pub(crate) fn ppgeo() -> Self {
+        Preprocessing {
+            resize: Resize { width: 320, height: 180 },
+            crop: Crop { top: 10, left: 0, height: 160, width: 320 },
+        }
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 pub struct Resize {
     pub width: u32,

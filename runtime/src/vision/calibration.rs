@@ -135,26 +135,18 @@ impl CameraIntrinsics {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::manifest::{Crop, Resize};
-
-    fn ppgeo() -> Preprocessing {
-        Preprocessing {
-            resize: Resize { width: 320, height: 180 },
-            crop: Crop { top: 10, left: 0, height: 160, width: 320 },
-        }
-    }
 
     #[test]
     fn network_mapping_by_hand_and_round_trip() {
         // 1280x720 -> 320x180 is a 1/4 scale; the crop removes 10 rows.
         let cam = CameraIntrinsics { width: 1280, height: 720, fx: 1000.0, fy: 1000.0, cx: 639.5, cy: 359.5 };
-        let k = cam.to_network(&ppgeo());
+        let k = cam.to_network(&Preprocessing::ppgeo());
         assert_eq!((k.fx, k.fy, k.cx, k.cy), (250.0, 250.0, 159.5, 79.5));
-        let back = CameraIntrinsics::from_network(&k, &ppgeo(), 1280, 720);
+        let back = CameraIntrinsics::from_network(&k, &Preprocessing::ppgeo(), 1280, 720);
         assert_eq!(back, cam);
         let half = cam.at_resolution(640, 360);
         assert_eq!((half.fx, half.cx, half.cy), (500.0, 319.5, 179.5));
-        assert_eq!(half.to_network(&ppgeo()), k);
+        assert_eq!(half.to_network(&Preprocessing::ppgeo()), k);
     }
 
     #[test]

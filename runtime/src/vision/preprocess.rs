@@ -155,14 +155,6 @@ impl Preprocessor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::manifest::{Crop, Resize};
-
-    fn spec() -> Preprocessing {
-        Preprocessing {
-            resize: Resize { width: 320, height: 180 },
-            crop: Crop { top: 10, left: 0, height: 160, width: 320 },
-        }
-    }
 
     #[test]
     fn exact_size_frame_is_cropped_only_and_bgr_is_swapped() {
@@ -174,7 +166,7 @@ mod tests {
                 data[o..o + 3].copy_from_slice(&[(x % 256) as u8, y as u8, 7]);
             }
         }
-        let mut p = Preprocessor::new(&spec());
+        let mut p = Preprocessor::new(&Preprocessing::ppgeo());
         let mut out = vec![0f32; p.output_len()];
         let f = FrameView::new(&data, w, h, stride, PixelFormat::Bgr8).unwrap();
         p.run(&f, &mut out).unwrap();
@@ -203,7 +195,7 @@ mod tests {
         assert_eq!(PixelFormat::from_code(9).unwrap_err(), FrameError::UnsupportedFormat(9));
         let small = vec![0u8; 100 * 50 * 3];
         let f = FrameView::new(&small, 100, 50, 300, PixelFormat::Rgb8).unwrap();
-        let mut p = Preprocessor::new(&spec());
+        let mut p = Preprocessor::new(&Preprocessing::ppgeo());
         let mut out = vec![0f32; p.output_len()];
         assert!(matches!(p.run(&f, &mut out), Err(FrameError::TooSmall { .. })));
     }
