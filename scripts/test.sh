@@ -12,6 +12,9 @@ export PPGEO_TEST_NAN_MODELS="$REPO/target-models/nan"
 export PPGEO_TEST_NAN_LANE_MODELS="$REPO/target-models/nan-lane"
 "$PY" tests/fixtures/nan_models.py --models "$PPGEO_TEST_MODELS" --out "$PPGEO_TEST_NAN_LANE_MODELS" \
     --file pose.onnx --output axisangle >/dev/null
+# ... and a second valid release whose controls are half the first's, for model updates.
+export PPGEO_TEST_HALF_MODELS="$REPO/target-models/half-control"
+"$PY" tests/fixtures/nan_models.py --models "$PPGEO_TEST_MODELS" --out "$PPGEO_TEST_HALF_MODELS" --factor 0.5 >/dev/null
 # The synthetic sequence with known K, depth and motion, and its torch photometric reference.
 export PPGEO_TEST_SYNTHETIC="$REPO/target-models/synthetic"
 "$PY" -m ppgeo_export.photometric_fixtures --out "$PPGEO_TEST_SYNTHETIC" >/dev/null

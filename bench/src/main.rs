@@ -325,7 +325,11 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    ppgeo_runtime::daemon::logging::log_to_stderr("ppgeo-bench", cli.log);
+    ppgeo_runtime::daemon::logging::log_to_stderr(
+        "ppgeo-bench",
+        cli.log,
+        ppgeo_runtime::daemon::logging::LogFormat::Text,
+    );
     let config = match Config::resolve(cli.config.as_deref(), cli.models.as_deref()) {
         Ok(c) => c,
         Err(e) => {

@@ -4,12 +4,14 @@
 mod calib;
 mod camera_source;
 mod listen;
+mod models;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use ppgeo_runtime::config::Config;
+use ppgeo_runtime::daemon::logging::LogFormat;
 use ppgeo_runtime::daemon::RunOptions;
 use ppgeo_runtime::Command as NavCommand;
 
@@ -29,13 +31,20 @@ struct Cli {
     /// Log level on stderr: error, warn, info, debug.
     #[arg(long, global = true, default_value = "info")]
     log: log::LevelFilter,
+    /// Log format on stderr: text (under systemd with journald priorities) or json (one object a
+    /// line, for log collection).
+    #[arg(long, global = true, default_value = "text")]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Cmd,
 }
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the daemon: fixed-rate policy on the newest camera frame, outputs over zenoh.
+    /// Run the daemon: fixed-rate policy on the newest camera frame, outputs over zenoh. SIGHUP
+    /// reloads the models (failsafe while loading; a release that fails its checks is refused and
+    /// the running one goes on); SIGINT/SIGTERM stop with a failsafe control. Under systemd it
+    /// reports READY, STATUS and WATCHDOG (sd_notify).
     Run {
         /// Stop after this many ticks (default: until SIGINT/SIGTERM).
         #[arg(long)]
@@ -83,6 +92,9 @@ enum Cmd {
     Calib(calib::Cmd),
     /// Validate the config and the models (hashes, shapes, a warm-up run); non-zero exit on failure.
     Check,
+    /// The models store on the vehicle: install a release, roll back, list.
+    #[command(subcommand)]
+    Models(models::Cmd),
 }
 
 pub fn parse_command(s: &str) -> Result<NavCommand, String> {
@@ -91,7 +103,7 @@ pub fn parse_command(s: &str) -> Result<NavCommand, String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    ppgeo_runtime::daemon::logging::log_to_stderr("ppgeo", cli.log);
+    ppgeo_runtime::daemon::logging::log_to_stderr("ppgeo", cli.log, cli.log_format);
     let config = match Config::resolve(cli.config.as_deref(), cli.models.as_deref()) {
         Ok(c) => c,
         Err(e) => {
@@ -112,6 +124,7 @@ fn main() -> ExitCode {
         }
         Cmd::Calib(cmd) => calib::run(&config, cmd),
         Cmd::Check => check(&config),
+        Cmd::Models(cmd) => models::run(&config, cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -204,9 +217,10 @@ fn check(config: &Config) -> Result<(), String> {
         config.rate.rate_hz, config.camera.service, config.zenoh.prefix
     );
     println!(
-        "models: ok ({} files in {}, hashes verified{})",
+        "models: ok (release {}: {} files in {}, hashes verified{})",
+        m.release_id(),
         m.files.len(),
-        dir.display(),
+        std::fs::canonicalize(dir).unwrap_or(dir.to_path_buf()).display(),
         if m.untrained { ", UNTRAINED weights" } else { "" }
     );
     println!(

@@ -23,7 +23,7 @@ pub mod vision;
 
 #[cfg(feature = "transport")]
 pub use daemon::bus;
-pub use daemon::{camera, clock, config, messages, record, replay};
+pub use daemon::{camera, clock, config, messages, notify, record, release, replay};
 pub use inference::fastconv::team;
 pub use inference::{accuracy, fastconv, golden, isa, manifest, model};
 pub use policy::{driver, engine, lane, outputs, pipeline};

@@ -106,7 +106,7 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
     let frame =
         || FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8).unwrap();
     let config = Config::embedded_default();
-    let engine = Engine::new(&config, Preprocessor::new(&m.preprocessing), Policy::load(&m, Threads(1)).unwrap(), true);
+    let engine = Engine::new(&config, &m, Policy::load(&m, Threads(1)).unwrap());
     let mut driver: Driver<InlineLane> = Driver::new(engine, None, 0);
     let mut buf = [0u8; MAX_MESSAGE_BYTES];
     let clock = || 0u64;

@@ -282,3 +282,51 @@ pub fn corrupt(path: &Path) {
     bytes[n - 10] ^= 1;
     std::fs::write(path, bytes).unwrap();
 }
+
+/// A service manager's end of the sd_notify protocol: a unix datagram socket (pass `path` as
+/// NOTIFY_SOCKET) and every datagram received, with the receive time (CLOCK_MONOTONIC ns).
+pub struct NotifySocket {
+    pub path: PathBuf,
+    pub messages: Arc<Mutex<Vec<(u64, String)>>>,
+}
+
+impl NotifySocket {
+    pub fn bind(path: PathBuf) -> Self {
+        let _ = std::fs::remove_file(&path);
+        let socket = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
+        let messages = Arc::new(Mutex::new(vec![]));
+        let m = messages.clone();
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 4096];
+            while let Ok(n) = socket.recv(&mut buf) {
+                let text = String::from_utf8_lossy(&buf[..n]).into_owned();
+                m.lock().unwrap().push((ppgeo_runtime::clock::monotonic_ns(), text));
+            }
+        });
+        NotifySocket { path, messages }
+    }
+
+    /// The datagrams that have a line `line` (e.g. "READY=1"), with their receive times.
+    pub fn with_line(&self, line: &str) -> Vec<(u64, String)> {
+        let m = self.messages.lock().unwrap();
+        m.iter().filter(|(_, t)| t.lines().any(|l| l == line)).cloned().collect()
+    }
+
+    /// The values of `KEY=` lines, in order.
+    pub fn values(&self, key: &str) -> Vec<String> {
+        let prefix = format!("{key}=");
+        let m = self.messages.lock().unwrap();
+        m.iter().flat_map(|(_, t)| t.lines().filter_map(|l| l.strip_prefix(&prefix).map(String::from))).collect()
+    }
+
+    pub fn wait_for(&self, line: &str, timeout: Duration) {
+        let end = Instant::now() + timeout;
+        while Instant::now() < end {
+            if !self.with_line(line).is_empty() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        panic!("no {line} within {timeout:?}; got {:?}", self.messages.lock().unwrap());
+    }
+}

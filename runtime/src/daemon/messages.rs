@@ -38,6 +38,10 @@ pub enum Reason {
     MotionInvalid,
     LaneOutputInvalid,
     PhotometricErrorHigh,
+    /// New models are loading (SIGHUP): no network runs until they are ready.
+    ModelsReloading,
+    /// The last reload was refused (detail: why); the models named in `models` still run.
+    ModelsRejected,
     Shutdown,
 }
 
@@ -137,7 +141,19 @@ pub struct HealthMsg {
     pub latency: Option<Latency>,
     /// The last photometric check of the lane's geometry (null before the first).
     pub photometric: Option<crate::photometric::PhotometricReport>,
+    /// The release that produced this tick's outputs: the first 16 hex digits of its manifest's
+    /// sha256 (the name `ppgeo models list` shows).
+    pub models: ReleaseId,
     pub untrained: bool,
+}
+
+pub type ReleaseId = heapless::String<16>;
+
+/// The JSON name of a unit enum value (`"camera_stale"` for Reason::CameraStale), without
+/// allocating: for the service manager's STATUS line.
+pub fn json_name<'b, T: Serialize>(value: &T, buf: &'b mut [u8; 32]) -> &'b str {
+    let n = serde_json_core::to_slice(value, buf).unwrap_or(0);
+    std::str::from_utf8(&buf[..n]).unwrap_or("").trim_matches('"')
 }
 
 /// Serialise `msg` into `buf`; returns the JSON bytes.

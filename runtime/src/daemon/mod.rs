@@ -8,7 +8,10 @@
 //! - [`record`]: camera recordings and the daemon's tick logs
 //! - [`replay`]: a tick log or camera frames through the tick driver, as JSON lines
 //! - [`clock`]: CLOCK_MONOTONIC, absolute-deadline sleep, real-time set-up
-//! - [`signal`]: SIGINT/SIGTERM as a stop request; [`logging`]: the tools' log on stderr
+//! - [`signal`]: SIGINT/SIGTERM as a stop request, SIGHUP as a reload; [`logging`]: the tools' log
+//!   on stderr (text or JSON lines, journald priorities)
+//! - [`notify`]: the systemd notify protocol (READY, STATUS, WATCHDOG)
+//! - [`release`]: the models store on the vehicle: install, swap, roll back
 //! - [`error`]: the daemon's errors; [`stats`]: latency summaries for the tools
 //!
 //! The transports (iceoryx2, zenoh: `shm`, `bus`, `live`) come with the `transport` feature (on by
@@ -24,7 +27,9 @@ pub mod error;
 pub mod live;
 pub mod logging;
 pub mod messages;
+pub mod notify;
 pub mod record;
+pub mod release;
 pub mod replay;
 #[cfg(feature = "transport")]
 pub mod shm;
@@ -34,4 +39,4 @@ pub mod stats;
 pub use error::DaemonError;
 #[cfg(feature = "transport")]
 pub use live::{run, RunOptions};
-pub use signal::{install_signal_handlers, stop_requested};
+pub use signal::{install_reload_handler, install_signal_handlers, stop_requested, take_reload_request};

@@ -29,6 +29,9 @@ pub struct Manifest {
     pub accuracy_bound: Option<crate::accuracy::Bound>,
     #[serde(skip)]
     pub dir: PathBuf,
+    /// sha256 of manifest.json (hex): it names the files by their hashes, so it names the release.
+    #[serde(skip)]
+    pub sha256: String,
 }
 
 /// What the export measured of int8 (onnxruntime's copies, same scales) against fp32.
@@ -149,6 +152,7 @@ impl Manifest {
         let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
         let mut m = Self::parse(&text).map_err(|msg| Error::Manifest { path: path.clone(), msg })?;
         m.dir = dir.to_path_buf();
+        m.sha256 = sha256_hex(text.as_bytes());
         Ok(m)
     }
 
@@ -196,6 +200,11 @@ impl Manifest {
             }
         }
         Ok(m)
+    }
+
+    /// The release's short name: the first 16 hex digits of the manifest's sha256.
+    pub fn release_id(&self) -> &str {
+        &self.sha256[..self.sha256.len().min(16)]
     }
 
     pub fn entry(&self, file: &str) -> Result<&FileEntry> {

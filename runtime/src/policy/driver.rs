@@ -16,8 +16,8 @@ use crate::lane::{Lane, LaneResult};
 use crate::manifest::Manifest;
 use crate::messages::*;
 use crate::model::{Compute, Threads};
+use crate::outputs::Command;
 use crate::pipeline::{GeometryLane, Policy};
-use crate::preprocess::Preprocessor;
 
 /// Everything a tick consumes from outside the driver.
 pub struct TickInput<'a> {
@@ -65,8 +65,30 @@ pub fn load(
     } else {
         None
     };
-    let engine = Engine::new(config, Preprocessor::new(&manifest.preprocessing), policy, manifest.untrained);
+    let engine = Engine::new(config, manifest, policy);
     Ok(Loaded { engine, lane })
+}
+
+impl Loaded {
+    /// Run every network once on a zero input, so that the first real tick is not a cold one
+    /// (first-run allocations and kernel set-up belong to start-up, not to the vehicle's
+    /// deadline). Err says which output was unusable. Leaves no state behind: the next tick
+    /// overwrites the inputs, and the lane's check schedule is untouched.
+    pub fn warm_up(&mut self) -> Result<(), String> {
+        let policy = &mut self.engine.policy;
+        let out = policy.run(0.0, Command::LaneFollow).map_err(|e| format!("policy: {e}"))?;
+        out.control.map_err(|e| format!("policy control: {e}"))?;
+        out.trajectory.map_err(|e| format!("policy trajectory: {e}"))?;
+        out.motion.map_err(|e| format!("policy ego-motion: {e}"))?;
+        if let Some(lane) = self.lane.as_mut() {
+            let zeros = vec![0.0; policy.image().len()];
+            let (motion, intrinsics) = lane.pose(&zeros, &zeros).map_err(|e| format!("PoseNet: {e}"))?;
+            motion.map_err(|e| format!("PoseNet motion: {e}"))?;
+            intrinsics.map_err(|e| format!("PoseNet intrinsics: {e}"))?;
+            lane.depth(&zeros).map_err(|e| format!("DepthNet: {e}"))?.map_err(|e| format!("DepthNet depth: {e}"))?;
+        }
+        Ok(())
+    }
 }
 
 impl<L: Lane> Driver<L> {
@@ -93,14 +115,7 @@ impl<L: Lane> Driver<L> {
     /// constant). Every message is stamped `publish_ns = input.now_ns`; the daemon restamps at
     /// publication.
     pub fn tick(&mut self, input: TickInput, clock: &dyn Fn() -> u64) -> TickMessages {
-        let c = &mut self.engine.counters;
-        c.frames_received += input.camera.received as u64;
-        c.frames_superseded += input.camera.superseded;
-        c.frame_drops += input.camera.drops;
-        c.vehicle_state_malformed = input.vehicle_malformed;
-        if matches!(input.frame, FrameInput::Malformed(_)) {
-            c.malformed_frames += 1;
-        }
+        self.count_inputs(&input);
         if self.lane.is_some() {
             self.prev_input.copy_from_slice(self.engine.policy.image());
         }
@@ -124,6 +139,39 @@ impl<L: Lane> Driver<L> {
         self.have_prev = msgs.policy_ran;
         self.tick += 1;
         msgs
+    }
+
+    /// A tick that runs no network: the failsafe with `reason` (live, while new models load). The
+    /// inputs are counted as in any tick; the lane gets nothing.
+    pub fn hold(&mut self, input: TickInput, reason: Reason, text: heapless::String<160>) -> TickMessages {
+        self.count_inputs(&input);
+        let msgs = self.engine.hold(self.tick, input.now_ns, &input.frame, input.vehicle, reason, text);
+        self.have_prev = false;
+        self.tick += 1;
+        msgs
+    }
+
+    /// Run new networks from the next tick on: the tick number and the counters go on, the
+    /// photometric and pose history starts afresh. Gives back the old networks (dropping a lane
+    /// thread waits for its job, so the caller may do it off the tick path).
+    pub fn replace(&mut self, mut engine: Engine, lane: Option<L>) -> (Engine, Option<L>) {
+        engine.counters = self.engine.counters;
+        let old_engine = std::mem::replace(&mut self.engine, engine);
+        let old_lane = std::mem::replace(&mut self.lane, lane.filter(|_| self.lane_every > 0));
+        self.prev_input = vec![0.0; self.engine.policy.image().len()];
+        self.have_prev = false;
+        (old_engine, old_lane)
+    }
+
+    fn count_inputs(&mut self, input: &TickInput) {
+        let c = &mut self.engine.counters;
+        c.frames_received += input.camera.received as u64;
+        c.frames_superseded += input.camera.superseded;
+        c.frame_drops += input.camera.drops;
+        c.vehicle_state_malformed = input.vehicle_malformed;
+        if matches!(input.frame, FrameInput::Malformed(_)) {
+            c.malformed_frames += 1;
+        }
     }
 
     /// Close a tick: `overrun_ms` (how late it finished, if past its deadline) turns it into the

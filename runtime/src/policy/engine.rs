@@ -4,6 +4,7 @@
 
 use crate::camera::HeaderError;
 use crate::config::{Config, FailsafeConfig};
+use crate::manifest::Manifest;
 use crate::messages::*;
 use crate::outputs::{Command, EgoMotion, WAYPOINT_DT_S};
 use crate::photometric::PhotometricReport;
@@ -54,6 +55,8 @@ pub struct Engine {
     max_frame_age_ns: u64,
     max_state_age_ns: u64,
     untrained: bool,
+    /// The release these networks come from, named in every health message.
+    models: ReleaseId,
     max_photometric_error: f32,
     /// The lane's last photometric check: perception health until the next one.
     photometric: Option<PhotometricReport>,
@@ -61,11 +64,12 @@ pub struct Engine {
 }
 
 impl Engine {
-    pub fn new(config: &Config, preprocessor: Preprocessor, policy: Policy, untrained: bool) -> Self {
+    pub fn new(config: &Config, manifest: &Manifest, policy: Policy) -> Self {
         Engine {
-            preprocessor,
+            preprocessor: Preprocessor::new(&manifest.preprocessing),
             policy,
-            untrained,
+            untrained: manifest.untrained,
+            models: manifest.release_id().try_into().unwrap_or_default(),
             failsafe: config.failsafe,
             max_frame_age_ns: config.camera.max_frame_age_ms * 1_000_000,
             max_state_age_ns: config.vehicle.max_state_age_ms * 1_000_000,
@@ -101,13 +105,7 @@ impl Engine {
         vehicle: Option<VehicleInput>,
         clock: &dyn Fn() -> u64,
     ) -> TickMessages {
-        let (frame_seq, capture_ns) = match &frame {
-            FrameInput::Frame { sequence, capture_ns, .. } => (Some(*sequence), Some(*capture_ns)),
-            _ => (None, None),
-        };
-        let stamp = Stamp { tick, frame_seq, capture_ns, publish_ns: now_ns };
-        let frame_age_ns = capture_ns.map(|c| now_ns.saturating_sub(c));
-        let vehicle_age_ns = vehicle.map(|v| now_ns.saturating_sub(v.received_ns));
+        let (stamp, frame_age_ns, vehicle_age_ns) = stamp_and_ages(tick, now_ns, &frame, vehicle);
         let command = vehicle.map(|v| v.command).unwrap_or_default();
 
         let mut state = HealthState::Ok;
@@ -228,20 +226,10 @@ impl Engine {
                 ));
             }
         }
-        let health = HealthMsg {
-            kind: "health",
-            schema: SCHEMA,
-            stamp,
-            state,
-            reason,
-            detail: text,
-            frame_age_ms: frame_age_ns.map(|a| a as f32 / 1e6),
-            vehicle_state_age_ms: vehicle_age_ns.map(|a| a as f32 / 1e6),
-            counters: self.counters,
-            latency: None,
-            photometric: self.photometric,
-            untrained: self.untrained,
-        };
+        let mut health = self.health(stamp, state, reason, text);
+        health.frame_age_ms = frame_age_ns.map(|a| a as f32 / 1e6);
+        health.vehicle_state_age_ms = vehicle_age_ns.map(|a| a as f32 / 1e6);
+        health.photometric = self.photometric;
         TickMessages {
             control,
             trajectory,
@@ -252,6 +240,54 @@ impl Engine {
             lane_arrived: false,
             preprocess_ns,
             inference_ns,
+        }
+    }
+
+    /// A tick that runs no network and publishes the failsafe with `reason` (the daemon while
+    /// its new models load).
+    pub fn hold(
+        &mut self,
+        tick: u64,
+        now_ns: u64,
+        frame: &FrameInput,
+        vehicle: Option<VehicleInput>,
+        reason: Reason,
+        text: heapless::String<160>,
+    ) -> TickMessages {
+        let (stamp, frame_age_ns, vehicle_age_ns) = stamp_and_ages(tick, now_ns, frame, vehicle);
+        self.counters.failsafe_ticks += 1;
+        let control = self.failsafe_control(stamp, vehicle.map(|v| v.command).unwrap_or_default(), reason);
+        let mut health = self.health(stamp, HealthState::Failsafe, reason, text);
+        health.frame_age_ms = frame_age_ns.map(|a| a as f32 / 1e6);
+        health.vehicle_state_age_ms = vehicle_age_ns.map(|a| a as f32 / 1e6);
+        TickMessages {
+            control,
+            trajectory: None,
+            ego_motion: None,
+            lane_ego_motion: None,
+            health,
+            policy_ran: false,
+            lane_arrived: false,
+            preprocess_ns: 0,
+            inference_ns: 0,
+        }
+    }
+
+    fn health(&self, stamp: Stamp, state: HealthState, reason: Reason, detail: heapless::String<160>) -> HealthMsg {
+        HealthMsg {
+            kind: "health",
+            schema: SCHEMA,
+            stamp,
+            state,
+            reason,
+            detail,
+            frame_age_ms: None,
+            vehicle_state_age_ms: None,
+            counters: self.counters,
+            latency: None,
+            photometric: None,
+            models: self.models.clone(),
+            untrained: self.untrained,
         }
     }
 
@@ -296,20 +332,23 @@ impl Engine {
     pub fn shutdown(&self, tick: u64, now_ns: u64) -> (ControlMsg, HealthMsg) {
         let stamp = Stamp { tick, frame_seq: None, capture_ns: None, publish_ns: now_ns };
         let control = self.failsafe_control(stamp, Command::default(), Reason::Shutdown);
-        let health = HealthMsg {
-            kind: "health",
-            schema: SCHEMA,
-            stamp,
-            state: HealthState::Failsafe,
-            reason: Reason::Shutdown,
-            detail: detail("daemon stopping"),
-            frame_age_ms: None,
-            vehicle_state_age_ms: None,
-            counters: self.counters,
-            latency: None,
-            photometric: None,
-            untrained: self.untrained,
-        };
-        (control, health)
+        (control, self.health(stamp, HealthState::Failsafe, Reason::Shutdown, detail("daemon stopping")))
     }
+}
+
+/// A tick's stamp, and the ages of its frame and vehicle state at `now_ns`.
+fn stamp_and_ages(
+    tick: u64,
+    now_ns: u64,
+    frame: &FrameInput,
+    vehicle: Option<VehicleInput>,
+) -> (Stamp, Option<u64>, Option<u64>) {
+    let (frame_seq, capture_ns) = match frame {
+        FrameInput::Frame { sequence, capture_ns, .. } => (Some(*sequence), Some(*capture_ns)),
+        _ => (None, None),
+    };
+    let stamp = Stamp { tick, frame_seq, capture_ns, publish_ns: now_ns };
+    let frame_age_ns = capture_ns.map(|c| now_ns.saturating_sub(c));
+    let vehicle_age_ns = vehicle.map(|v| now_ns.saturating_sub(v.received_ns));
+    (stamp, frame_age_ns, vehicle_age_ns)
 }
