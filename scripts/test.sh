@@ -35,6 +35,8 @@ for tier in $(lower_isa_tiers); do
     PPGEO_ISA=$tier cargo test --release -p ppgeo-runtime --locked --lib --test parity --test determinism \
         --test reduced_precision --test alloc -- --nocapture 2>&1 | grep -E "SKIPPED|test result|FAILED|panicked"
 done
+log "Debian package: build, install on this machine (root), systemd-analyze verify, models install, check, purge"
+bash scripts/package.sh --install-test
 log "Bench, short mode: per network vs onnxruntime, end to end, 60 s soak (fails on a deadline miss or memory growth)"
 "$PPGEO_BENCH" --models "$PPGEO_TEST_MODELS" --ppgeo "$PPGEO" --short --check --accuracy-frames "$PPGEO_TEST_DASHCAM" \
     --out "$REPO/target-models/bench-report"

@@ -96,7 +96,8 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
     use ppgeo_runtime::driver::{Driver, TickInput};
     use ppgeo_runtime::engine::{Engine, FrameInput, VehicleInput};
     use ppgeo_runtime::lane::InlineLane;
-    use ppgeo_runtime::messages::{encode, MAX_MESSAGE_BYTES};
+    use ppgeo_runtime::messages::{encode, json_name, MAX_MESSAGE_BYTES};
+    use ppgeo_runtime::notify::Notifier;
     use ppgeo_runtime::Policy;
     let dir = common::models_dir();
     let index = Index::load(&dir).unwrap();
@@ -110,6 +111,12 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
     let mut driver: Driver<InlineLane> = Driver::new(engine, None, 0);
     let mut buf = [0u8; MAX_MESSAGE_BYTES];
     let clock = || 0u64;
+    // The service manager's socket, as under systemd: the watchdog ping and the status line go
+    // out every tick here (the daemon sends STATUS only on a change).
+    let socket_path = std::env::temp_dir().join(format!("ppgeo-alloc-notify-{}.sock", std::process::id()));
+    let _ = std::fs::remove_file(&socket_path);
+    let server = std::os::unix::net::UnixDatagram::bind(&socket_path).unwrap();
+    let mut notifier = Notifier::connect(socket_path.as_os_str(), Some(std::time::Duration::from_secs(2))).unwrap();
     let mut tick = |driver: &mut Driver<InlineLane>, i: u64| {
         let input = TickInput {
             now_ns: 1_000 * i,
@@ -124,6 +131,10 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
         let mut n = encode(&msgs.control, &mut buf).len();
         n += msgs.trajectory.as_ref().map_or(0, |t| encode(t, &mut buf).len());
         n += msgs.ego_motion.as_ref().map_or(0, |e| encode(e, &mut buf).len());
+        notifier.watchdog_ping();
+        let (mut a, mut b) = ([0; 32], [0; 32]);
+        let (state, reason) = (json_name(&msgs.health.state, &mut a), json_name(&msgs.health.reason, &mut b));
+        notifier.status(format_args!("{state} ({reason}), models {}", msgs.health.models));
         n + encode(&msgs.health, &mut buf).len()
     };
     for i in 0..3 {
@@ -131,9 +142,18 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
     }
     let (total, bytes) = count(|| tick(&mut driver, 3));
     assert!(bytes > 200);
+    let mut got = [0u8; 256];
+    let mut datagrams = 0;
+    server.set_nonblocking(true).unwrap();
+    while let Ok(n) = server.recv(&mut got) {
+        datagrams += 1;
+        assert!(got[..n].starts_with(b"WATCHDOG=1") || got[..n].starts_with(b"STATUS=OK (none), models "));
+    }
+    assert_eq!(datagrams, 8, "two notify datagrams a tick");
+    let _ = std::fs::remove_file(&socket_path);
     let tract = tract_allocations(&dir, &frame(), false);
     eprintln!(
-        "allocations per daemon tick (driver + encoding): {total}, of which tract: {tract}, ours: {}",
+        "allocations per daemon tick (driver + encoding + notify): {total}, of which tract: {tract}, ours: {}",
         total - tract
     );
     assert_eq!(total, tract, "our tick path allocated {} times", total as isize - tract as isize);

@@ -43,6 +43,12 @@ impl Notifier {
         Notifier { socket, watchdog, send_failed: false }
     }
 
+    /// A notifier to the socket at `addr` (a path, or `@name`), with the watchdog on when
+    /// `watchdog` is given.
+    pub fn connect(addr: &std::ffi::OsStr, watchdog: Option<Duration>) -> std::io::Result<Self> {
+        Ok(Notifier { socket: Some(connect(addr)?), watchdog, send_failed: false })
+    }
+
     /// A notifier that says nothing (replay, tools).
     pub fn none() -> Self {
         Notifier { socket: None, watchdog: None, send_failed: false }
