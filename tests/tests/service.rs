@@ -243,3 +243,45 @@ fn sighup_swaps_models_at_one_tick_boundary_and_refuses_a_corrupted_release() {
     assert!(wait_exit(&mut daemon, 10 * SEC).expect("exits").success(), "{}", daemon.log_text());
     std::fs::remove_dir_all(&vehicle).unwrap();
 }
+
+#[test]
+fn logs_as_json_lines_and_with_journald_priorities_when_stderr_is_the_journal() {
+    use std::os::unix::fs::MetadataExt;
+    let _g = serial();
+    let env = TestEnv::new("logformat", 17483, &[]);
+    let out = env.ppgeo(&["--log-format", "json", "check"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stderr)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not a JSON line ({e}): {l}")))
+        .collect();
+    assert!(!lines.is_empty(), "check logs its warnings about the untrained networks");
+    for l in &lines {
+        assert!(l["ts_ns"].as_u64().unwrap() > 1_600_000_000_000_000_000, "{l}");
+        assert!(["error", "warn", "info", "debug"].contains(&l["level"].as_str().unwrap()), "{l}");
+        assert_eq!(l["tool"], "ppgeo");
+        assert!(!l["msg"].as_str().unwrap().is_empty());
+    }
+
+    // Under systemd stderr is the journal's stream, named by JOURNAL_STREAM=dev:inode.
+    let log = env.dir.join("journal.log");
+    let file = std::fs::File::create(&log).unwrap();
+    let meta = file.metadata().unwrap();
+    let status = env
+        .ppgeo(&["check"])
+        .env("JOURNAL_STREAM", format!("{}:{}", meta.dev(), meta.ino()))
+        .stdout(std::process::Stdio::null())
+        .stderr(file)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        !text.is_empty()
+            && text.lines().all(|l| l.starts_with("<4>[ppgeo warn] ") || l.starts_with("<6>[ppgeo info] ")),
+        "{text}"
+    );
+    // A JOURNAL_STREAM that is not stderr (a wrapper redirected it) gives plain lines.
+    let out = env.ppgeo(&["check"]).env("JOURNAL_STREAM", "1:1").output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).lines().all(|l| l.starts_with("[ppgeo ")));
+}
