@@ -10,7 +10,10 @@
 //! - [`policy`]: the networks of one tick and the decoding of their outputs, and the tick driver
 //!   that decides what every tick publishes, shared by the live daemon and replay
 //! - [`daemon`]: what runs on the vehicle around it: config, iceoryx2 camera, zenoh bus, message
-//!   encoding, the fixed-rate loop, recordings and replay, clock and signals
+//!   encoding, the fixed-rate loop, recordings and replay, clock and signals, the service manager
+//!   and the models store
+//! - [`ros2`]: the outputs as ROS 2 messages in rmw_zenoh's wire format (CDR, type hashes,
+//!   liveliness tokens)
 //!
 //! The modules keep their short paths (`ppgeo_runtime::camera`, `ppgeo_runtime::pipeline`, ...)
 //! through the re-exports below.
@@ -19,6 +22,7 @@ pub mod daemon;
 pub mod error;
 pub mod inference;
 pub mod policy;
+pub mod ros2;
 pub mod vision;
 
 #[cfg(feature = "transport")]

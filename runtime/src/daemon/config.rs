@@ -20,6 +20,33 @@ pub struct Config {
     pub zenoh: ZenohConfig,
     pub perception: PerceptionConfig,
     pub failsafe: FailsafeConfig,
+    /// Absent in older config files: ROS 2 output off.
+    #[serde(default)]
+    pub ros2: Ros2Config,
+}
+
+/// ROS 2 (rmw_zenoh) twins of the outputs, on the same zenoh session (docs/ros2.md).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ros2Config {
+    pub enabled: bool,
+    pub domain_id: u32,
+    pub namespace: String,
+    pub node_name: String,
+    pub frame_id: String,
+    pub control_topic: String,
+    pub max_steering_angle_rad: f32,
+    pub trajectory_topic: String,
+    pub ego_motion_topic: String,
+    pub motion_interval_s: f32,
+    pub health_topic: String,
+}
+
+impl Default for Ros2Config {
+    /// The embedded default's section (off).
+    fn default() -> Self {
+        Config::embedded_default().ros2
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -191,7 +218,7 @@ impl Config {
         if f.throttle > 0.0 && f.brake > 0.0 {
             return Err(("failsafe", "throttle and brake cannot both be positive".into()));
         }
-        Ok(())
+        self.ros2.validate()
     }
 
     /// The compute path for the networks of `manifest`: `models.conv` resolved for this CPU and
@@ -230,6 +257,60 @@ impl Config {
 
     pub fn period_ns(&self) -> u64 {
         (1e9 / self.rate.rate_hz).round() as u64
+    }
+}
+
+impl Ros2Config {
+    fn validate(&self) -> Result<(), (&'static str, String)> {
+        // ROS 2 names: [A-Za-z0-9_] tokens separated by '/', not starting with a digit.
+        let name_ok = |s: &str, absolute_only: bool| {
+            let body = s.strip_prefix('/').unwrap_or(s);
+            (!absolute_only || s.starts_with('/'))
+                && (body.is_empty() && absolute_only
+                    || body.split('/').all(|t| {
+                        !t.is_empty()
+                            && !t.starts_with(|c: char| c.is_ascii_digit())
+                            && t.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_')
+                    }))
+        };
+        if self.domain_id > 232 {
+            return Err(("ros2.domain_id", format!("{} is not in 0..=232", self.domain_id)));
+        }
+        if !name_ok(&self.namespace, true) {
+            return Err((
+                "ros2.namespace",
+                format!("{:?} is not an absolute ROS name like /ppgeo (or /)", self.namespace),
+            ));
+        }
+        if self.node_name.contains('/') || !name_ok(&self.node_name, false) {
+            return Err((
+                "ros2.node_name",
+                format!("{:?} is not a ROS node name ([A-Za-z_][A-Za-z0-9_]*)", self.node_name),
+            ));
+        }
+        if self.frame_id.is_empty() || self.frame_id.len() > 64 {
+            return Err(("ros2.frame_id", "must be 1..=64 characters".into()));
+        }
+        for (field, topic) in [
+            ("ros2.control_topic", &self.control_topic),
+            ("ros2.trajectory_topic", &self.trajectory_topic),
+            ("ros2.ego_motion_topic", &self.ego_motion_topic),
+            ("ros2.health_topic", &self.health_topic),
+        ] {
+            if !name_ok(topic, false) {
+                return Err((field, format!("{topic:?} is not a ROS topic name")));
+            }
+        }
+        if !(self.max_steering_angle_rad.is_finite()
+            && self.max_steering_angle_rad > 0.0
+            && self.max_steering_angle_rad < 1.6)
+        {
+            return Err(("ros2.max_steering_angle_rad", format!("{} is not in (0, 1.6)", self.max_steering_angle_rad)));
+        }
+        if !(self.motion_interval_s.is_finite() && self.motion_interval_s > 0.0 && self.motion_interval_s <= 10.0) {
+            return Err(("ros2.motion_interval_s", format!("{} is not in (0, 10]", self.motion_interval_s)));
+        }
+        Ok(())
     }
 }
 

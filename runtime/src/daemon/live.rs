@@ -22,6 +22,8 @@ use crate::model::Compute;
 use crate::notify::Notifier;
 use crate::pipeline::GeometryLane;
 use crate::record::{FrameRecord, LogHeader, TickLogWriter, TickRecord};
+use crate::ros2::bus::Ros2Outputs;
+use crate::ros2::messages::{CdrBuffer, MAX_CDR_BYTES};
 use crate::Manifest;
 
 #[derive(Clone, Debug, Default)]
@@ -109,6 +111,17 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     let session = bus::open_session(&config.zenoh)?;
     let outputs = Outputs::declare(&session, &config.zenoh.prefix)?;
     let (vehicle, _vehicle_sub) = bus::subscribe_vehicle_state(&session, &config.zenoh.prefix)?;
+    let mut ros2 = match config.ros2.enabled {
+        true => {
+            let r = Ros2Outputs::declare(&session, &config.ros2)?;
+            for e in r.endpoints() {
+                log::info!("ROS 2: {} ({}) on {}", e.topic, e.type_name, e.key);
+            }
+            Some(r)
+        }
+        false => None,
+    };
+    let mut cdr: CdrBuffer = [0; MAX_CDR_BYTES];
 
     for w in realtime_setup("policy", config.rate.policy_cpu, config.rate.realtime_priority) {
         log::warn!("{w}");
@@ -235,6 +248,9 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             lateness_ms: t_start.saturating_sub(deadline) as f32 / 1e6,
         });
         publish_failures += publish(&outputs, &mut msgs, monotonic_ns(), &mut buf);
+        if let Some(r) = ros2.as_mut() {
+            publish_failures += r.publish(&msgs, &mut cdr);
+        }
         notifier.watchdog_ping();
         let now_reported = (msgs.health.state, msgs.health.reason);
         if reported != Some(now_reported) {
@@ -278,6 +294,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     let (control, health) = driver.shutdown(monotonic_ns());
     let ok =
         bus::put(&outputs.control, encode(&control, &mut buf)) & bus::put(&outputs.health, encode(&health, &mut buf));
+    let ok = ok & ros2.as_mut().is_none_or(|r| r.publish_shutdown(&control, &health, &mut cdr) == 0);
     if !ok {
         log::error!("could not publish the shutdown failsafe control");
     }

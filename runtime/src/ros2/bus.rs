@@ -1,0 +1,165 @@
+//! The ROS 2 side of the daemon's zenoh session: one node token, and per output a publisher on
+//! its rmw_zenoh data key with its liveliness token, each sample carrying the attachment rmw_zenoh
+//! subscribers require.
+
+use zenoh::liveliness::LivelinessToken;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::{Session, Wait};
+
+use super::graph::{self, NodeNames};
+use super::messages::{self, CdrBuffer, Frames};
+use super::typehash;
+use crate::bus::BusError;
+use crate::config::Ros2Config;
+use crate::engine::TickMessages;
+use crate::messages::{ControlMsg, EgoMotionMsg, HealthMsg, TrajectoryMsg};
+
+/// One ROS 2 publisher: its topic and type, and the state of its attachments.
+pub struct Endpoint {
+    pub topic: String,
+    pub type_name: &'static str,
+    pub key: String,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    gid: [u8; 16],
+    sequence: i64,
+    _token: LivelinessToken,
+}
+
+impl Endpoint {
+    fn put(&mut self, cdr: Option<&[u8]>, source_timestamp_ns: i64) -> bool {
+        let Some(bytes) = cdr else { return false };
+        self.sequence += 1;
+        let attachment = graph::attachment(self.sequence, source_timestamp_ns, &self.gid);
+        self.publisher.put(bytes).attachment(&attachment[..]).wait().is_ok()
+    }
+}
+
+pub struct Ros2Outputs {
+    pub control: Endpoint,
+    pub trajectory: Endpoint,
+    pub ego_motion: Endpoint,
+    pub health: Endpoint,
+    frame_id: String,
+    node_name: String,
+    max_steering_angle_rad: f32,
+    motion_interval_s: f32,
+    _node: LivelinessToken,
+}
+
+pub const CONTROL_TYPE: &str = "ackermann_msgs/msg/AckermannDriveStamped";
+pub const TRAJECTORY_TYPE: &str = "nav_msgs/msg/Path";
+pub const EGO_MOTION_TYPE: &str = "geometry_msgs/msg/TwistStamped";
+pub const HEALTH_TYPE: &str = "diagnostic_msgs/msg/DiagnosticArray";
+/// Keep-last depth in the publishers' QoS.
+const DEPTH: u32 = 10;
+
+impl Ros2Outputs {
+    pub fn declare(session: &Session, c: &Ros2Config) -> Result<Self, BusError> {
+        let zid = session.zid().to_string();
+        let names =
+            NodeNames { domain: c.domain_id, zid: &zid, node_id: 0, namespace: &c.namespace, node: &c.node_name };
+        let token = |key: String| {
+            session.liveliness().declare_token(key.clone()).wait().map_err(|e| BusError::Declare {
+                what: "a ROS 2 liveliness token",
+                key,
+                reason: e.to_string(),
+            })
+        };
+        let node = token(names.node_token())?;
+        let mut entity = 0;
+        let mut endpoint = |topic: &str, type_name: &'static str, priority: Priority| -> Result<Endpoint, BusError> {
+            entity += 1;
+            let topic = graph::qualified(&c.namespace, topic);
+            let bad = |reason: String| BusError::Declare { what: "a ROS 2 publisher", key: topic.clone(), reason };
+            let dds = graph::dds_type_name(type_name).map_err(bad)?;
+            let hash = typehash::rihs01(type_name).map_err(bad)?;
+            let key = graph::data_key(c.domain_id, &topic, &dds, &hash);
+            let liveliness = names.endpoint_token("MP", entity, &topic, &dds, &hash, &graph::qos_keep_last(DEPTH));
+            let publisher = session
+                .declare_publisher(key.clone())
+                .congestion_control(CongestionControl::Drop)
+                .priority(priority)
+                .express(true)
+                .wait()
+                .map_err(|e| BusError::Declare {
+                    what: "a ROS 2 publisher",
+                    key: key.clone(),
+                    reason: e.to_string(),
+                })?;
+            Ok(Endpoint {
+                gid: graph::gid(&liveliness),
+                _token: token(liveliness)?,
+                topic,
+                type_name,
+                key,
+                publisher,
+                sequence: 0,
+            })
+        };
+        Ok(Ros2Outputs {
+            control: endpoint(&c.control_topic, CONTROL_TYPE, Priority::RealTime)?,
+            trajectory: endpoint(&c.trajectory_topic, TRAJECTORY_TYPE, Priority::InteractiveHigh)?,
+            ego_motion: endpoint(&c.ego_motion_topic, EGO_MOTION_TYPE, Priority::DataHigh)?,
+            health: endpoint(&c.health_topic, HEALTH_TYPE, Priority::DataHigh)?,
+            frame_id: c.frame_id.clone(),
+            node_name: c.node_name.clone(),
+            max_steering_angle_rad: c.max_steering_angle_rad,
+            motion_interval_s: c.motion_interval_s,
+            _node: node,
+        })
+    }
+
+    pub fn endpoints(&self) -> [&Endpoint; 4] {
+        [&self.control, &self.trajectory, &self.ego_motion, &self.health]
+    }
+
+    /// Publish a tick's ROS 2 twins (after the JSON ones, with the same stamps): the number of
+    /// messages that could not be sent. The motion head's ego-motion goes out, the lane's PoseNet
+    /// estimate does not (the message has no field to tell them apart).
+    pub fn publish(&mut self, msgs: &TickMessages, buf: &mut CdrBuffer) -> u64 {
+        self.publish_parts(&msgs.control, msgs.trajectory.as_ref(), msgs.ego_motion.as_ref(), &msgs.health, buf)
+    }
+
+    /// The daemon's last control and health (the shutdown failsafe).
+    pub fn publish_shutdown(&mut self, control: &ControlMsg, health: &HealthMsg, buf: &mut CdrBuffer) -> u64 {
+        self.publish_parts(control, None, None, health, buf)
+    }
+
+    fn publish_parts(
+        &mut self,
+        control: &ControlMsg,
+        trajectory: Option<&TrajectoryMsg>,
+        ego_motion: Option<&EgoMotionMsg>,
+        health: &HealthMsg,
+        buf: &mut CdrBuffer,
+    ) -> u64 {
+        let offset = realtime_offset_ns();
+        let now = crate::clock::monotonic_ns();
+        let ros = |stamp: &crate::messages::Stamp| {
+            messages::ros_time_ns(stamp.capture_ns.unwrap_or(stamp.publish_ns), offset)
+        };
+        let source = messages::ros_time_ns(now, offset);
+        let f = Frames {
+            frame_id: &self.frame_id,
+            max_steering_angle_rad: self.max_steering_angle_rad,
+            motion_interval_s: self.motion_interval_s,
+            node_name: &self.node_name,
+        };
+        let mut failed = 0;
+        failed += !self.control.put(messages::ackermann(buf, control, ros(&control.stamp), &f), source) as u64;
+        if let Some(t) = trajectory {
+            failed += !self.trajectory.put(messages::path(buf, t, ros(&t.stamp), &f), source) as u64;
+        }
+        if let Some(e) = ego_motion {
+            failed += !self.ego_motion.put(messages::twist(buf, e, ros(&e.stamp), &f), source) as u64;
+        }
+        failed += !self.health.put(messages::diagnostics(buf, health, ros(&health.stamp), &f), source) as u64;
+        failed
+    }
+}
+
+/// CLOCK_REALTIME minus CLOCK_MONOTONIC, now: ROS stamps are wall-clock time.
+pub fn realtime_offset_ns() -> i64 {
+    let real = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
+    real - crate::clock::monotonic_ns() as i64
+}

@@ -1,0 +1,240 @@
+"""The daemon's ROS 2 outputs (`[ros2] enabled = true`), decoded by implementations we did not
+write: eclipse-zenoh receives the samples and reads the liveliness graph, rosbags (PyPI) decodes
+the CDR with the ROS 2 Jazzy message definitions and computes the RIHS01 type hashes. Every ROS 2
+message must equal its JSON twin of the same tick, its key and tokens must follow rmw_zenoh's
+format, and every sample must carry rmw_zenoh's 33-byte attachment."""
+import json
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+
+from helpers import models, ppgeo_bin, write_config
+
+PORT = 17491
+PREFIX = "ppgeo/test/ros2"
+NAMESPACE = "/ppgeo_test"
+NODE = "ppgeo_rt_test"
+DOMAIN = 7
+
+# ackermann_msgs is not in rosbags' stores: its two definitions, as ROS 2 ships them (their
+# hashes are checked against ROS 2's own in runtime/src/ros2/typehash.rs).
+ACKERMANN = {
+    "ackermann_msgs/msg/AckermannDrive": "float32 steering_angle\nfloat32 steering_angle_velocity\n"
+                                         "float32 speed\nfloat32 acceleration\nfloat32 jerk\n",
+    "ackermann_msgs/msg/AckermannDriveStamped": "std_msgs/Header header\nAckermannDrive drive\n",
+}
+TYPES = {
+    "control": "ackermann_msgs/msg/AckermannDriveStamped",
+    "trajectory": "nav_msgs/msg/Path",
+    "ego_motion": "geometry_msgs/msg/TwistStamped",
+    "diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+TOPICS = {"control": f"{NAMESPACE}/control", "trajectory": f"{NAMESPACE}/trajectory",
+          "ego_motion": f"{NAMESPACE}/ego_motion", "diagnostics": "/diagnostics"}
+
+
+@pytest.fixture(scope="module")
+def typestore():
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    types = {}
+    for name, text in ACKERMANN.items():
+        types.update(get_types_from_msg(text, name))
+    ts.register(types)
+    return ts
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, typestore):
+    """A daemon with [ros2] on, a camera, and everything both encodings published for ~6 s."""
+    tmp = tmp_path_factory.mktemp("ros2")
+    cfg = tmp / "config.toml"
+    write_config(cfg, {"dir": json.dumps(models()), "service": json.dumps(f"{PREFIX}/camera"),
+                       "prefix": json.dumps(PREFIX), "listen": json.dumps([f"tcp/127.0.0.1:{PORT}"]),
+                       "rate_hz": "4.0", "lane_every": "0", "max_frame_age_ms": "1000", "enabled": "true",
+                       "domain_id": str(DOMAIN), "namespace": json.dumps(NAMESPACE), "node_name": json.dumps(NODE)})
+    frames = tmp / "frames"
+    frames.mkdir()
+    from PIL import Image
+    yy, xx = np.mgrid[0:360, 0:640]
+    Image.fromarray(np.stack([xx % 256, (yy * 2) % 256, (xx ^ yy) % 256], -1).astype(np.uint8)).save(frames / "a.png")
+    Image.fromarray(np.stack([(xx * 3) % 256, yy % 256, (xx + yy) % 256], -1).astype(np.uint8)).save(frames / "b.png")
+    daemon = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "run"], stderr=open(tmp / "daemon.log", "w"))
+    camera = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "camera", "--frames", str(frames), "--rate", "10",
+                               "--speed", "6", "--command", "RIGHT"], stderr=open(tmp / "camera.log", "w"))
+    conf = zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{PORT}"]},
+                                               "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}}}))
+    ros, js, lock = [], [], threading.Lock()
+
+    def on_ros(s):
+        a = s.attachment.to_bytes() if s.attachment is not None else None
+        with lock:
+            ros.append((str(s.key_expr), s.payload.to_bytes(), a, time.time_ns()))
+
+    def on_json(s):
+        with lock:
+            js.append(json.loads(s.payload.to_bytes()))
+
+    try:
+        with zenoh.open(conf) as session:
+            deadline = time.monotonic() + 60
+            subs = []
+            while time.monotonic() < deadline:
+                try:
+                    subs = [session.declare_subscriber(f"{DOMAIN}/**", on_ros),
+                            session.declare_subscriber(f"{PREFIX}/*", on_json)]
+                    break
+                except zenoh.ZError:
+                    time.sleep(0.2)
+            while time.monotonic() < deadline and sum(1 for m in js if m["type"] == "control" and not m["failsafe"]) < 12:
+                time.sleep(0.1)
+            tokens = [str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**") if r.ok]
+            zid = str(session.info.peers_zid()[0]) if session.info.peers_zid() else None
+            del subs
+    finally:
+        camera.terminate()
+        daemon.terminate()
+        camera.wait(timeout=20)
+        daemon.wait(timeout=20)
+    with lock:
+        return {"ros": list(ros), "json": list(js), "tokens": tokens, "zid": zid, "log": (tmp / "daemon.log").read_text()}
+
+
+def hash_of(typestore, t):
+    return typestore.hash_rihs01(t)
+
+
+def dds(t):
+    pkg, _, name = t.split("/")
+    return f"{pkg}::msg::dds_::{name}_"
+
+
+def test_keys_and_type_hashes_are_rmw_zenohs(run, typestore):
+    keys = {k for k, *_ in run["ros"]}
+    for out, t in TYPES.items():
+        want = f"{DOMAIN}/{TOPICS[out].strip('/')}/{dds(t)}/{hash_of(typestore, t)}"
+        assert want in keys, f"{out}: no sample on {want}; keys seen: {sorted(keys)}\n{run['log'][-2000:]}"
+    assert keys <= {f"{DOMAIN}/{TOPICS[o].strip('/')}/{dds(t)}/{hash_of(typestore, t)}" for o, t in TYPES.items()}
+
+
+def test_liveliness_tokens_announce_the_node_and_its_publishers(run, typestore):
+    tokens = run["tokens"]
+    zid = run["zid"]
+    assert zid, "the daemon's session is not a peer of ours"
+    ns = NAMESPACE.replace("/", "%")
+    node = [t for t in tokens if t.split("/")[5:6] == ["NN"]]
+    assert node == [f"@ros2_lv/{DOMAIN}/{zid}/0/0/NN/%/{ns}/{NODE}"], tokens
+    pubs = {t.split("/")[9]: t for t in tokens if t.split("/")[5:6] == ["MP"]}
+    assert len(pubs) == 4, tokens
+    for out, t in TYPES.items():
+        topic = TOPICS[out].replace("/", "%")
+        tok = pubs[topic]
+        parts = tok.split("/")
+        assert parts[:9] == ["@ros2_lv", str(DOMAIN), zid, "0", parts[4], "MP", "%", ns, NODE], tok
+        assert parts[10:] == [dds(t), hash_of(typestore, t), "::,10:,:,:,,"], tok
+    assert len({t.split("/")[4] for t in pubs.values()}) == 4, "entity ids are not distinct"
+
+
+def test_every_sample_carries_rmw_zenohs_attachment(run):
+    by_key = {}
+    for key, _, a, received_ns in run["ros"]:
+        assert a is not None and len(a) == 33, f"{key}: attachment {a!r}"
+        seq = int.from_bytes(a[:8], "little", signed=True)
+        ts = int.from_bytes(a[8:16], "little", signed=True)
+        assert a[16] == 16
+        assert abs(received_ns - ts) < 2e9, f"source timestamp {ts} is not wall-clock time near {received_ns}"
+        by_key.setdefault(key, []).append((seq, a[17:]))
+    gids = set()
+    for key, seqs in by_key.items():
+        numbers = [s for s, _ in seqs]
+        assert numbers == list(range(numbers[0], numbers[0] + len(numbers))), f"{key}: sequence {numbers}"
+        assert len({g for _, g in seqs}) == 1, f"{key}: GID changes"
+        gids.add(seqs[0][1])
+    assert len(gids) == len(by_key), "publishers share a GID"
+
+
+def decoded(run, typestore, out):
+    t = TYPES[out]
+    return [typestore.deserialize_cdr(p, t) for k, p, *_ in run["ros"] if k.split("/")[-2] == dds(t)
+            and k.startswith(f"{DOMAIN}/{TOPICS[out].strip('/')}/")]
+
+
+def twin(run, kind, stamp_ns, offset_ns):
+    """The JSON message of `kind` whose capture (or publish) time is this ROS stamp."""
+    best = min((m for m in run["json"] if m["type"] == kind and (kind != "ego_motion" or m["source"] == "MotionHead")),
+               key=lambda m: abs((m["capture_ns"] or m["publish_ns"]) + offset_ns - stamp_ns))
+    assert abs((best["capture_ns"] or best["publish_ns"]) + offset_ns - stamp_ns) < 20e6, "no JSON twin"
+    return best
+
+
+def stamp(h):
+    return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
+
+
+OFFSET = time.time_ns() - time.monotonic_ns()  # CLOCK_REALTIME - CLOCK_MONOTONIC, as the daemon's
+
+
+def test_control_equals_its_json_twin(run, typestore):
+    msgs = decoded(run, typestore, "control")
+    assert len(msgs) >= 12
+    f32 = np.float32
+    for m in msgs:
+        j = twin(run, "control", stamp(m.header), OFFSET)
+        assert m.header.frame_id == "base_link"
+        assert f32(m.drive.steering_angle) == f32(-f32(j["steer"]) * f32(0.5)), (m, j)
+        want_speed = 0.0 if j["failsafe"] else j["pred_speed"]
+        assert f32(m.drive.speed) == f32(want_speed), (m, j)
+        assert (m.drive.acceleration, m.drive.jerk, m.drive.steering_angle_velocity) == (0.0, 0.0, 0.0)
+    assert any(not twin(run, "control", stamp(m.header), OFFSET)["failsafe"] for m in msgs)
+
+
+def test_trajectory_equals_its_json_twin(run, typestore):
+    msgs = decoded(run, typestore, "trajectory")
+    assert len(msgs) >= 10
+    for m in msgs:
+        j = twin(run, "trajectory", stamp(m.header), OFFSET)
+        assert len(m.poses) == 6
+        for i, (p, w) in enumerate(zip(m.poses, j["waypoints"])):
+            assert (p.pose.position.x, p.pose.position.y, p.pose.position.z) == (np.float32(w[0]), np.float32(w[1]), 0.0)
+            assert (p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z, p.pose.orientation.w) == (0, 0, 0, 1)
+            assert abs(stamp(p.header) - stamp(m.header) - (i + 1) * 0.5e9) < 2
+
+
+def test_ego_motion_equals_its_json_twin(run, typestore):
+    msgs = decoded(run, typestore, "ego_motion")
+    assert len(msgs) >= 10
+    dt = np.float64(np.float32(0.1))
+    for m in msgs:
+        j = twin(run, "ego_motion", stamp(m.header), OFFSET)
+        lin = [m.twist.linear.x, m.twist.linear.y, m.twist.linear.z]
+        ang = [m.twist.angular.x, m.twist.angular.y, m.twist.angular.z]
+        assert lin == [np.float64(np.float32(v)) / dt for v in j["translation"]], (m, j)
+        assert ang == [np.float64(np.float32(v)) / dt for v in j["axisangle"]], (m, j)
+
+
+def test_health_equals_its_json_twin(run, typestore):
+    msgs = decoded(run, typestore, "diagnostics")
+    assert len(msgs) >= 12
+    levels = {"OK": 0, "DEGRADED": 1, "FAILSAFE": 2}
+    ticks = {m["tick"]: m for m in run["json"] if m["type"] == "health"}
+    for m in msgs:
+        assert len(m.status) == 1
+        s = m.status[0]
+        values = {kv.key: kv.value for kv in s.values}
+        j = ticks[int(values["tick"])]
+        assert s.level == levels[j["state"]] and s.message == j["reason"] and s.name == NODE
+        assert s.hardware_id == j["models"] and values["state"] == j["state"] and values["detail"] == j["detail"]
+        for k in ["frame_drops", "overruns", "failsafe_ticks", "publish_failures"]:
+            assert int(values[k]) == j["counters"][k], k
+        for k in ["frame_age_ms", "vehicle_state_age_ms"]:
+            if j[k] is None:
+                assert values[k] == "", k
+            else:
+                assert np.float32(values[k]) == np.float32(j[k]), k
+        for k in ["tick_ms", "inference_ms", "lateness_ms"]:
+            assert np.float32(values[k]) == np.float32(j["latency"][k]), k
+    assert {m.status[0].level for m in msgs} >= {0}, "no OK tick"
