@@ -28,13 +28,28 @@ ACKERMANN = {
                                          "float32 speed\nfloat32 acceleration\nfloat32 jerk\n",
     "ackermann_msgs/msg/AckermannDriveStamped": "std_msgs/Header header\nAckermannDrive drive\n",
 }
+# Nor are Autoware's (autoware_msgs): as Autoware ships them.
+AUTOWARE = {
+    "autoware_control_msgs/msg/Lateral": "builtin_interfaces/Time stamp\nbuiltin_interfaces/Time control_time\n"
+                                         "float32 steering_tire_angle\nfloat32 steering_tire_rotation_rate\n"
+                                         "bool is_defined_steering_tire_rotation_rate\n",
+    "autoware_control_msgs/msg/Longitudinal": "builtin_interfaces/Time stamp\nbuiltin_interfaces/Time control_time\n"
+                                              "float32 velocity\nfloat32 acceleration\nfloat32 jerk\n"
+                                              "bool is_defined_acceleration\nbool is_defined_jerk\n",
+    "autoware_control_msgs/msg/Control": "builtin_interfaces/Time stamp\nbuiltin_interfaces/Time control_time\n"
+                                         "autoware_control_msgs/Lateral lateral\n"
+                                         "autoware_control_msgs/Longitudinal longitudinal\n",
+    "autoware_vehicle_msgs/msg/VelocityReport": "std_msgs/Header header\nfloat32 longitudinal_velocity\n"
+                                                "float32 lateral_velocity\nfloat32 heading_rate\n",
+}
 TYPES = {
     "control": "ackermann_msgs/msg/AckermannDriveStamped",
+    "autoware_control": "autoware_control_msgs/msg/Control",
     "trajectory": "nav_msgs/msg/Path",
     "ego_motion": "geometry_msgs/msg/TwistStamped",
     "diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
-TOPICS = {"control": f"{NAMESPACE}/control", "trajectory": f"{NAMESPACE}/trajectory",
+TOPICS = {"control": f"{NAMESPACE}/control", "autoware_control": f"{NAMESPACE}/control_cmd", "trajectory": f"{NAMESPACE}/trajectory",
           "ego_motion": f"{NAMESPACE}/ego_motion", "diagnostics": "/diagnostics"}
 
 
@@ -42,7 +57,7 @@ TOPICS = {"control": f"{NAMESPACE}/control", "trajectory": f"{NAMESPACE}/traject
 def typestore():
     ts = get_typestore(Stores.ROS2_JAZZY)
     types = {}
-    for name, text in ACKERMANN.items():
+    for name, text in {**ACKERMANN, **AUTOWARE}.items():
         types.update(get_types_from_msg(text, name))
     ts.register(types)
     return ts
@@ -129,14 +144,30 @@ def test_liveliness_tokens_announce_the_node_and_its_publishers(run, typestore):
     node = [t for t in tokens if t.split("/")[5:6] == ["NN"]]
     assert node == [f"@ros2_lv/{DOMAIN}/{zid}/0/0/NN/%/{ns}/{NODE}"], tokens
     pubs = {t.split("/")[9]: t for t in tokens if t.split("/")[5:6] == ["MP"]}
-    assert len(pubs) == 4, tokens
+    assert len(pubs) == 5, tokens
     for out, t in TYPES.items():
         topic = TOPICS[out].replace("/", "%")
         tok = pubs[topic]
         parts = tok.split("/")
         assert parts[:9] == ["@ros2_lv", str(DOMAIN), zid, "0", parts[4], "MP", "%", ns, NODE], tok
         assert parts[10:] == [dds(t), hash_of(typestore, t), "::,10:,:,:,,"], tok
-    assert len({t.split("/")[4] for t in pubs.values()}) == 4, "entity ids are not distinct"
+    assert len({t.split("/")[4] for t in pubs.values()}) == 5, "entity ids are not distinct"
+    subs = {t.split("/")[9]: t.split("/")[10:] for t in tokens if t.split("/")[5:6] == ["MS"]}
+    assert subs == {"%vehicle%status%velocity_status": [dds(VELOCITY), hash_of(typestore, VELOCITY), "::,10:,:,:,,"],
+                    f"{ns}%command": [dds(STRING), hash_of(typestore, STRING), "::,10:,:,:,,"]}, tokens
+
+
+def test_every_tick_publishes_both_encodings(run):
+    """At the rate: one ROS 2 control and one DiagnosticArray per JSON control / health."""
+    ros = {out: sum(1 for k, *_ in run["ros"] if k.startswith(f"{DOMAIN}/{TOPICS[out].strip('/')}/")) for out in TYPES}
+    js = {t: sum(1 for m in run["json"] if m["type"] == t) for t in ["control", "health", "trajectory"]}
+    for out, t in [("control", "control"), ("autoware_control", "control"), ("diagnostics", "health"),
+                   ("trajectory", "trajectory")]:
+        assert abs(ros[out] - js[t]) <= 1, (ros, js)
+    ticks = sorted(m["tick"] for m in run["json"] if m["type"] == "control")
+    pubs = sorted(m["publish_ns"] for m in run["json"] if m["type"] == "control")
+    period = (pubs[-1] - pubs[0]) / (ticks[-1] - ticks[0]) / 1e9
+    assert abs(period - 0.25) < 0.05, f"tick period {period} s at 4 Hz"
 
 
 def test_every_sample_carries_rmw_zenohs_attachment(run):
@@ -175,6 +206,10 @@ def stamp(h):
     return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
 
 
+VELOCITY = "autoware_vehicle_msgs/msg/VelocityReport"
+STRING = "std_msgs/msg/String"
+
+
 OFFSET = time.time_ns() - time.monotonic_ns()  # CLOCK_REALTIME - CLOCK_MONOTONIC, as the daemon's
 
 
@@ -190,6 +225,19 @@ def test_control_equals_its_json_twin(run, typestore):
         assert f32(m.drive.speed) == f32(want_speed), (m, j)
         assert (m.drive.acceleration, m.drive.jerk, m.drive.steering_angle_velocity) == (0.0, 0.0, 0.0)
     assert any(not twin(run, "control", stamp(m.header), OFFSET)["failsafe"] for m in msgs)
+
+
+def test_autoware_control_equals_its_json_twin(run, typestore):
+    msgs = decoded(run, typestore, "autoware_control")
+    assert len(msgs) >= 12
+    f32 = np.float32
+    for m in msgs:
+        assert m.stamp == m.control_time == m.lateral.stamp == m.longitudinal.stamp
+        j = twin(run, "control", stamp(m), OFFSET)
+        assert f32(m.lateral.steering_tire_angle) == f32(-f32(j["steer"]) * f32(0.5)), (m, j)
+        assert f32(m.longitudinal.velocity) == f32(0.0 if j["failsafe"] else j["pred_speed"]), (m, j)
+        assert not (m.lateral.is_defined_steering_tire_rotation_rate or m.longitudinal.is_defined_acceleration
+                    or m.longitudinal.is_defined_jerk)
 
 
 def test_trajectory_equals_its_json_twin(run, typestore):
@@ -238,3 +286,95 @@ def test_health_equals_its_json_twin(run, typestore):
         for k in ["tick_ms", "inference_ms", "lateness_ms"]:
             assert np.float32(values[k]) == np.float32(j["latency"][k]), k
     assert {m.status[0].level for m in msgs} >= {0}, "no OK tick"
+
+
+def attachment(seq, gid=b"\x07" * 16):
+    return seq.to_bytes(8, "little", signed=True) + time.time_ns().to_bytes(8, "little", signed=True) + bytes([16]) + gid
+
+
+def test_vehicle_state_from_ros2_topics_and_bad_samples_counted(tmp_path, typestore):
+    """A ROS 2 node's VelocityReport and navigation command drive the daemon (no JSON vehicle
+    state at all); malformed samples are counted and ignored."""
+    port, prefix = PORT + 1, PREFIX + "/in"
+    cfg = tmp_path / "config.toml"
+    write_config(cfg, {"dir": json.dumps(models()), "service": json.dumps(f"{prefix}/camera"),
+                       "prefix": json.dumps(prefix), "listen": json.dumps([f"tcp/127.0.0.1:{port}"]),
+                       "rate_hz": "4.0", "lane_every": "0", "max_frame_age_ms": "1000", "max_state_age_ms": "600",
+                       "enabled": "true", "domain_id": str(DOMAIN), "namespace": json.dumps(NAMESPACE),
+                       "node_name": json.dumps(NODE)})
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    from PIL import Image
+    Image.fromarray(np.full((360, 640, 3), 90, np.uint8)).save(frames / "a.png")
+    daemon = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "run"], stderr=open(tmp_path / "daemon.log", "w"))
+    camera = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "camera", "--frames", str(frames), "--rate", "10"],
+                              stderr=open(tmp_path / "camera.log", "w"))
+    conf = zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                                               "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}}}))
+    health, controls = [], []
+    vkey = f"{DOMAIN}/vehicle/status/velocity_status/{dds(VELOCITY)}/{hash_of(typestore, VELOCITY)}"
+    ckey = f"{DOMAIN}/{NAMESPACE.strip('/')}/command/{dds(STRING)}/{hash_of(typestore, STRING)}"
+    V = typestore.types[VELOCITY]
+    H = typestore.types["std_msgs/msg/Header"]
+    T = typestore.types["builtin_interfaces/msg/Time"]
+    S = typestore.types[STRING]
+
+    def velocity(speed):
+        m = V(header=H(stamp=T(sec=1, nanosec=2), frame_id="base_link"), longitudinal_velocity=speed,
+              lateral_velocity=0.0, heading_rate=0.0)
+        return bytes(typestore.serialize_cdr(m, VELOCITY))
+
+    def malformed():
+        return [h for h in health if h["type"] == "health"][-1]["counters"]["vehicle_state_malformed"]
+
+    try:
+        with zenoh.open(conf) as session:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                try:
+                    session.declare_subscriber(f"{prefix}/health", lambda s: health.append(json.loads(s.payload.to_bytes())))
+                    session.declare_subscriber(f"{prefix}/control", lambda s: controls.append(json.loads(s.payload.to_bytes())))
+                    break
+                except zenoh.ZError:
+                    time.sleep(0.2)
+            seq = 0
+            while time.monotonic() < deadline and sum(1 for c in controls if not c["failsafe"]) < 6:
+                seq += 1
+                session.put(ckey, bytes(typestore.serialize_cdr(S(data="LEFT"), STRING)), attachment=attachment(seq))
+                session.put(vkey, velocity(3.5), attachment=attachment(seq, b"\x08" * 16))
+                time.sleep(0.1)
+            policy = [c for c in controls if not c["failsafe"]]
+            assert len(policy) >= 6, f"no policy controls from ROS 2 vehicle state; last {controls[-2:]}\n" + \
+                (tmp_path / "daemon.log").read_text()[-2000:]
+            assert policy[-1]["command"] == "LEFT"
+            assert malformed() == 0
+
+            # Bad samples: each is counted once, none is taken, the daemon goes on.
+            wrong_hash = vkey.rsplit("/", 1)[0] + "/RIHS01_" + "0" * 64
+            good = velocity(3.5)
+            absurd = bytearray(good)
+            absurd[12:16] = (0x7FFFFFF0).to_bytes(4, "little")  # header.frame_id's length
+            nan = velocity(float("nan"))
+            bad = [(wrong_hash, good, attachment(100)), (vkey, good[:13], attachment(101)), (vkey, good, None),
+                   (vkey, bytes(absurd), attachment(102)), (vkey, nan, attachment(103)),
+                   (ckey, bytes(typestore.serialize_cdr(S(data="BACKWARDS"), STRING)), attachment(104)),
+                   (vkey, good, attachment(105)[:32])]
+            for key, payload, att in bad:
+                if att is None:
+                    session.put(key, payload)
+                else:
+                    session.put(key, payload, attachment=att)
+            end = time.monotonic() + 10
+            while time.monotonic() < end and not (malformed() == len(bad)
+                                                  and any(h["reason"] == "vehicle_state_stale" for h in health[-3:])):
+                time.sleep(0.1)
+            assert malformed() == len(bad), f"{malformed()} of {len(bad)} bad samples counted"
+            assert health[-1]["reason"] == "vehicle_state_stale" and health[-1]["state"] == "FAILSAFE", health[-1]
+            assert daemon.poll() is None, "the daemon died"
+            log = (tmp_path / "daemon.log").read_text()
+            assert "ROS 2 input refused" in log, log[-2000:]
+    finally:
+        camera.terminate()
+        daemon.terminate()
+        camera.wait(timeout=20)
+        daemon.wait(timeout=20)

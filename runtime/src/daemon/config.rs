@@ -35,11 +35,14 @@ pub struct Ros2Config {
     pub node_name: String,
     pub frame_id: String,
     pub control_topic: String,
+    pub autoware_control_topic: String,
     pub max_steering_angle_rad: f32,
     pub trajectory_topic: String,
     pub ego_motion_topic: String,
     pub motion_interval_s: f32,
     pub health_topic: String,
+    pub velocity_topic: String,
+    pub command_topic: String,
 }
 
 impl Default for Ros2Config {
@@ -296,6 +299,9 @@ impl Ros2Config {
             ("ros2.trajectory_topic", &self.trajectory_topic),
             ("ros2.ego_motion_topic", &self.ego_motion_topic),
             ("ros2.health_topic", &self.health_topic),
+            ("ros2.autoware_control_topic", &self.autoware_control_topic),
+            ("ros2.velocity_topic", &self.velocity_topic),
+            ("ros2.command_topic", &self.command_topic),
         ] {
             if !name_ok(topic, false) {
                 return Err((field, format!("{topic:?} is not a ROS topic name")));

@@ -22,7 +22,7 @@ use crate::model::Compute;
 use crate::notify::Notifier;
 use crate::pipeline::GeometryLane;
 use crate::record::{FrameRecord, LogHeader, TickLogWriter, TickRecord};
-use crate::ros2::bus::Ros2Outputs;
+use crate::ros2::bus::{self as ros2_bus, Ros2Outputs};
 use crate::ros2::messages::{CdrBuffer, MAX_CDR_BYTES};
 use crate::Manifest;
 
@@ -117,7 +117,9 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             for e in r.endpoints() {
                 log::info!("ROS 2: {} ({}) on {}", e.topic, e.type_name, e.key);
             }
-            Some(r)
+            let inputs = ros2_bus::subscribe_vehicle_state(&session, &config.ros2, vehicle.clone())?;
+            log::info!("ROS 2 vehicle state: {} and {}", inputs.velocity_key, inputs.command_key);
+            Some((r, inputs))
         }
         false => None,
     };
@@ -248,7 +250,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             lateness_ms: t_start.saturating_sub(deadline) as f32 / 1e6,
         });
         publish_failures += publish(&outputs, &mut msgs, monotonic_ns(), &mut buf);
-        if let Some(r) = ros2.as_mut() {
+        if let Some((r, _)) = ros2.as_mut() {
             publish_failures += r.publish(&msgs, &mut cdr);
         }
         notifier.watchdog_ping();
@@ -294,7 +296,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     let (control, health) = driver.shutdown(monotonic_ns());
     let ok =
         bus::put(&outputs.control, encode(&control, &mut buf)) & bus::put(&outputs.health, encode(&health, &mut buf));
-    let ok = ok & ros2.as_mut().is_none_or(|r| r.publish_shutdown(&control, &health, &mut cdr) == 0);
+    let ok = ok & ros2.as_mut().is_none_or(|(r, _)| r.publish_shutdown(&control, &health, &mut cdr) == 0);
     if !ok {
         log::error!("could not publish the shutdown failsafe control");
     }

@@ -1,6 +1,9 @@
-//! The ROS 2 side of the daemon's zenoh session: one node token, and per output a publisher on
-//! its rmw_zenoh data key with its liveliness token, each sample carrying the attachment rmw_zenoh
-//! subscribers require.
+//! The ROS 2 side of the daemon's zenoh session: one node token; per output a publisher on its
+//! rmw_zenoh data key with its liveliness token, each sample carrying the attachment rmw_zenoh
+//! subscribers require; and subscriptions for the vehicle's speed and navigation command.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 use zenoh::liveliness::LivelinessToken;
 use zenoh::qos::{CongestionControl, Priority};
@@ -9,10 +12,13 @@ use zenoh::{Session, Wait};
 use super::graph::{self, NodeNames};
 use super::messages::{self, CdrBuffer, Frames};
 use super::typehash;
-use crate::bus::BusError;
+use crate::bus::{BusError, VehicleState};
+use crate::clock::monotonic_ns;
 use crate::config::Ros2Config;
 use crate::engine::TickMessages;
+use crate::engine::VehicleInput;
 use crate::messages::{ControlMsg, EgoMotionMsg, HealthMsg, TrajectoryMsg};
+use crate::outputs::Command;
 
 /// One ROS 2 publisher: its topic and type, and the state of its attachments.
 pub struct Endpoint {
@@ -36,6 +42,7 @@ impl Endpoint {
 
 pub struct Ros2Outputs {
     pub control: Endpoint,
+    pub autoware_control: Endpoint,
     pub trajectory: Endpoint,
     pub ego_motion: Endpoint,
     pub health: Endpoint,
@@ -47,6 +54,7 @@ pub struct Ros2Outputs {
 }
 
 pub const CONTROL_TYPE: &str = "ackermann_msgs/msg/AckermannDriveStamped";
+pub const AUTOWARE_CONTROL_TYPE: &str = "autoware_control_msgs/msg/Control";
 pub const TRAJECTORY_TYPE: &str = "nav_msgs/msg/Path";
 pub const EGO_MOTION_TYPE: &str = "geometry_msgs/msg/TwistStamped";
 pub const HEALTH_TYPE: &str = "diagnostic_msgs/msg/DiagnosticArray";
@@ -98,6 +106,7 @@ impl Ros2Outputs {
         };
         Ok(Ros2Outputs {
             control: endpoint(&c.control_topic, CONTROL_TYPE, Priority::RealTime)?,
+            autoware_control: endpoint(&c.autoware_control_topic, AUTOWARE_CONTROL_TYPE, Priority::RealTime)?,
             trajectory: endpoint(&c.trajectory_topic, TRAJECTORY_TYPE, Priority::InteractiveHigh)?,
             ego_motion: endpoint(&c.ego_motion_topic, EGO_MOTION_TYPE, Priority::DataHigh)?,
             health: endpoint(&c.health_topic, HEALTH_TYPE, Priority::DataHigh)?,
@@ -109,8 +118,8 @@ impl Ros2Outputs {
         })
     }
 
-    pub fn endpoints(&self) -> [&Endpoint; 4] {
-        [&self.control, &self.trajectory, &self.ego_motion, &self.health]
+    pub fn endpoints(&self) -> [&Endpoint; 5] {
+        [&self.control, &self.autoware_control, &self.trajectory, &self.ego_motion, &self.health]
     }
 
     /// Publish a tick's ROS 2 twins (after the JSON ones, with the same stamps): the number of
@@ -147,6 +156,8 @@ impl Ros2Outputs {
         };
         let mut failed = 0;
         failed += !self.control.put(messages::ackermann(buf, control, ros(&control.stamp), &f), source) as u64;
+        failed += !self.autoware_control.put(messages::autoware_control(buf, control, ros(&control.stamp), &f), source)
+            as u64;
         if let Some(t) = trajectory {
             failed += !self.trajectory.put(messages::path(buf, t, ros(&t.stamp), &f), source) as u64;
         }
@@ -162,4 +173,104 @@ impl Ros2Outputs {
 pub fn realtime_offset_ns() -> i64 {
     let real = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
     real - crate::clock::monotonic_ns() as i64
+}
+
+/// The ROS 2 vehicle-state inputs: their subscriptions and liveliness tokens.
+pub struct Ros2Inputs {
+    pub velocity_key: String,
+    pub command_key: String,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    _tokens: Vec<LivelinessToken>,
+}
+
+pub const VELOCITY_TYPE: &str = "autoware_vehicle_msgs/msg/VelocityReport";
+pub const COMMAND_TYPE: &str = "std_msgs/msg/String";
+
+/// Why a ROS 2 input sample was refused.
+fn check_sample(sample: &zenoh::sample::Sample, key: &str) -> Result<Vec<u8>, String> {
+    if sample.key_expr().as_str() != key {
+        return Err(format!("{}: another type or type hash than {key}", sample.key_expr()));
+    }
+    let attachment = sample.attachment().map(|a| a.to_bytes().into_owned());
+    if attachment.as_deref().and_then(graph::parse_attachment).is_none() {
+        return Err(format!("{key}: no rmw_zenoh attachment (33 bytes)"));
+    }
+    Ok(sample.payload().to_bytes().into_owned())
+}
+
+/// Count a refused input sample (and log the first one).
+fn refuse(state: &Mutex<VehicleState>, why: String, warned: &AtomicBool) {
+    if !warned.swap(true, Ordering::Relaxed) {
+        log::warn!("ROS 2 input refused: {why} (counted in vehicle_state_malformed; further refusals are not logged)");
+    }
+    state.lock().unwrap_or_else(|p| p.into_inner()).malformed += 1;
+}
+
+/// Subscribe to the vehicle's ROS 2 speed and navigation command; both feed `state` as the JSON
+/// vehicle_state does. Everything under each topic is received, so that a sample of another type
+/// hash is counted as malformed instead of silently missed.
+pub fn subscribe_vehicle_state(
+    session: &Session,
+    c: &Ros2Config,
+    state: Arc<Mutex<VehicleState>>,
+) -> Result<Ros2Inputs, BusError> {
+    let zid = session.zid().to_string();
+    let names = NodeNames { domain: c.domain_id, zid: &zid, node_id: 0, namespace: &c.namespace, node: &c.node_name };
+    let command = Arc::new(Mutex::new(Command::LaneFollow));
+    let warned = Arc::new(AtomicBool::new(false));
+    let mut tokens = vec![];
+    let mut subscribers = vec![];
+    let mut keys = vec![];
+    for (entity, (topic, type_name)) in
+        [(&c.velocity_topic, VELOCITY_TYPE), (&c.command_topic, COMMAND_TYPE)].into_iter().enumerate()
+    {
+        let topic = graph::qualified(&c.namespace, topic);
+        let bad = |reason: String| BusError::Declare { what: "a ROS 2 subscription", key: topic.clone(), reason };
+        let dds = graph::dds_type_name(type_name).map_err(bad)?;
+        let hash = typehash::rihs01(type_name).map_err(bad)?;
+        let key = graph::data_key(c.domain_id, &topic, &dds, &hash);
+        let token = names.endpoint_token("MS", 100 + entity as u64, &topic, &dds, &hash, &graph::qos_keep_last(DEPTH));
+        tokens.push(session.liveliness().declare_token(token.clone()).wait().map_err(|e| BusError::Declare {
+            what: "a ROS 2 liveliness token",
+            key: token,
+            reason: e.to_string(),
+        })?);
+        let (state, command, warned, expected) = (state.clone(), command.clone(), warned.clone(), key.clone());
+        let is_velocity = type_name == VELOCITY_TYPE;
+        let all = format!("{}/{}/**", c.domain_id, topic.trim_matches('/'));
+        let sub = session
+            .declare_subscriber(all.clone())
+            .callback(move |sample| {
+                let cdr = match check_sample(&sample, &expected) {
+                    Ok(b) => b,
+                    Err(why) => return refuse(&state, why, &warned),
+                };
+                if is_velocity {
+                    match messages::velocity_report_speed(&cdr) {
+                        Ok(speed) if speed.is_finite() => {
+                            let command = *command.lock().unwrap_or_else(|p| p.into_inner());
+                            state.lock().unwrap_or_else(|p| p.into_inner()).latest =
+                                Some(VehicleInput { speed_mps: speed, command, received_ns: monotonic_ns() });
+                        }
+                        Ok(speed) => refuse(&state, format!("{expected}: speed {speed}"), &warned),
+                        Err(e) => refuse(&state, format!("{expected}: {e}"), &warned),
+                    }
+                } else {
+                    match messages::string_data(&cdr).map(Command::from_name) {
+                        Ok(Some(cmd)) => *command.lock().unwrap_or_else(|p| p.into_inner()) = cmd,
+                        Ok(None) => {
+                            refuse(&state, format!("{expected}: not LEFT, RIGHT, STRAIGHT or LANE_FOLLOW"), &warned)
+                        }
+                        Err(e) => refuse(&state, format!("{expected}: {e}"), &warned),
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| BusError::Declare { what: "a ROS 2 subscription", key: all, reason: e.to_string() })?;
+        subscribers.push(sub);
+        keys.push(key);
+    }
+    let command_key = keys.pop().expect("two keys");
+    let velocity_key = keys.pop().expect("two keys");
+    Ok(Ros2Inputs { velocity_key, command_key, _subscribers: subscribers, _tokens: tokens })
 }

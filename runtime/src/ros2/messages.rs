@@ -2,7 +2,7 @@
 //! message is separate from sending it, as the JSON encoder is). docs/ros2.md gives each field's
 //! source.
 
-use super::cdr::Writer;
+use super::cdr::{ReadError, Reader, Writer};
 use crate::messages::{json_name, ControlMsg, EgoMotionMsg, HealthMsg, HealthState, TrajectoryMsg};
 
 /// A ROS message fits this (the largest, a DiagnosticArray with its key/values, is under 1 KiB).
@@ -47,10 +47,58 @@ pub fn ackermann<'b>(buf: &'b mut CdrBuffer, c: &ControlMsg, stamp_ns: i64, f: &
     header(&mut w, stamp_ns, f.frame_id);
     w.f32(-c.steer * f.max_steering_angle_rad);
     w.f32(0.0);
-    w.f32(if c.failsafe { 0.0 } else { c.pred_speed.unwrap_or(0.0) });
+    w.f32(target_speed(c));
     w.f32(0.0);
     w.f32(0.0);
     w.finish()
+}
+
+/// The speed both control messages ask for: the policy's predicted speed, 0 for the failsafe.
+fn target_speed(c: &ControlMsg) -> f32 {
+    if c.failsafe {
+        0.0
+    } else {
+        c.pred_speed.unwrap_or(0.0)
+    }
+}
+
+/// autoware_control_msgs/msg/Control: lateral.steering_tire_angle as AckermannDrive's
+/// steering_angle, longitudinal.velocity the same target speed; no rate, acceleration or jerk is
+/// defined (their is_defined flags are false).
+pub fn autoware_control<'b>(buf: &'b mut CdrBuffer, c: &ControlMsg, stamp_ns: i64, f: &Frames) -> Option<&'b [u8]> {
+    let mut w = Writer::new(buf);
+    // Control's stamp and control_time, then Lateral's.
+    for _ in 0..4 {
+        time(&mut w, stamp_ns);
+    }
+    w.f32(-c.steer * f.max_steering_angle_rad);
+    w.f32(0.0);
+    w.bool(false);
+    time(&mut w, stamp_ns);
+    time(&mut w, stamp_ns);
+    w.f32(target_speed(c));
+    w.f32(0.0);
+    w.f32(0.0);
+    w.bool(false);
+    w.bool(false);
+    w.finish()
+}
+
+/// The speed of an autoware_vehicle_msgs/msg/VelocityReport (its longitudinal_velocity).
+pub fn velocity_report_speed(cdr: &[u8]) -> Result<f32, ReadError> {
+    let mut r = Reader::new(cdr)?;
+    r.i32()?; // header.stamp
+    r.u32()?;
+    r.string()?; // header.frame_id
+    let speed = r.f32()?;
+    r.f32()?; // lateral_velocity
+    r.f32()?; // heading_rate
+    Ok(speed)
+}
+
+/// The text of a std_msgs/msg/String.
+pub fn string_data(cdr: &[u8]) -> Result<&str, ReadError> {
+    Reader::new(cdr)?.string()
 }
 
 /// nav_msgs/msg/Path: the 6 waypoints as poses in the ego frame (x forward, y left, z 0, identity

@@ -30,6 +30,10 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
     ("diagnostic_msgs/msg/KeyValue", include_str!("msg/diagnostic_msgs/KeyValue.msg")),
     ("diagnostic_msgs/msg/DiagnosticStatus", include_str!("msg/diagnostic_msgs/DiagnosticStatus.msg")),
     ("diagnostic_msgs/msg/DiagnosticArray", include_str!("msg/diagnostic_msgs/DiagnosticArray.msg")),
+    ("autoware_control_msgs/msg/Lateral", include_str!("msg/autoware_control_msgs/Lateral.msg")),
+    ("autoware_control_msgs/msg/Longitudinal", include_str!("msg/autoware_control_msgs/Longitudinal.msg")),
+    ("autoware_control_msgs/msg/Control", include_str!("msg/autoware_control_msgs/Control.msg")),
+    ("autoware_vehicle_msgs/msg/VelocityReport", include_str!("msg/autoware_vehicle_msgs/VelocityReport.msg")),
 ];
 
 /// One field as REP-2011's FieldType describes it.

@@ -1,0 +1,4 @@
+builtin_interfaces/Time stamp
+builtin_interfaces/Time control_time
+autoware_control_msgs/Lateral lateral
+autoware_control_msgs/Longitudinal longitudinal
