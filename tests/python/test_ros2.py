@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from pamoja import ros2 as pamoja_ros2
 from rosbags.typesys import Stores, get_typestore, get_types_from_msg
 
 from helpers import models, ppgeo_bin, write_config
@@ -132,6 +133,8 @@ def test_keys_and_type_hashes_are_rmw_zenohs(run, typestore):
     keys = {k for k, *_ in run["ros"]}
     for out, t in TYPES.items():
         want = f"{DOMAIN}/{TOPICS[out].strip('/')}/{dds(t)}/{hash_of(typestore, t)}"
+        # The same key as another implementation of rmw_zenoh's key assembly builds it.
+        assert pamoja_ros2.entity_key(DOMAIN, TOPICS[out], t, hash_of(typestore, t)) == want
         assert want in keys, f"{out}: no sample on {want}; keys seen: {sorted(keys)}\n{run['log'][-2000:]}"
     assert keys <= {f"{DOMAIN}/{TOPICS[o].strip('/')}/{dds(t)}/{hash_of(typestore, t)}" for o, t in TYPES.items()}
 
@@ -147,6 +150,7 @@ def test_liveliness_tokens_announce_the_node_and_its_publishers(run, typestore):
     assert len(pubs) == 5, tokens
     for out, t in TYPES.items():
         topic = TOPICS[out].replace("/", "%")
+        assert topic == pamoja_ros2.percent_mangle(TOPICS[out]) and dds(t) == pamoja_ros2.dds_type_name(t)
         tok = pubs[topic]
         parts = tok.split("/")
         assert parts[:9] == ["@ros2_lv", str(DOMAIN), zid, "0", parts[4], "MP", "%", ns, NODE], tok
