@@ -11,7 +11,11 @@ export PATH="$PPGEO_VENV/bin:$PATH"
 # target dir's generated code) are named from "~" in panic messages and debug info. (Our own
 # crates have no debug info in release: theirs would name the checkout's folder.) The same for
 # every clone, so clones share the compiled dependencies.
-export RUSTFLAGS="${RUSTFLAGS:+$RUSTFLAGS }--remap-path-prefix=$HOME=~"
+# Added once: a script that sources this from another (test.sh -> package.sh) must not change
+# RUSTFLAGS, or cargo rebuilds everything.
+if [[ " ${RUSTFLAGS:-} " != *" --remap-path-prefix=$HOME=~ "* ]]; then
+    export RUSTFLAGS="${RUSTFLAGS:+$RUSTFLAGS }--remap-path-prefix=$HOME=~"
+fi
 PY="$PPGEO_VENV/bin/python"
 PPGEO="$CARGO_TARGET_DIR/release/ppgeo"
 PPGEO_BENCH="$CARGO_TARGET_DIR/release/ppgeo-bench"

@@ -161,6 +161,7 @@ fn sighup_swaps_models_at_one_tick_boundary_and_refuses_a_corrupted_release() {
     assert!(health[first_b..].iter().all(|h| h["models"] == id_b.as_str()));
     let reloading: Vec<_> = health.iter().filter(|h| h["reason"] == "models_reloading").collect();
     assert!(!reloading.is_empty(), "no tick reported the reload");
+    eprintln!("reload: {} failsafe ticks at 4 Hz ({:.2} s)", reloading.len(), reloading.len() as f64 / 4.0);
     assert!(reloading.iter().all(|h| h["state"] == "FAILSAFE" && h["models"] == id_a.as_str()));
     assert_eq!(health[first_b - 1]["reason"], "models_reloading", "B starts right after the reload's last tick");
     // Each tick's control comes from the release its health names: B's throttle and brake are

@@ -1,30 +1,25 @@
 //! `ppgeo run`: the fixed-rate loop on the vehicle. Only what is live lives here: the clock
 //! (absolute deadlines on CLOCK_MONOTONIC, overruns), draining the camera (iceoryx2 samples read
 //! in place), reading the vehicle state (zenoh), publishing, the service manager (READY once the
-//! networks are warm, WATCHDOG after every tick), reloading the models on SIGHUP, and optionally
-//! the tick log. What each tick publishes is decided by the tick driver, the same code replay
-//! runs.
+//! networks are warm, WATCHDOG after every tick), the point between ticks where reloaded models
+//! take over ([`super::reload`]), and optionally the tick log. What each tick publishes is decided
+//! by the tick driver, the same code replay runs.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
+use super::reload::{load_models, start_lane, Reload};
 use super::DaemonError;
 use crate::bus::{self, Outputs};
 use crate::camera::{frame_from, CameraSample, CameraSubscriber};
 use crate::clock::{monotonic_ns, realtime_setup, sleep_until_ns};
 use crate::config::Config;
-use crate::driver::Loaded;
-use crate::driver::{self, Driver, TickInput};
+use crate::driver::{Driver, TickInput};
 use crate::engine::{FrameInput, TickMessages};
-use crate::geometry::Intrinsics;
-use crate::lane::ThreadLane;
 use crate::messages::*;
-use crate::model::Compute;
 use crate::notify::Notifier;
-use crate::pipeline::GeometryLane;
 use crate::record::{FrameRecord, LogHeader, TickLogWriter, TickRecord};
 use crate::ros2::bus::{self as ros2_bus, Ros2Outputs};
 use crate::ros2::messages::{CdrBuffer, MAX_CDR_BYTES};
-use crate::Manifest;
 
 #[derive(Clone, Debug, Default)]
 pub struct RunOptions {
@@ -32,48 +27,6 @@ pub struct RunOptions {
     pub max_ticks: Option<u64>,
     /// Write a tick log here, for `ppgeo replay --recording`.
     pub record: Option<PathBuf>,
-}
-
-/// The networks of one release, loaded and warmed up.
-struct Models {
-    /// The release folder the models link resolved to when loading began.
-    dir: PathBuf,
-    id: String,
-    untrained: bool,
-    compute: Compute,
-    known_k: Option<Intrinsics>,
-    loaded: Loaded,
-    /// Why the warm-up run's outputs were unusable, if they were.
-    warm_up: Result<(), String>,
-}
-
-/// Load `models.dir` as it is now: the link (if it is one) is resolved once, so a swap during the
-/// load cannot mix two releases. Then every network runs once.
-fn load_models(config: &Config) -> Result<Models, DaemonError> {
-    let link = Path::new(&config.models.dir);
-    let dir = std::fs::canonicalize(link)
-        .map_err(|source| DaemonError::Io { what: format!("models folder {}", link.display()), source })?;
-    let manifest = Manifest::load(&dir)?;
-    let compute = config.compute(config.models.threads, &manifest);
-    let known_k = crate::calibration::known_k(&config.perception.calibration_file, &manifest.preprocessing)
-        .map_err(DaemonError::Config)?;
-    let mut loaded = driver::load(config, &manifest, compute, known_k)?;
-    let warm_up = loaded.warm_up();
-    Ok(Models {
-        dir,
-        id: manifest.release_id().to_string(),
-        untrained: manifest.untrained,
-        compute,
-        known_k,
-        loaded,
-        warm_up,
-    })
-}
-
-fn start_lane(lane: Option<GeometryLane>, input_len: usize, cpu: i32) -> Result<Option<ThreadLane>, DaemonError> {
-    lane.map(|l| ThreadLane::spawn(l, input_len, cpu))
-        .transpose()
-        .map_err(|source| DaemonError::Io { what: "cannot start the lane thread".into(), source })
 }
 
 /// Run until a signal arrives or `max_ticks` have passed.
@@ -105,7 +58,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     let input_len = models.loaded.engine.policy.image().len();
     let lane = start_lane(models.loaded.lane, input_len, config.rate.lane_cpu)?;
     let mut driver = Driver::new(models.loaded.engine, lane, config.rate.lane_every);
-    let mut running = models.id;
+    let mut reload = Reload::new(models.id);
 
     let camera = CameraSubscriber::open(&config.camera.iceoryx_prefix, &config.camera.service)?;
     let session = bus::open_session(&config.zenoh)?;
@@ -128,8 +81,8 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     for w in realtime_setup("policy", config.rate.policy_cpu, config.rate.realtime_priority) {
         log::warn!("{w}");
     }
-    log::info!("running at {} Hz ({} thread(s), convolutions {:?}): models {running} ({}), camera {:?} (prefix {}), outputs {}/*, lane every {} ticks{}",
-        config.rate.rate_hz, compute.threads.0, compute.conv, models.dir.display(), config.camera.service, config.camera.iceoryx_prefix,
+    log::info!("running at {} Hz ({} thread(s), convolutions {:?}): models {} ({}), camera {:?} (prefix {}), outputs {}/*, lane every {} ticks{}",
+        config.rate.rate_hz, compute.threads.0, compute.conv, reload.running(), models.dir.display(), config.camera.service, config.camera.iceoryx_prefix,
         config.zenoh.prefix, config.rate.lane_every,
         opts.record.as_ref().map(|p| format!(", tick log {}", p.display())).unwrap_or_default());
     if notifier.watchdog().is_some() {
@@ -137,7 +90,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
         log::info!("systemd watchdog: {} ms ({WATCHDOG_PERIODS} ticks, at least 1 s)", timeout.as_millis());
         notifier.set_watchdog(timeout);
     }
-    notifier.ready(format_args!("running, models {running}"));
+    notifier.ready(format_args!("running, models {}", reload.running()));
 
     let period = config.period_ns();
     let mut held: Option<CameraSample> = None;
@@ -149,10 +102,6 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     // next future slot instead of running late ticks back to back (they are counted as overruns).
     let mut slot = 0u64;
     let clock = || monotonic_ns();
-    // New models loading in the background (SIGHUP), and why the last reload was refused.
-    let mut reload: Option<std::thread::JoinHandle<Result<Models, DaemonError>>> = None;
-    let mut reloading_text = detail("");
-    let mut rejected: Option<Detail> = None;
     let mut reported: Option<(HealthState, Reason)> = None;
     while !super::stop_requested() && opts.max_ticks.is_none_or(|m| driver.ticks() < m) {
         let now = monotonic_ns();
@@ -166,46 +115,9 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
 
         // Models change only here, between ticks: a tick runs the old release or the new one.
         if super::take_reload_request() {
-            if log_writer.is_some() {
-                log::error!("reload refused: a tick log is being recorded, and it would no longer replay; restart the daemon to change models");
-                rejected = Some(detail("reload refused while recording a tick log: restart to change models"));
-            } else if reload.is_none() {
-                log::info!("SIGHUP: loading models from {} (failsafe until they are ready)", config.models.dir);
-                notifier.reloading(format_args!("loading models from {}", config.models.dir));
-                reloading_text = detail(format_args!("loading models from {} (was {running})", config.models.dir));
-                let config = config.clone();
-                reload = Some(
-                    std::thread::Builder::new()
-                        .name("ppgeo-reload".into())
-                        .spawn(move || load_models(&config))
-                        .map_err(|source| DaemonError::Io { what: "cannot start the loader thread".into(), source })?,
-                );
-            }
+            reload.request(config, log_writer.is_some(), &mut notifier)?;
         }
-        if reload.as_ref().is_some_and(|h| h.is_finished()) {
-            let done = reload.take().expect("checked").join();
-            match done {
-                Ok(Ok(Models { warm_up: Ok(()), id, dir, loaded, .. })) => {
-                    match start_lane(loaded.lane, loaded.engine.policy.image().len(), config.rate.lane_cpu) {
-                        Ok(lane) => {
-                            let old = driver.replace(loaded.engine, lane);
-                            // Dropping a lane thread waits for its job: not on the tick path.
-                            std::thread::spawn(move || drop(old));
-                            log::info!("models reloaded: now {id} ({}), was {running}", dir.display());
-                            running = id;
-                            rejected = None;
-                        }
-                        Err(e) => rejected = Some(refuse(&running, e)),
-                    }
-                }
-                Ok(Ok(Models { warm_up: Err(e), dir, .. })) => {
-                    rejected = Some(refuse(&running, format!("{}: warm-up run: {e}", dir.display())))
-                }
-                Ok(Err(e)) => rejected = Some(refuse(&running, e)),
-                Err(_) => rejected = Some(refuse(&running, "the loader thread panicked")),
-            }
-            notifier.ready(format_args!("running, models {running}"));
-        }
+        reload.poll(config, &mut driver, &mut notifier);
 
         // Newest camera frame; older ones are released inside drain.
         let drained = camera.drain(&mut held, &mut last_seq).unwrap_or_else(|e| {
@@ -229,15 +141,11 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             (v.latest, v.malformed)
         };
         let input = TickInput { now_ns: t_start, frame, camera: drained, vehicle: vehicle_now, vehicle_malformed };
-        let mut msgs: TickMessages = match reload {
-            Some(_) => driver.hold(input, Reason::ModelsReloading, reloading_text.clone()),
+        let mut msgs: TickMessages = match reload.loading() {
+            Some(text) => driver.hold(input, Reason::ModelsReloading, text.clone()),
             None => driver.tick(input, &clock),
         };
-        if let (Some(why), HealthState::Ok) = (&rejected, msgs.health.state) {
-            msgs.health.state = HealthState::Degraded;
-            msgs.health.reason = Reason::ModelsRejected;
-            msgs.health.detail = why.clone();
-        }
+        reload.mark(&mut msgs.health);
 
         let t_end = monotonic_ns();
         let overrun_ms = (t_end > deadline + period).then(|| (t_end - deadline - period) as f32 / 1e6);
@@ -259,9 +167,10 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
             reported = Some(now_reported);
             let (mut a, mut b) = ([0; 32], [0; 32]);
             notifier.status(format_args!(
-                "{} ({}), models {running}",
+                "{} ({}), models {}",
                 json_name(&now_reported.0, &mut a),
-                json_name(&now_reported.1, &mut b)
+                json_name(&now_reported.1, &mut b),
+                reload.running()
             ));
         }
 
@@ -319,14 +228,6 @@ const WATCHDOG_PERIODS: u64 = 10;
 
 fn watchdog_timeout(period_ns: u64) -> std::time::Duration {
     std::time::Duration::from_nanos((WATCHDOG_PERIODS * period_ns).max(1_000_000_000))
-}
-
-type Detail = heapless::String<160>;
-
-/// Log a refused reload; its text for the health messages until a reload succeeds.
-fn refuse(running: &str, why: impl std::fmt::Display) -> Detail {
-    log::error!("reload refused, keeping models {running}: {why}");
-    detail(format_args!("reload refused, still {running}: {why}"))
 }
 
 /// Publish a tick's messages, restamped with the publication time; the number of failed puts.

@@ -4,7 +4,8 @@
 //!   publisher
 //! - [`bus`]: zenoh session, output publishers (congestion control Drop), vehicle state in
 //! - [`messages`]: output JSON messages, serialised into fixed buffers
-//! - [`live`]: the fixed-rate loop: clock, camera, vehicle state, publishing
+//! - [`live`]: the fixed-rate loop: clock, camera, vehicle state, publishing; [`reload`]: its
+//!   models, loaded at start and swapped in or refused on SIGHUP
 //! - [`record`]: camera recordings and the daemon's tick logs
 //! - [`replay`]: a tick log or camera frames through the tick driver, as JSON lines
 //! - [`clock`]: CLOCK_MONOTONIC, absolute-deadline sleep, real-time set-up
@@ -30,6 +31,8 @@ pub mod messages;
 pub mod notify;
 pub mod record;
 pub mod release;
+#[cfg(feature = "transport")]
+pub mod reload;
 pub mod replay;
 #[cfg(feature = "transport")]
 pub mod shm;
