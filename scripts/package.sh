@@ -55,7 +55,8 @@ test -x /usr/bin/ppgeo && test -f /etc/ppgeo/config.toml && getent passwd ppgeo 
 log "systemd-analyze verify the installed unit (any warning fails)"
 verify="$(systemd-analyze verify /lib/systemd/system/ppgeo.service 2>&1)"
 if [[ -n "$verify" ]]; then echo "$verify" >&2; exit 1; fi
-systemd-analyze security --offline=true --threshold=5 /lib/systemd/system/ppgeo.service | tail -1
+# --threshold is on systemd's internal 0-100 scale: 50 fails an exposure above the 5.0 it prints.
+systemd-analyze security --offline=true --threshold=50 /lib/systemd/system/ppgeo.service | tail -1
 models="${PPGEO_TEST_MODELS:?set PPGEO_TEST_MODELS to an exported models folder}"
 /usr/bin/ppgeo --config /etc/ppgeo/config.toml models install "$models"
 /usr/bin/ppgeo --config /etc/ppgeo/config.toml models list
