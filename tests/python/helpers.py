@@ -1,5 +1,6 @@
 """Shared by the Python tests that run the daemon: where the `ppgeo` binary and the models are,
 and a config derived from config/default.toml."""
+import json
 import os
 
 import pytest
@@ -40,3 +41,30 @@ def write_config(path, values):
     assert seen == set(values), f"config/default.toml lacks keys {set(values) - seen}"
     path.write_text("\n".join(lines) + "\n")
     return str(path)
+
+
+def ros2_daemon(tmp, port, prefix, domain, namespace, node, camera_args=(), frames=1, extra=None):
+    """`ppgeo run` with [ros2] on (4 Hz, no lane) and `ppgeo camera` on `frames` patterned PNGs;
+    returns the two processes (the caller terminates them)."""
+    import subprocess
+
+    import numpy as np
+    from PIL import Image
+
+    cfg = tmp / "config.toml"
+    write_config(cfg, {"dir": json.dumps(models()), "service": json.dumps(f"{prefix}/camera"),
+                       "prefix": json.dumps(prefix), "listen": json.dumps([f"tcp/127.0.0.1:{port}"]),
+                       "rate_hz": "4.0", "lane_every": "0", "max_frame_age_ms": "1000", "enabled": "true",
+                       "domain_id": str(domain), "namespace": json.dumps(namespace), "node_name": json.dumps(node),
+                       **(extra or {})})
+    folder = tmp / "frames"
+    folder.mkdir()
+    yy, xx = np.mgrid[0:360, 0:640]
+    patterns = [np.stack([xx % 256, (yy * 2) % 256, (xx ^ yy) % 256], -1),
+                np.stack([(xx * 3) % 256, yy % 256, (xx + yy) % 256], -1)]
+    for i in range(frames):
+        Image.fromarray(patterns[i % 2].astype(np.uint8)).save(folder / f"{i:03d}.png")
+    daemon = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "run"], stderr=open(tmp / "daemon.log", "w"))
+    camera = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "camera", "--frames", str(folder), "--rate", "10",
+                               *camera_args], stderr=open(tmp / "camera.log", "w"))
+    return daemon, camera

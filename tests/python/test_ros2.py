@@ -4,7 +4,6 @@ the CDR with the ROS 2 Jazzy message definitions and computes the RIHS01 type ha
 message must equal its JSON twin of the same tick, its key and tokens must follow rmw_zenoh's
 format, and every sample must carry rmw_zenoh's 33-byte attachment."""
 import json
-import subprocess
 import threading
 import time
 
@@ -14,7 +13,7 @@ import zenoh
 from pamoja import ros2 as pamoja_ros2
 from rosbags.typesys import Stores, get_typestore, get_types_from_msg
 
-from helpers import models, ppgeo_bin, write_config
+from helpers import ros2_daemon
 
 PORT = 17491
 PREFIX = "ppgeo/test/ros2"
@@ -68,20 +67,8 @@ def typestore():
 def run(tmp_path_factory, typestore):
     """A daemon with [ros2] on, a camera, and everything both encodings published for ~6 s."""
     tmp = tmp_path_factory.mktemp("ros2")
-    cfg = tmp / "config.toml"
-    write_config(cfg, {"dir": json.dumps(models()), "service": json.dumps(f"{PREFIX}/camera"),
-                       "prefix": json.dumps(PREFIX), "listen": json.dumps([f"tcp/127.0.0.1:{PORT}"]),
-                       "rate_hz": "4.0", "lane_every": "0", "max_frame_age_ms": "1000", "enabled": "true",
-                       "domain_id": str(DOMAIN), "namespace": json.dumps(NAMESPACE), "node_name": json.dumps(NODE)})
-    frames = tmp / "frames"
-    frames.mkdir()
-    from PIL import Image
-    yy, xx = np.mgrid[0:360, 0:640]
-    Image.fromarray(np.stack([xx % 256, (yy * 2) % 256, (xx ^ yy) % 256], -1).astype(np.uint8)).save(frames / "a.png")
-    Image.fromarray(np.stack([(xx * 3) % 256, yy % 256, (xx + yy) % 256], -1).astype(np.uint8)).save(frames / "b.png")
-    daemon = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "run"], stderr=open(tmp / "daemon.log", "w"))
-    camera = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "camera", "--frames", str(frames), "--rate", "10",
-                               "--speed", "6", "--command", "RIGHT"], stderr=open(tmp / "camera.log", "w"))
+    daemon, camera = ros2_daemon(tmp, PORT, PREFIX, DOMAIN, NAMESPACE, NODE, frames=2,
+                                 camera_args=["--speed", "6", "--command", "RIGHT"])
     conf = zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{PORT}"]},
                                                "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}}}))
     ros, js, lock = [], [], threading.Lock()
@@ -300,19 +287,8 @@ def test_vehicle_state_from_ros2_topics_and_bad_samples_counted(tmp_path, typest
     """A ROS 2 node's VelocityReport and navigation command drive the daemon (no JSON vehicle
     state at all); malformed samples are counted and ignored."""
     port, prefix = PORT + 1, PREFIX + "/in"
-    cfg = tmp_path / "config.toml"
-    write_config(cfg, {"dir": json.dumps(models()), "service": json.dumps(f"{prefix}/camera"),
-                       "prefix": json.dumps(prefix), "listen": json.dumps([f"tcp/127.0.0.1:{port}"]),
-                       "rate_hz": "4.0", "lane_every": "0", "max_frame_age_ms": "1000", "max_state_age_ms": "600",
-                       "enabled": "true", "domain_id": str(DOMAIN), "namespace": json.dumps(NAMESPACE),
-                       "node_name": json.dumps(NODE)})
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    from PIL import Image
-    Image.fromarray(np.full((360, 640, 3), 90, np.uint8)).save(frames / "a.png")
-    daemon = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "run"], stderr=open(tmp_path / "daemon.log", "w"))
-    camera = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "camera", "--frames", str(frames), "--rate", "10"],
-                              stderr=open(tmp_path / "camera.log", "w"))
+    # No vehicle state from the camera: the ROS 2 topics are the only source.
+    daemon, camera = ros2_daemon(tmp_path, port, prefix, DOMAIN, NAMESPACE, NODE, extra={"max_state_age_ms": "600"})
     conf = zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
                                                "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}}}))
     health, controls = [], []

@@ -2,16 +2,13 @@
 (its own liveliness parser, type hashing, subscriber and publisher with attachments) discovers
 the daemon's node and topics, receives its messages, and drives it with a VelocityReport and a
 navigation command. Message definitions are given offline (the SDK would otherwise fetch them)."""
-import json
 import os
 import shutil
-import subprocess
 import time
 
-import numpy as np
 import pytest
 
-from helpers import REPO, models, ppgeo_bin, write_config
+from helpers import REPO, ros2_daemon
 
 PORT = 17495
 PREFIX = "ppgeo/test/ros2sdk"
@@ -35,20 +32,8 @@ def sdk(tmp_path_factory):
 
 
 def test_a_third_party_rmw_zenoh_client_discovers_receives_and_drives_the_daemon(tmp_path, sdk):
-    cfg = tmp_path / "config.toml"
-    write_config(cfg, {"dir": json.dumps(models()), "service": json.dumps(f"{PREFIX}/camera"),
-                       "prefix": json.dumps(PREFIX), "listen": json.dumps([f"tcp/127.0.0.1:{PORT}"]),
-                       "rate_hz": "4.0", "lane_every": "0", "max_frame_age_ms": "1000", "enabled": "true",
-                       "domain_id": str(DOMAIN), "namespace": json.dumps(NAMESPACE), "node_name": json.dumps(NODE)})
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    from PIL import Image
-    yy, xx = np.mgrid[0:360, 0:640]
-    Image.fromarray(np.stack([xx % 256, (yy * 2) % 256, (xx ^ yy) % 256], -1).astype(np.uint8)).save(frames / "a.png")
-    daemon = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "run"], stderr=open(tmp_path / "daemon.log", "w"))
     # No vehicle state from the camera: the SDK's publisher is the only source.
-    camera = subprocess.Popen([ppgeo_bin(), "--config", str(cfg), "camera", "--frames", str(frames), "--rate", "10"],
-                              stderr=open(tmp_path / "camera.log", "w"))
+    daemon, camera = ros2_daemon(tmp_path, PORT, PREFIX, DOMAIN, NAMESPACE, NODE)
     try:
         deadline = time.monotonic() + 60
         topics = {}
