@@ -120,12 +120,7 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
     let mut notifier = Notifier::connect(socket_path.as_os_str(), Some(std::time::Duration::from_secs(2))).unwrap();
     // The ROS 2 twins, as `[ros2] enabled = true` publishes them.
     let mut cdr = [0u8; ros2::MAX_CDR_BYTES];
-    let frames = ros2::Frames {
-        frame_id: "base_link",
-        max_steering_angle_rad: 0.5,
-        motion_interval_s: 0.1,
-        node_name: "ppgeo_rt",
-    };
+    let ros2_config = config.ros2.clone();
     let mut tick = |driver: &mut Driver<InlineLane>, i: u64| {
         let input = TickInput {
             now_ns: 1_000 * i,
@@ -141,11 +136,15 @@ fn the_daemons_tick_path_allocates_only_inside_tract() {
         n += msgs.trajectory.as_ref().map_or(0, |t| encode(t, &mut buf).len());
         n += msgs.ego_motion.as_ref().map_or(0, |e| encode(e, &mut buf).len());
         let stamp = ros2::ros_time_ns(1_000 * i, 1_700_000_000_000_000_000);
-        n += ros2::ackermann(&mut cdr, &msgs.control, stamp, &frames).expect("fits").len();
-        n += ros2::autoware_control(&mut cdr, &msgs.control, stamp, &frames).expect("fits").len();
-        n += ros2::path(&mut cdr, msgs.trajectory.as_ref().expect("policy ran"), stamp, &frames).expect("fits").len();
-        n += ros2::twist(&mut cdr, msgs.ego_motion.as_ref().expect("policy ran"), stamp, &frames).expect("fits").len();
-        n += ros2::diagnostics(&mut cdr, &msgs.health, stamp, &frames).expect("fits").len();
+        n += ros2::ackermann(&mut cdr, &msgs.control, stamp, &ros2_config).expect("fits").len();
+        n += ros2::autoware_control(&mut cdr, &msgs.control, stamp, &ros2_config).expect("fits").len();
+        n += ros2::path(&mut cdr, msgs.trajectory.as_ref().expect("policy ran"), stamp, &ros2_config)
+            .expect("fits")
+            .len();
+        n += ros2::twist(&mut cdr, msgs.ego_motion.as_ref().expect("policy ran"), stamp, &ros2_config)
+            .expect("fits")
+            .len();
+        n += ros2::diagnostics(&mut cdr, &msgs.health, stamp, &ros2_config).expect("fits").len();
         notifier.watchdog_ping();
         let (mut a, mut b) = ([0; 32], [0; 32]);
         let (state, reason) = (json_name(&msgs.health.state, &mut a), json_name(&msgs.health.reason, &mut b));

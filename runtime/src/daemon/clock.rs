@@ -1,4 +1,4 @@
-//! CLOCK_MONOTONIC time in nanoseconds, absolute-deadline sleep, and best-effort real-time set-up
+//! CLOCK_MONOTONIC time in nanoseconds (and its offset to CLOCK_REALTIME), absolute-deadline sleep, and best-effort real-time set-up
 //! (CPU pinning, SCHED_FIFO) that warns instead of failing when not permitted.
 
 /// CLOCK_MONOTONIC now, in ns: the clock camera drivers stamp frames with.
@@ -7,6 +7,12 @@ pub fn monotonic_ns() -> u64 {
     // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// CLOCK_REALTIME minus CLOCK_MONOTONIC, now (ROS stamps are wall-clock time).
+pub fn realtime_offset_ns() -> i64 {
+    let real = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
+    real - monotonic_ns() as i64
 }
 
 /// Sleep until the absolute CLOCK_MONOTONIC time `deadline_ns` (no drift from wake-up latency).

@@ -10,10 +10,10 @@ use zenoh::qos::{CongestionControl, Priority};
 use zenoh::{Session, Wait};
 
 use super::graph::{self, NodeNames};
-use super::messages::{self, CdrBuffer, Frames};
+use super::messages::{self, CdrBuffer};
 use super::typehash;
 use crate::bus::{BusError, VehicleState};
-use crate::clock::monotonic_ns;
+use crate::clock::{monotonic_ns, realtime_offset_ns};
 use crate::config::Ros2Config;
 use crate::engine::TickMessages;
 use crate::engine::VehicleInput;
@@ -46,11 +46,38 @@ pub struct Ros2Outputs {
     pub trajectory: Endpoint,
     pub ego_motion: Endpoint,
     pub health: Endpoint,
-    frame_id: String,
-    node_name: String,
-    max_steering_angle_rad: f32,
-    motion_interval_s: f32,
+    /// frame_id, node name, steering and motion scales for the messages.
+    config: Ros2Config,
     _node: LivelinessToken,
+}
+
+/// A topic's names on the wire: fully qualified, its DDS type name, type hash and data key.
+struct Wire {
+    topic: String,
+    dds: String,
+    hash: String,
+    key: String,
+}
+
+fn wire(c: &Ros2Config, topic: &str, type_name: &str, what: &'static str) -> Result<Wire, BusError> {
+    let topic = graph::qualified(&c.namespace, topic);
+    let bad = |reason: String| BusError::Declare { what, key: topic.clone(), reason };
+    let dds = graph::dds_type_name(type_name).map_err(bad)?;
+    let hash = typehash::rihs01(type_name).map_err(bad)?;
+    let key = graph::data_key(c.domain_id, &topic, &dds, &hash);
+    Ok(Wire { topic, dds, hash, key })
+}
+
+fn declare_token(session: &Session, key: String) -> Result<LivelinessToken, BusError> {
+    session.liveliness().declare_token(key.clone()).wait().map_err(|e| BusError::Declare {
+        what: "a ROS 2 liveliness token",
+        key,
+        reason: e.to_string(),
+    })
+}
+
+fn node_names<'a>(zid: &'a str, c: &'a Ros2Config) -> NodeNames<'a> {
+    NodeNames { domain: c.domain_id, zid, node_id: 0, namespace: &c.namespace, node: &c.node_name }
 }
 
 pub const CONTROL_TYPE: &str = "ackermann_msgs/msg/AckermannDriveStamped";
@@ -64,24 +91,12 @@ const DEPTH: u32 = 10;
 impl Ros2Outputs {
     pub fn declare(session: &Session, c: &Ros2Config) -> Result<Self, BusError> {
         let zid = session.zid().to_string();
-        let names =
-            NodeNames { domain: c.domain_id, zid: &zid, node_id: 0, namespace: &c.namespace, node: &c.node_name };
-        let token = |key: String| {
-            session.liveliness().declare_token(key.clone()).wait().map_err(|e| BusError::Declare {
-                what: "a ROS 2 liveliness token",
-                key,
-                reason: e.to_string(),
-            })
-        };
-        let node = token(names.node_token())?;
+        let names = node_names(&zid, c);
+        let node = declare_token(session, names.node_token())?;
         let mut entity = 0;
         let mut endpoint = |topic: &str, type_name: &'static str, priority: Priority| -> Result<Endpoint, BusError> {
             entity += 1;
-            let topic = graph::qualified(&c.namespace, topic);
-            let bad = |reason: String| BusError::Declare { what: "a ROS 2 publisher", key: topic.clone(), reason };
-            let dds = graph::dds_type_name(type_name).map_err(bad)?;
-            let hash = typehash::rihs01(type_name).map_err(bad)?;
-            let key = graph::data_key(c.domain_id, &topic, &dds, &hash);
+            let Wire { topic, dds, hash, key } = wire(c, topic, type_name, "a ROS 2 publisher")?;
             let liveliness = names.endpoint_token("MP", entity, &topic, &dds, &hash, &graph::qos_keep_last(DEPTH));
             let publisher = session
                 .declare_publisher(key.clone())
@@ -96,7 +111,7 @@ impl Ros2Outputs {
                 })?;
             Ok(Endpoint {
                 gid: graph::gid(&liveliness),
-                _token: token(liveliness)?,
+                _token: declare_token(session, liveliness)?,
                 topic,
                 type_name,
                 key,
@@ -110,10 +125,7 @@ impl Ros2Outputs {
             trajectory: endpoint(&c.trajectory_topic, TRAJECTORY_TYPE, Priority::InteractiveHigh)?,
             ego_motion: endpoint(&c.ego_motion_topic, EGO_MOTION_TYPE, Priority::DataHigh)?,
             health: endpoint(&c.health_topic, HEALTH_TYPE, Priority::DataHigh)?,
-            frame_id: c.frame_id.clone(),
-            node_name: c.node_name.clone(),
-            max_steering_angle_rad: c.max_steering_angle_rad,
-            motion_interval_s: c.motion_interval_s,
+            config: c.clone(),
             _node: node,
         })
     }
@@ -143,36 +155,25 @@ impl Ros2Outputs {
         buf: &mut CdrBuffer,
     ) -> u64 {
         let offset = realtime_offset_ns();
-        let now = crate::clock::monotonic_ns();
+        let now = monotonic_ns();
         let ros = |stamp: &crate::messages::Stamp| {
             messages::ros_time_ns(stamp.capture_ns.unwrap_or(stamp.publish_ns), offset)
         };
         let source = messages::ros_time_ns(now, offset);
-        let f = Frames {
-            frame_id: &self.frame_id,
-            max_steering_angle_rad: self.max_steering_angle_rad,
-            motion_interval_s: self.motion_interval_s,
-            node_name: &self.node_name,
-        };
+        let f = &self.config;
         let mut failed = 0;
-        failed += !self.control.put(messages::ackermann(buf, control, ros(&control.stamp), &f), source) as u64;
-        failed += !self.autoware_control.put(messages::autoware_control(buf, control, ros(&control.stamp), &f), source)
-            as u64;
+        failed += !self.control.put(messages::ackermann(buf, control, ros(&control.stamp), f), source) as u64;
+        failed +=
+            !self.autoware_control.put(messages::autoware_control(buf, control, ros(&control.stamp), f), source) as u64;
         if let Some(t) = trajectory {
-            failed += !self.trajectory.put(messages::path(buf, t, ros(&t.stamp), &f), source) as u64;
+            failed += !self.trajectory.put(messages::path(buf, t, ros(&t.stamp), f), source) as u64;
         }
         if let Some(e) = ego_motion {
-            failed += !self.ego_motion.put(messages::twist(buf, e, ros(&e.stamp), &f), source) as u64;
+            failed += !self.ego_motion.put(messages::twist(buf, e, ros(&e.stamp), f), source) as u64;
         }
-        failed += !self.health.put(messages::diagnostics(buf, health, ros(&health.stamp), &f), source) as u64;
+        failed += !self.health.put(messages::diagnostics(buf, health, ros(&health.stamp), f), source) as u64;
         failed
     }
-}
-
-/// CLOCK_REALTIME minus CLOCK_MONOTONIC, now: ROS stamps are wall-clock time.
-pub fn realtime_offset_ns() -> i64 {
-    let real = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
-    real - crate::clock::monotonic_ns() as i64
 }
 
 /// The ROS 2 vehicle-state inputs: their subscriptions and liveliness tokens.
@@ -215,7 +216,7 @@ pub fn subscribe_vehicle_state(
     state: Arc<Mutex<VehicleState>>,
 ) -> Result<Ros2Inputs, BusError> {
     let zid = session.zid().to_string();
-    let names = NodeNames { domain: c.domain_id, zid: &zid, node_id: 0, namespace: &c.namespace, node: &c.node_name };
+    let names = node_names(&zid, c);
     let command = Arc::new(Mutex::new(Command::LaneFollow));
     let warned = Arc::new(AtomicBool::new(false));
     let mut tokens = vec![];
@@ -224,17 +225,9 @@ pub fn subscribe_vehicle_state(
     for (entity, (topic, type_name)) in
         [(&c.velocity_topic, VELOCITY_TYPE), (&c.command_topic, COMMAND_TYPE)].into_iter().enumerate()
     {
-        let topic = graph::qualified(&c.namespace, topic);
-        let bad = |reason: String| BusError::Declare { what: "a ROS 2 subscription", key: topic.clone(), reason };
-        let dds = graph::dds_type_name(type_name).map_err(bad)?;
-        let hash = typehash::rihs01(type_name).map_err(bad)?;
-        let key = graph::data_key(c.domain_id, &topic, &dds, &hash);
+        let Wire { topic, dds, hash, key } = wire(c, topic, type_name, "a ROS 2 subscription")?;
         let token = names.endpoint_token("MS", 100 + entity as u64, &topic, &dds, &hash, &graph::qos_keep_last(DEPTH));
-        tokens.push(session.liveliness().declare_token(token.clone()).wait().map_err(|e| BusError::Declare {
-            what: "a ROS 2 liveliness token",
-            key: token,
-            reason: e.to_string(),
-        })?);
+        tokens.push(declare_token(session, token)?);
         let (state, command, warned, expected) = (state.clone(), command.clone(), warned.clone(), key.clone());
         let is_velocity = type_name == VELOCITY_TYPE;
         let all = format!("{}/{}/**", c.domain_id, topic.trim_matches('/'));

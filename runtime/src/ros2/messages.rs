@@ -3,25 +3,12 @@
 //! source.
 
 use super::cdr::{ReadError, Reader, Writer};
+use crate::config::Ros2Config;
 use crate::messages::{json_name, ControlMsg, EgoMotionMsg, HealthMsg, HealthState, TrajectoryMsg};
 
 /// A ROS message fits this (the largest, a DiagnosticArray with its key/values, is under 1 KiB).
 pub const MAX_CDR_BYTES: usize = 2048;
 pub type CdrBuffer = [u8; MAX_CDR_BYTES];
-
-/// What the encoders need from the config.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Frames<'a> {
-    /// header.frame_id of every message (the vehicle's body frame).
-    pub frame_id: &'a str,
-    /// AckermannDrive.steering_angle = -steer * this (steer > 0 turns right; ROS angles are
-    /// counter-clockwise, REP-103).
-    pub max_steering_angle_rad: f32,
-    /// The time the networks' ego-motion spans: twist = motion / this.
-    pub motion_interval_s: f32,
-    /// DiagnosticStatus.name.
-    pub node_name: &'a str,
-}
 
 /// ROS time (CLOCK_REALTIME) of a CLOCK_MONOTONIC stamp: `realtime_offset_ns` is realtime minus
 /// monotonic, sampled at publication.
@@ -42,15 +29,21 @@ fn header(w: &mut Writer, stamp_ns: i64, frame_id: &str) {
 /// ackermann_msgs/msg/AckermannDriveStamped. speed: the policy's predicted speed (0 for the
 /// failsafe: stop); acceleration, jerk and steering velocity 0 (the message's "as fast as
 /// possible").
-pub fn ackermann<'b>(buf: &'b mut CdrBuffer, c: &ControlMsg, stamp_ns: i64, f: &Frames) -> Option<&'b [u8]> {
+pub fn ackermann<'b>(buf: &'b mut CdrBuffer, c: &ControlMsg, stamp_ns: i64, cfg: &Ros2Config) -> Option<&'b [u8]> {
     let mut w = Writer::new(buf);
-    header(&mut w, stamp_ns, f.frame_id);
-    w.f32(-c.steer * f.max_steering_angle_rad);
+    header(&mut w, stamp_ns, &cfg.frame_id);
+    w.f32(steering_angle(c, cfg));
     w.f32(0.0);
     w.f32(target_speed(c));
     w.f32(0.0);
     w.f32(0.0);
     w.finish()
+}
+
+/// The steering angle both control messages ask for: steer > 0 turns right, ROS angles are
+/// counter-clockwise (REP-103).
+fn steering_angle(c: &ControlMsg, cfg: &Ros2Config) -> f32 {
+    -c.steer * cfg.max_steering_angle_rad
 }
 
 /// The speed both control messages ask for: the policy's predicted speed, 0 for the failsafe.
@@ -65,13 +58,18 @@ fn target_speed(c: &ControlMsg) -> f32 {
 /// autoware_control_msgs/msg/Control: lateral.steering_tire_angle as AckermannDrive's
 /// steering_angle, longitudinal.velocity the same target speed; no rate, acceleration or jerk is
 /// defined (their is_defined flags are false).
-pub fn autoware_control<'b>(buf: &'b mut CdrBuffer, c: &ControlMsg, stamp_ns: i64, f: &Frames) -> Option<&'b [u8]> {
+pub fn autoware_control<'b>(
+    buf: &'b mut CdrBuffer,
+    c: &ControlMsg,
+    stamp_ns: i64,
+    cfg: &Ros2Config,
+) -> Option<&'b [u8]> {
     let mut w = Writer::new(buf);
     // Control's stamp and control_time, then Lateral's.
     for _ in 0..4 {
         time(&mut w, stamp_ns);
     }
-    w.f32(-c.steer * f.max_steering_angle_rad);
+    w.f32(steering_angle(c, cfg));
     w.f32(0.0);
     w.bool(false);
     time(&mut w, stamp_ns);
@@ -103,12 +101,12 @@ pub fn string_data(cdr: &[u8]) -> Result<&str, ReadError> {
 
 /// nav_msgs/msg/Path: the 6 waypoints as poses in the ego frame (x forward, y left, z 0, identity
 /// orientation), each stamped with its own time (stamp + (i + 1) * dt).
-pub fn path<'b>(buf: &'b mut CdrBuffer, t: &TrajectoryMsg, stamp_ns: i64, f: &Frames) -> Option<&'b [u8]> {
+pub fn path<'b>(buf: &'b mut CdrBuffer, t: &TrajectoryMsg, stamp_ns: i64, cfg: &Ros2Config) -> Option<&'b [u8]> {
     let mut w = Writer::new(buf);
-    header(&mut w, stamp_ns, f.frame_id);
+    header(&mut w, stamp_ns, &cfg.frame_id);
     w.len(t.waypoints.len());
     for (i, p) in t.waypoints.iter().enumerate() {
-        header(&mut w, stamp_ns + ((i as f64 + 1.0) * t.dt_s as f64 * 1e9) as i64, f.frame_id);
+        header(&mut w, stamp_ns + ((i as f64 + 1.0) * t.dt_s as f64 * 1e9) as i64, &cfg.frame_id);
         for v in [p[0] as f64, p[1] as f64, 0.0, 0.0, 0.0, 0.0, 1.0] {
             w.f64(v);
         }
@@ -118,10 +116,10 @@ pub fn path<'b>(buf: &'b mut CdrBuffer, t: &TrajectoryMsg, stamp_ns: i64, f: &Fr
 
 /// geometry_msgs/msg/TwistStamped: the ego-motion over `motion_interval_s` as velocities
 /// (translation / interval, axis-angle / interval), in the camera frame the networks use.
-pub fn twist<'b>(buf: &'b mut CdrBuffer, e: &EgoMotionMsg, stamp_ns: i64, f: &Frames) -> Option<&'b [u8]> {
+pub fn twist<'b>(buf: &'b mut CdrBuffer, e: &EgoMotionMsg, stamp_ns: i64, cfg: &Ros2Config) -> Option<&'b [u8]> {
     let mut w = Writer::new(buf);
-    header(&mut w, stamp_ns, f.frame_id);
-    let dt = f.motion_interval_s as f64;
+    header(&mut w, stamp_ns, &cfg.frame_id);
+    let dt = cfg.motion_interval_s as f64;
     for v in e.translation.iter().chain(&e.axisangle) {
         w.f64(*v as f64 / dt);
     }
@@ -130,16 +128,16 @@ pub fn twist<'b>(buf: &'b mut CdrBuffer, e: &EgoMotionMsg, stamp_ns: i64, f: &Fr
 
 /// diagnostic_msgs/msg/DiagnosticArray with one status: level OK / WARN (DEGRADED) / ERROR
 /// (FAILSAFE), message the reason, hardware_id the models release, key/values the health figures.
-pub fn diagnostics<'b>(buf: &'b mut CdrBuffer, h: &HealthMsg, stamp_ns: i64, f: &Frames) -> Option<&'b [u8]> {
+pub fn diagnostics<'b>(buf: &'b mut CdrBuffer, h: &HealthMsg, stamp_ns: i64, cfg: &Ros2Config) -> Option<&'b [u8]> {
     let mut w = Writer::new(buf);
-    header(&mut w, stamp_ns, f.frame_id);
+    header(&mut w, stamp_ns, &cfg.frame_id);
     w.len(1);
     w.u8(match h.state {
         HealthState::Ok => 0,
         HealthState::Degraded => 1,
         HealthState::Failsafe => 2,
     });
-    w.string(f.node_name);
+    w.string(&cfg.node_name);
     let (mut a, mut b) = ([0; 32], [0; 32]);
     w.string(json_name(&h.reason, &mut a));
     w.string(&h.models);
