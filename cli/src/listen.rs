@@ -29,7 +29,6 @@ pub struct Args {
 }
 
 /// (median, p99 by nearest rank) of the finite values, as ppgeo-bench computes them; NaN without values.
-/// Median and p99 of the finite samples (NaN without any).
 fn median_p99(v: &[f64]) -> (f64, f64) {
     stats(v).map_or((f64::NAN, f64::NAN), |s| (s.median, s.p99))
 }

@@ -204,10 +204,7 @@ fn check(config: &Config) -> Result<(), String> {
     use ppgeo_runtime::{GeometryLane, Manifest, Policy};
     let dir = std::path::Path::new(&config.models.dir);
     let m = Manifest::load(dir).map_err(|e| e.to_string())?;
-    // Every file the manifest names, the int8 reference copies too (the daemon loads only its own).
-    for file in m.files.keys() {
-        m.read_verified(file).map_err(|e| e.to_string())?;
-    }
+    m.verify_files().map_err(|e| e.to_string())?;
     let compute = config.compute(config.models.threads, &m);
     let mut policy = Policy::load(&m, compute).map_err(|e| e.to_string())?;
     let out = policy.run(0.0, NavCommand::LaneFollow).map_err(|e| e.to_string())?;

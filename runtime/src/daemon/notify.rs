@@ -27,20 +27,17 @@ impl Notifier {
     /// A notifier for this process from `$NOTIFY_SOCKET` and `$WATCHDOG_USEC` / `$WATCHDOG_PID`.
     /// An unusable socket is a warning, not an error: the daemon runs unsupervised.
     pub fn from_env() -> Self {
-        let socket = std::env::var_os("NOTIFY_SOCKET").and_then(|addr| match connect(&addr) {
-            Ok(s) => Some(s),
-            Err(e) => {
-                log::warn!("NOTIFY_SOCKET={}: {e}; not reporting to systemd", addr.to_string_lossy());
-                None
-            }
-        });
+        let Some(addr) = std::env::var_os("NOTIFY_SOCKET") else { return Self::none() };
         let for_us = std::env::var("WATCHDOG_PID").map_or(true, |p| p.parse() == Ok(std::process::id()));
         let watchdog = std::env::var("WATCHDOG_USEC")
             .ok()
             .and_then(|v| v.parse::<u64>().ok())
-            .filter(|&us| us > 0 && for_us && socket.is_some())
+            .filter(|&us| us > 0 && for_us)
             .map(Duration::from_micros);
-        Notifier { socket, watchdog, send_failed: false }
+        Self::connect(&addr, watchdog).unwrap_or_else(|e| {
+            log::warn!("NOTIFY_SOCKET={}: {e}; not reporting to systemd", addr.to_string_lossy());
+            Self::none()
+        })
     }
 
     /// A notifier to the socket at `addr` (a path, or `@name`), with the watchdog on when

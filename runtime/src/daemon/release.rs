@@ -190,10 +190,9 @@ impl Store {
 
 /// The manifest and every file it names, hashes checked.
 pub fn verify(dir: &Path) -> Result<Manifest> {
-    let m = Manifest::load(dir).map_err(|e| ReleaseError::Invalid(dir.to_path_buf(), e))?;
-    for file in m.files.keys() {
-        m.read_verified(file).map_err(|e| ReleaseError::Invalid(dir.to_path_buf(), e))?;
-    }
+    let invalid = |e| ReleaseError::Invalid(dir.to_path_buf(), e);
+    let m = Manifest::load(dir).map_err(invalid)?;
+    m.verify_files().map_err(invalid)?;
     Ok(m)
 }
 

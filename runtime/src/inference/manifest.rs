@@ -211,6 +211,15 @@ impl Manifest {
         self.files.get(file).ok_or_else(|| Error::NotInManifest { file: file.to_string() })
     }
 
+    /// Check every file the manifest names (the int8 reference copies too, which the daemon does
+    /// not load): present, and its sha256 as recorded.
+    pub fn verify_files(&self) -> Result<()> {
+        for file in self.files.keys() {
+            self.read_verified(file)?;
+        }
+        Ok(())
+    }
+
     /// Read a model file named by the manifest and check its sha256 before anything parses it.
     pub fn read_verified(&self, file: &str) -> Result<Vec<u8>> {
         let entry = self.entry(file)?;

@@ -226,9 +226,7 @@ impl Engine {
                 ));
             }
         }
-        let mut health = self.health(stamp, state, reason, text);
-        health.frame_age_ms = frame_age_ns.map(|a| a as f32 / 1e6);
-        health.vehicle_state_age_ms = vehicle_age_ns.map(|a| a as f32 / 1e6);
+        let mut health = self.health(stamp, (frame_age_ns, vehicle_age_ns), state, reason, text);
         health.photometric = self.photometric;
         TickMessages {
             control,
@@ -257,9 +255,7 @@ impl Engine {
         let (stamp, frame_age_ns, vehicle_age_ns) = stamp_and_ages(tick, now_ns, frame, vehicle);
         self.counters.failsafe_ticks += 1;
         let control = self.failsafe_control(stamp, vehicle.map(|v| v.command).unwrap_or_default(), reason);
-        let mut health = self.health(stamp, HealthState::Failsafe, reason, text);
-        health.frame_age_ms = frame_age_ns.map(|a| a as f32 / 1e6);
-        health.vehicle_state_age_ms = vehicle_age_ns.map(|a| a as f32 / 1e6);
+        let health = self.health(stamp, (frame_age_ns, vehicle_age_ns), HealthState::Failsafe, reason, text);
         TickMessages {
             control,
             trajectory: None,
@@ -273,7 +269,16 @@ impl Engine {
         }
     }
 
-    fn health(&self, stamp: Stamp, state: HealthState, reason: Reason, detail: heapless::String<160>) -> HealthMsg {
+    /// A health message with the counters; `ages` are the frame's and the vehicle state's, in ns.
+    fn health(
+        &self,
+        stamp: Stamp,
+        ages: (Option<u64>, Option<u64>),
+        state: HealthState,
+        reason: Reason,
+        detail: heapless::String<160>,
+    ) -> HealthMsg {
+        let ms = |ns: Option<u64>| ns.map(|a| a as f32 / 1e6);
         HealthMsg {
             kind: "health",
             schema: SCHEMA,
@@ -281,8 +286,8 @@ impl Engine {
             state,
             reason,
             detail,
-            frame_age_ms: None,
-            vehicle_state_age_ms: None,
+            frame_age_ms: ms(ages.0),
+            vehicle_state_age_ms: ms(ages.1),
             counters: self.counters,
             latency: None,
             photometric: None,
@@ -332,7 +337,7 @@ impl Engine {
     pub fn shutdown(&self, tick: u64, now_ns: u64) -> (ControlMsg, HealthMsg) {
         let stamp = Stamp { tick, frame_seq: None, capture_ns: None, publish_ns: now_ns };
         let control = self.failsafe_control(stamp, Command::default(), Reason::Shutdown);
-        (control, self.health(stamp, HealthState::Failsafe, Reason::Shutdown, detail("daemon stopping")))
+        (control, self.health(stamp, (None, None), HealthState::Failsafe, Reason::Shutdown, detail("daemon stopping")))
     }
 }
 
