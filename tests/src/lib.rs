@@ -79,9 +79,15 @@ impl TestEnv {
 
     /// Spawn `ppgeo <args>` with stderr to a log file in the scratch folder.
     pub fn spawn(&self, tag: &str, args: &[&str]) -> Proc {
-        let log = std::fs::File::create(self.dir.join(format!("{tag}.log"))).unwrap();
-        let child = self.ppgeo(args).stdout(Stdio::null()).stderr(log).spawn().unwrap();
-        Proc { child, log: self.dir.join(format!("{tag}.log")) }
+        self.spawn_command(tag, self.ppgeo(args))
+    }
+
+    /// Spawn a command made by [`TestEnv::ppgeo`] (with extra environment, say), stderr to
+    /// `<tag>.log` in the scratch folder.
+    pub fn spawn_command(&self, tag: &str, mut command: Command) -> Proc {
+        let log = self.dir.join(format!("{tag}.log"));
+        let child = command.stdout(Stdio::null()).stderr(std::fs::File::create(&log).unwrap()).spawn().unwrap();
+        Proc { child, log }
     }
 
     /// A frame folder with one deterministic 640x360 PNG.

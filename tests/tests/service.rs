@@ -15,18 +15,9 @@ fn ready_once_when_warm_watchdog_every_tick_and_none_while_stalled() {
     let frames = env.frame_dir();
     let notify = NotifySocket::bind(env.dir.join("notify.sock"));
     let listener = env.listener();
-    let mut daemon = {
-        let log = std::fs::File::create(env.dir.join("daemon.log")).unwrap();
-        let child = env
-            .ppgeo(&["run"])
-            .env("NOTIFY_SOCKET", &notify.path)
-            .env("WATCHDOG_USEC", "30000000")
-            .stdout(std::process::Stdio::null())
-            .stderr(log)
-            .spawn()
-            .unwrap();
-        Proc { child, log: env.dir.join("daemon.log") }
-    };
+    let mut run = env.ppgeo(&["run"]);
+    run.env("NOTIFY_SOCKET", &notify.path).env("WATCHDOG_USEC", "30000000");
+    let mut daemon = env.spawn_command("daemon", run);
     let _camera =
         env.spawn("camera", &["camera", "--frames", frames.to_str().unwrap(), "--rate", "10", "--speed", "5"]);
     notify.wait_for("READY=1", 60 * SEC);
@@ -195,10 +186,7 @@ fn sighup_swaps_models_at_one_tick_boundary_and_refuses_a_corrupted_release() {
             std::fs::copy(e.path(), bad.join(e.file_name())).unwrap();
         }
     }
-    let mut bytes = std::fs::read(bad.join("cilrs.onnx")).unwrap();
-    let mid = bytes.len() / 2;
-    bytes[mid] ^= 0x55;
-    std::fs::write(bad.join("cilrs.onnx"), bytes).unwrap();
+    corrupt(&bad.join("cilrs.onnx"));
     let e = models_cmd(&env, &["install", bad.to_str().unwrap()]).unwrap_err();
     assert!(e.contains("exit Some(1)") && e.contains("cilrs.onnx") && e.contains("sha256"), "{e}");
     assert_eq!(release_of(&link), id_b);
