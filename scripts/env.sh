@@ -1,10 +1,12 @@
 # Sourced by the other scripts: one place for paths and the one-time set-up.
 #   PPGEO_VENV        Python venv (default: .venv in the repository)
+#   PPGEO_SIM_VENV    the simulator's venv (default: .venv-sim; MetaDrive pins its own numpy)
 #   CARGO_TARGET_DIR  cargo's target dir (default: ~/.cache/ppgeo-rt/target, shared by clones so that
 #                     a fresh checkout - CI's included - reuses compiled dependencies)
 set -euo pipefail
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export PPGEO_VENV="${PPGEO_VENV:-$REPO/.venv}"
+export PPGEO_SIM_VENV="${PPGEO_SIM_VENV:-$REPO/.venv-sim}"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/ppgeo-rt/target}"
 export PATH="$PPGEO_VENV/bin:$PATH"
 # The binaries carry no path of the build machine: sources under $HOME (the crates.io registry, the
@@ -31,6 +33,33 @@ setup_python() {
     python3 -m venv "$PPGEO_VENV"
     "$PY" -m pip install --quiet --upgrade pip
     (cd "$REPO" && "$PY" -m pip install --quiet -r requirements.txt)
+    echo "$want" > "$stamp"
+}
+
+# The closed-loop simulator's environment: MetaDrive 0.3.0.1 (Python <= 3.11) and Mesa's EGL for
+# headless rendering on the CPU. Returns 1, with the reason on stderr, where it cannot be had.
+SIM_PY="$PPGEO_SIM_VENV/bin/python"
+setup_sim() {
+    local stamp="$PPGEO_SIM_VENV/.requirements.sha256" want py
+    want="$(cat "$REPO/sim/requirements.txt" "$REPO/sim/pyproject.toml" | sha256sum | cut -d' ' -f1)"
+    if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then return 0; fi
+    py="$(command -v python3.11 || true)"
+    if [[ -z "$py" ]] && python3 -c 'import sys; sys.exit(sys.version_info[:2] > (3, 11))'; then py=python3; fi
+    if [[ -z "$py" ]]; then log "no Python <= 3.11 for MetaDrive 0.3.0.1"; return 1; fi
+    local pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri) missing=() p
+    for p in "${pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+    if (( ${#missing[@]} )); then
+        if [[ $EUID -ne 0 ]]; then log "Debian packages ${missing[*]} are missing (apt-get install them)"; return 1; fi
+        log "installing Debian's ${missing[*]} (Mesa EGL, for headless rendering)"
+        { apt-get update -q >/dev/null && apt-get install -y -q "${missing[@]}" >/dev/null; } || return 1
+    fi
+    # Called as a condition, where errexit is off: every step checks its own status.
+    log "creating the simulator's Python environment in $PPGEO_SIM_VENV (MetaDrive; a minute or two)"
+    "$py" -m venv "$PPGEO_SIM_VENV" || return 1
+    "$SIM_PY" -m pip install --quiet --upgrade pip || return 1
+    (cd "$REPO" && "$SIM_PY" -m pip install --quiet -r sim/requirements.txt) || return 1
+    # onnxruntime declares protobuf >= 4, MetaDrive pins 3.20.3; inference needs neither.
+    "$SIM_PY" -m pip install --quiet --no-deps onnxruntime==1.32.0 || return 1
     echo "$want" > "$stamp"
 }
 

@@ -15,6 +15,14 @@ export PPGEO_TEST_NAN_LANE_MODELS="$REPO/target-models/nan-lane"
 # ... and a second valid release whose controls are half the first's, for model updates.
 export PPGEO_TEST_HALF_MODELS="$REPO/target-models/half-control"
 "$PY" tests/fixtures/nan_models.py --models "$PPGEO_TEST_MODELS" --out "$PPGEO_TEST_HALF_MODELS" --factor 0.5 >/dev/null
+# ... and two whose CILRS head outputs a constant control, steer +0.5 (right) and -0.5 (left), for
+# the closed loop's sign test and a head whose graph ignores its inputs.
+export PPGEO_TEST_STEER_RIGHT_MODELS="$REPO/target-models/steer-right"
+"$PY" tests/fixtures/nan_models.py --models "$PPGEO_TEST_MODELS" --out "$PPGEO_TEST_STEER_RIGHT_MODELS" \
+    --factor 0 --offset 0.75,0.6,0 >/dev/null
+export PPGEO_TEST_STEER_LEFT_MODELS="$REPO/target-models/steer-left"
+"$PY" tests/fixtures/nan_models.py --models "$PPGEO_TEST_MODELS" --out "$PPGEO_TEST_STEER_LEFT_MODELS" \
+    --factor 0 --offset 0.25,0.6,0 >/dev/null
 # The synthetic sequence with known K, depth and motion, and its torch photometric reference.
 export PPGEO_TEST_SYNTHETIC="$REPO/target-models/synthetic"
 "$PY" -m ppgeo_export.photometric_fixtures --out "$PPGEO_TEST_SYNTHETIC" >/dev/null
@@ -43,3 +51,9 @@ log "Bench, short mode: per network vs onnxruntime, end to end, 60 s soak (fails
 log "Python tests (export; Python peers, security and calibration against the daemon)"
 export PPGEO_BIN="$PPGEO"
 "$PY" -m pytest -q export/tests tests/python
+log "Closed loop in MetaDrive, headless (the simulator's own environment): the daemon drives, lockstep"
+if setup_sim; then
+    PPGEO_TORCH_PYTHON="$PY" "$SIM_PY" -m pytest -q sim/tests
+else
+    echo "SKIPPED: closed-loop tests in MetaDrive (its environment could not be set up here; see above)"
+fi

@@ -191,10 +191,14 @@ impl InputTensor {
         InputTensor(Arc::new(Tensor::zero::<f32>(shape).expect("f32 zeros")))
     }
 
-    /// Mutable view of the data. Panics only if a previous run's value is still alive, which the
-    /// pipeline never allows (outputs never alias inputs in these graphs).
+    /// Mutable view of the data. tract lets go of an input when its run ends, except where the
+    /// optimised graph no longer reads it (a head whose output was folded to a constant): tract
+    /// then keeps that value, and the tensor is copied once so that it can be written.
     pub fn as_mut_slice(&mut self) -> &mut [f32] {
-        let t = Arc::get_mut(&mut self.0).expect("input tensor still shared with tract");
+        if Arc::get_mut(&mut self.0).is_none() {
+            self.0 = Arc::new(self.0.as_ref().clone());
+        }
+        let t = Arc::get_mut(&mut self.0).expect("a fresh Arc has one owner");
         // Safety of the expect: a fresh Tensor::zero::<f32> is plain f32 memory.
         unsafe { t.as_slice_mut_unchecked::<f32>() }
     }

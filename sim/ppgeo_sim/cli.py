@@ -1,0 +1,167 @@
+"""python -m ppgeo_sim: ppgeo-rt in closed loop in MetaDrive.
+
+  eval     drive seeded episodes with one or more drivers; metrics, logs, table and pictures
+  collect  the IDM expert drives (with injected steering noise); a dataset for training
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+from . import report
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+DEFAULT_PPGEO = os.path.expanduser("~/.cache/ppgeo-rt/target/release/ppgeo")
+
+
+def log(msg: str) -> None:
+    print(f"[ppgeo-sim] {msg}", file=sys.stderr, flush=True)
+
+
+def seeds_of(a) -> list:
+    if a.seeds:
+        return [int(s) for s in a.seeds.split(",")]
+    return list(range(a.seed_start, a.seed_start + a.episodes))
+
+
+def add_world_args(p):
+    p.add_argument("--episodes", type=int, default=3, help="episodes per driver (default 3)")
+    p.add_argument("--seed-start", type=int, default=100, help="first map seed (default 100)")
+    p.add_argument("--seeds", default="", help="comma-separated map seeds (instead of --episodes/--seed-start)")
+    p.add_argument("--width", type=int, default=640, help="camera width rendered (default 640)")
+    p.add_argument("--height", type=int, default=360, help="camera height rendered (default 360)")
+    p.add_argument("--step-s", type=float, default=0.1,
+                   help="simulated seconds per step, a multiple of 0.02 (default 0.1: 10 Hz)")
+    p.add_argument("--max-steps", type=int, default=300, help="steps before a timeout (default 300)")
+    p.add_argument("--traffic", type=float, default=0.0, help="MetaDrive traffic density (default 0: none)")
+    p.add_argument("--map-blocks", type=int, default=3, help="blocks per procedural map (default 3)")
+    p.add_argument("--out", required=True, help="output folder")
+
+
+def make_world(a):
+    from .world import PHYSICS_DT_S, World, WorldConfig
+    t0 = time.monotonic()
+    world = World(WorldConfig(width=a.width, height=a.height, map_blocks=a.map_blocks,
+                              traffic_density=a.traffic, max_steps=a.max_steps,
+                              decision_repeat=max(1, round(a.step_s / PHYSICS_DT_S))))
+    log(f"MetaDrive {a.width}x{a.height} ready in {time.monotonic() - t0:.1f} s")
+    return world
+
+
+def cmd_eval(a) -> int:
+    from . import drivers
+    from .episode import percentiles, run_episode
+    out = report.ensure_dir(a.out)
+    seeds = seeds_of(a)
+    world = make_world(a)
+    episodes_rows, step_rows, summaries = [], [], {}
+    total = len(seeds) * len(a.driver)
+    done, t_start = 0, time.monotonic()
+    try:
+        for name in a.driver:
+            label = f"{name}-{a.mode}-{a.conv}" if name == "daemon" else name
+            driver = drivers.make(name, a, os.path.join(out, label), a.width, a.height)
+            rows, latencies = [], []
+            try:
+                for seed in seeds:
+                    t0 = time.monotonic()
+                    health0 = driver.health() if name == "daemon" else None
+                    ep = run_episode(world, driver, seed, strip_every=a.strip_every if seed in seeds[:a.plots] else 0)
+                    row = dict(ep.metrics(), driver=label)
+                    timing = {"wall_s": round(time.monotonic() - t0, 2)}
+                    if name == "daemon":
+                        lat = driver.latencies_ms()
+                        latencies += lat
+                        h = driver.health()
+                        timing.update(latency_ms=percentiles(lat), frames_without_control=driver.frames_without_control(),
+                                      late_steps=driver.late_steps,
+                                      health_counters=counter_delta(health0, h))
+                    row["timing"] = timing
+                    rows.append(row)
+                    step_rows += [dict(vars(s), seed=seed, driver=label) for s in ep.steps]
+                    if seed in seeds[:a.plots]:
+                        report.plot_path(os.path.join(out, f"path_{label}_seed{seed}.png"), world.lanes_polylines(),
+                                         world.route_polylines(), [(label, ep)], f"seed {seed}: {label}")
+                        report.plot_strip(os.path.join(out, f"strip_{label}_seed{seed}.png"), ep.strip,
+                                          f"seed {seed}: {label}, steer as published (+ right)")
+                    done += 1
+                    eta = (time.monotonic() - t_start) / done * (total - done)
+                    log(f"{label} seed {seed}: {row['outcome']}, route {row['route_completion']:.0%}, "
+                        f"{row['steps']} steps in {timing['wall_s']} s  [{done}/{total}, ETA {eta:.0f} s]")
+            finally:
+                driver.close()
+            summaries[label] = dict(report.summary(rows),
+                                    latency_ms=percentiles(latencies) if name == "daemon" else None)
+            episodes_rows += rows
+    finally:
+        world.close()
+    report.write_jsonl(os.path.join(out, "episodes.jsonl"), episodes_rows)
+    report.write_jsonl(os.path.join(out, "steps.jsonl"), step_rows)
+    with open(os.path.join(out, "summary.json"), "w") as f:
+        json.dump(summaries, f, indent=1, sort_keys=True)
+    lines = [report.TABLE_HEAD] + [report.table(k, v, v.get("latency_ms")) for k, v in summaries.items()]
+    with open(os.path.join(out, "summary.md"), "w") as f:
+        f.write(f"Seeds {seeds}, {a.width}x{a.height}, max {a.max_steps} steps, traffic {a.traffic}\n\n")
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def counter_delta(before, after) -> dict:
+    if after is None:
+        return {}
+    a = after.get("counters", {})
+    b = (before or {}).get("counters", {})
+    return {k: v - b.get(k, 0) for k, v in a.items()}
+
+
+def cmd_collect(a) -> int:
+    from .collect import collect
+    collect(make_world(a), seeds_of(a), a.out, noise_prob=a.noise_prob, noise_steps=a.noise_steps,
+            noise_std=a.noise_std, log=log)
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m ppgeo_sim", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("eval", help="closed-loop episodes with one or more drivers")
+    add_world_args(e)
+    e.add_argument("--driver", action="append", choices=["daemon", "torch", "ort", "expert"],
+                   help="daemon: ppgeo-rt over iceoryx2 + zenoh; torch: the export's torch networks, no daemon; "
+                        "ort: the fp32 ONNX files on onnxruntime, no daemon; expert: MetaDrive's IDM. "
+                        "Repeat for several (default daemon)")
+    e.add_argument("--models", default="models", help="the exported models folder (default models)")
+    e.add_argument("--checkpoint", action="append", default=[],
+                   help="torch: the checkpoints the models were exported from (as given to ppgeo_export)")
+    e.add_argument("--torch-python", default=os.path.join(REPO, ".venv", "bin", "python"),
+                   help="torch: a Python with torch and ppgeo_export (default the repository's .venv)")
+    e.add_argument("--ppgeo", default=os.environ.get("PPGEO_BIN", DEFAULT_PPGEO), help="the ppgeo binary")
+    e.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep: the sim waits for each frame's control (deterministic); realtime: it does not")
+    e.add_argument("--rate-hz", type=float, default=10.0, help="the daemon's tick rate (default 10)")
+    e.add_argument("--conv", default="auto", help="the daemon's models.conv: auto, int8, bf16, fp32, tract")
+    e.add_argument("--threads", type=int, default=1, help="the daemon's models.threads (default 1)")
+    e.add_argument("--lane-every", type=int, default=0, help="the daemon's loop.lane_every (default 0: off)")
+    e.add_argument("--plots", type=int, default=2, help="episodes per driver with pictures (default 2)")
+    e.add_argument("--strip-every", type=int, default=15, help="steps between the strip's frames (default 15)")
+    c = sub.add_parser("collect", help="record the IDM expert's episodes as a training dataset")
+    add_world_args(c)
+    c.add_argument("--noise-prob", type=float, default=0.1, help="chance per step to start a steering perturbation")
+    c.add_argument("--noise-steps", type=int, default=5, help="steps a perturbation lasts")
+    c.add_argument("--noise-std", type=float, default=0.3, help="perturbation steer, standard deviation")
+    a = p.parse_args(argv)
+    if a.cmd == "eval":
+        a.driver = a.driver or ["daemon"]
+    try:
+        return {"eval": cmd_eval, "collect": cmd_collect}[a.cmd](a)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # noqa: BLE001 - one clear line for the user, not a traceback
+        from .drivers import DriverError
+        if isinstance(exc, (DriverError, ValueError, FileNotFoundError)):
+            log(f"error: {exc}")
+            return 1
+        raise

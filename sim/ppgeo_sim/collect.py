@@ -1,0 +1,95 @@
+"""Expert data for training: MetaDrive's IDM expert drives seeded episodes and every step is
+saved as the training step reads it.
+
+Behaviour cloning of a driver that never left the lane centre cannot recover from its own drift,
+so on a fraction of steps the applied steering is perturbed (for `noise_steps` steps) while the
+label stays the expert's corrective action at the state the perturbation produced.
+
+Layout, per episode `episode_<seed>/`:
+  native/<step>.jpg   the camera render at its native size (JPEG, quality 95)
+  ppgeo/<step>.png    the 320x180 PPGeo frame (the export's resize, lossless)
+  steps.jsonl         one line per step: frame names, speed, command, the expert's action (the
+                      label, ppgeo-rt's convention: steer + right), the applied action, whether
+                      it was perturbed, and the pose (x, y metres, heading rad, MetaDrive's map
+                      frame), route completion
+and `camera.json` (the camera's true intrinsics at both sizes, and the step interval) and
+`index.json` (episodes, outcomes, frames, timing) at the top.
+"""
+import json
+import math
+import os
+import time
+
+import numpy as np
+from PIL import Image
+
+from . import controls
+from .drivers import Expert
+
+
+def camera_intrinsics(world) -> dict:
+    """fx, fy, cx, cy of the rendered camera, from its lens (field of view on both axes; MetaDrive
+    sets an aspect ratio of 2, so the pixels are not square at 16:9)."""
+    lens = world.vehicle.image_sensors["rgb_camera"].get_lens()
+    hfov, vfov = (math.radians(v) for v in lens.getFov())
+    w, h = world.cfg.width, world.cfg.height
+
+    def k(width, height):
+        return {"width": width, "height": height,
+                "fx": width / 2 / math.tan(hfov / 2), "fy": height / 2 / math.tan(vfov / 2),
+                "cx": width / 2, "cy": height / 2}
+    return {"native": k(w, h), "ppgeo_320x180": k(320, 180), "step_s": world.step_s,
+            "fov_deg": [math.degrees(hfov), math.degrees(vfov)]}
+
+
+def collect(world, seeds, out: str, noise_prob: float = 0.1, noise_steps: int = 5, noise_std: float = 0.3,
+            log=print) -> dict:
+    os.makedirs(out, exist_ok=True)
+    index = {"episodes": [], "noise": {"prob": noise_prob, "steps": noise_steps, "std": noise_std}}
+    t_start, cpu_start, frames = time.monotonic(), time.process_time(), 0
+    for n, seed in enumerate(seeds):
+        ep_dir = os.path.join(out, f"episode_{seed}")
+        for sub in ("native", "ppgeo"):
+            os.makedirs(os.path.join(ep_dir, sub), exist_ok=True)
+        obs = world.reset(seed)
+        if n == 0:
+            with open(os.path.join(out, "camera.json"), "w") as f:
+                json.dump(camera_intrinsics(world), f, indent=1)
+        expert = Expert(world, seed)
+        rng = np.random.default_rng(seed)
+        noise_left, noise = 0, 0.0
+        outcome, rows = None, []
+        while outcome is None:
+            label = expert.act()
+            if noise_left == 0 and rng.random() < noise_prob:
+                noise_left, noise = noise_steps, float(rng.normal(0.0, noise_std))
+            steer = label["steer"] + (noise if noise_left else 0.0)
+            perturbed = noise_left > 0
+            noise_left = max(0, noise_left - 1)
+            name = f"{world.steps:06d}"
+            rgb = np.ascontiguousarray(obs.frame_bgr[..., ::-1])
+            Image.fromarray(rgb).save(os.path.join(ep_dir, "native", name + ".jpg"), quality=95)
+            Image.fromarray(rgb).resize((320, 180), Image.BILINEAR).save(os.path.join(ep_dir, "ppgeo", name + ".png"))
+            action = controls.to_metadrive(steer, label["throttle"], label["brake"])
+            rows.append({"step": world.steps, "native": f"native/{name}.jpg", "ppgeo": f"ppgeo/{name}.png",
+                         "speed_mps": obs.speed_mps, "command": obs.command, "expert": label,
+                         "applied": {"steer": steer, "throttle": label["throttle"], "brake": label["brake"]},
+                         "perturbed": perturbed, "x": obs.position[0], "y": obs.position[1],
+                         "heading": obs.heading, "route_completion": obs.route_completion})
+            obs, outcome = world.step(action)
+        with open(os.path.join(ep_dir, "steps.jsonl"), "w") as f:
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+        frames += len(rows)
+        index["episodes"].append({"seed": seed, "dir": f"episode_{seed}", "frames": len(rows), "outcome": outcome,
+                                  "perturbed": sum(r["perturbed"] for r in rows)})
+        cpu_min = (time.process_time() - cpu_start) / 60
+        log(f"collect seed {seed}: {outcome}, {len(rows)} frames [{n + 1}/{len(seeds)}; "
+            f"{frames / max(cpu_min, 1e-9):.0f} frames per CPU-minute]")
+    wall = time.monotonic() - t_start
+    cpu = time.process_time() - cpu_start
+    index.update(frames=frames, wall_s=round(wall, 1), cpu_s=round(cpu, 1),
+                 frames_per_cpu_minute=round(frames / (cpu / 60), 1) if cpu > 0 else None)
+    with open(os.path.join(out, "index.json"), "w") as f:
+        json.dump(index, f, indent=1)
+    return index

@@ -1,0 +1,99 @@
+"""What an evaluation leaves behind: JSON lines, a markdown table, and the pictures a person
+looks at (the driven path over the map, a strip of camera frames with the published steer)."""
+import json
+import os
+
+import numpy as np
+
+
+def write_jsonl(path: str, rows) -> None:
+    with open(path, "w") as f:
+        for r in rows:
+            f.write(json.dumps(r, sort_keys=True) + "\n")
+
+
+def summary(rows: list) -> dict:
+    """Mean and spread of the per-episode metrics of one driver."""
+    rc = np.array([r["route_completion"] for r in rows])
+    outcomes = {}
+    for r in rows:
+        outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
+    return {
+        "episodes": len(rows),
+        "route_completion_mean": round(float(rc.mean()), 4) if len(rc) else 0.0,
+        "route_completion_std": round(float(rc.std()), 4) if len(rc) else 0.0,
+        "success_rate": round(outcomes.get("arrived", 0) / max(len(rows), 1), 3),
+        "outcomes": outcomes,
+        "distance_m_mean": round(float(np.mean([r["distance_m"] for r in rows])), 1) if rows else 0.0,
+        "mean_speed_mps": round(float(np.mean([r["mean_speed_mps"] for r in rows])), 2) if rows else 0.0,
+        "mean_abs_lateral_m": round(float(np.mean([r["mean_abs_lateral_m"] for r in rows])), 3) if rows else 0.0,
+        "mean_abs_steer_vs_expert": round(float(np.mean([r["mean_abs_steer_vs_expert"] for r in rows])), 4)
+        if rows else 0.0,
+    }
+
+
+def table(label: str, s: dict, latency: dict | None) -> str:
+    lat = f"{latency['p50']} / {latency['p99']}" if latency and latency.get("n") else "-"
+    oc = ", ".join(f"{k} {v}" for k, v in sorted(s["outcomes"].items()))
+    return (f"| {label} | {s['episodes']} | {s['route_completion_mean']:.3f} ± {s['route_completion_std']:.3f} | "
+            f"{s['success_rate']:.2f} | {oc} | {s['distance_m_mean']} | {s['mean_speed_mps']} | "
+            f"{s['mean_abs_lateral_m']} | {s['mean_abs_steer_vs_expert']} | {lat} |")
+
+
+TABLE_HEAD = ("| driver | episodes | route completion (mean ± sd) | success | outcomes | distance m | "
+              "speed m/s | abs lateral m | abs steer - expert | latency ms p50 / p99 |\n"
+              "|---|---|---|---|---|---|---|---|---|---|")
+
+
+def plot_path(path: str, lanes, route, episodes, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 7), dpi=90)
+    for line in lanes:
+        ax.plot(line[:, 0], -line[:, 1], color="0.75", lw=0.8)   # -y: as seen from above
+    for i, line in enumerate(route):
+        ax.plot(line[:, 0], -line[:, 1], color="tab:cyan", lw=5, alpha=0.35, label="route" if i == 0 else None)
+    for label, ep in episodes:
+        xy = np.array([(s.x, s.y) for s in ep.steps])
+        if len(xy):
+            ax.plot(xy[:, 0], -xy[:, 1], lw=2, label=f"{label}: {ep.outcome}, {ep.route_completion:.0%} of route")
+            ax.plot(xy[0, 0], -xy[0, 1], "go")
+            ax.plot(xy[-1, 0], -xy[-1, 1], "rx")
+    ax.set_aspect("equal")
+    ax.set_title(title)
+    ax.set_xlabel("x m")
+    ax.set_ylabel("y m")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_strip(path: str, strip, title: str, cols: int = 4) -> None:
+    """Camera frames with the steer the driver published on them (+ right), as an arrow."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    strip = strip[: cols * 2]
+    if not strip:
+        return
+    rows = -(-len(strip) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.0 * rows), dpi=90, squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, (step, frame, steer) in zip(axes.flat, strip):
+        h, w, _ = frame.shape
+        ax.imshow(frame[..., ::-1])
+        ax.annotate("", xy=(w / 2 + steer * w / 2.5, h * 0.78), xytext=(w / 2, h * 0.78),
+                    arrowprops=dict(arrowstyle="->", color="yellow", lw=3))
+        ax.set_title(f"step {step}: steer {steer:+.2f}", fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def ensure_dir(path: str) -> str:
+    os.makedirs(path, exist_ok=True)
+    return path

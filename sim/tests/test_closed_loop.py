@@ -1,0 +1,167 @@
+"""ppgeo-rt in closed loop in MetaDrive: the real daemon over iceoryx2 and zenoh, the real
+simulator, headless on the CPU. Run by scripts/test.sh in the simulator's environment."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ppgeo_sim import CLEAN_ENV, controls
+from ppgeo_sim.drivers import DaemonDriver
+from ppgeo_sim.episode import run_episode
+from ppgeo_sim.world import World, WorldConfig
+
+SIM = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def need(var: str) -> str:
+    v = os.environ.get(var)
+    if not v:
+        pytest.fail(f"{var} is not set: run bash scripts/test.sh")
+    return v
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = World(WorldConfig(max_steps=20))  # MetaDrive allows one engine per process
+    yield w
+    w.close()
+
+
+def test_control_convention_is_a_steer_sign_flip_and_one_pedal():
+    assert controls.to_metadrive(0.5, 0.6, 0.0) == [-0.5, 0.6]      # ppgeo + right, MetaDrive + left
+    assert controls.to_metadrive(-0.25, 0.0, 0.8) == [0.25, -0.8]   # brake is the negative pedal
+    assert controls.to_metadrive(2.0, 1.0, 0.0) == [-1.0, 1.0]      # clipped to MetaDrive's range
+    for steer, pedal in [(0.3, 0.5), (-0.7, -0.2), (0.0, 0.0)]:
+        c = controls.from_metadrive([steer, pedal])
+        assert controls.to_metadrive(c["steer"], c["throttle"], c["brake"]) == [steer, pedal]
+
+
+def test_navigation_commands_agree_with_the_expert_steering(world):
+    """Seed 1's route turns at three junctions. While the command says LEFT, the IDM expert
+    (which follows the route's lanes, not the command) steers left in MetaDrive's convention
+    (action > 0), and right while it says RIGHT: the command's sign is the road's."""
+    from ppgeo_sim.drivers import Expert
+    world.cfg.max_steps = 400
+    try:
+        obs = world.reset(1)
+        expert = Expert(world, 1)
+        steer = {}
+        completion = [obs.route_completion]
+        outcome = None
+        while outcome is None:
+            action = controls.to_metadrive(**{k: v for k, v in expert.act().items()})
+            steer.setdefault(obs.command, []).append(action[0])
+            obs, outcome = world.step(action)
+            completion.append(obs.route_completion)
+    finally:
+        world.cfg.max_steps = 20
+    assert outcome == "arrived", outcome
+    assert {"LEFT", "RIGHT", "LANE_FOLLOW"} <= set(steer), set(steer)
+    assert np.mean(steer["LEFT"]) > 0.02, np.mean(steer["LEFT"])
+    assert np.mean(steer["RIGHT"]) < -0.02, np.mean(steer["RIGHT"])
+    assert all(b >= a - 1e-9 for a, b in zip(completion, completion[1:])), "route completion went backwards"
+    assert completion[-2] > 0.8
+
+
+def image_shift_px(a: np.ndarray, b: np.ndarray) -> int:
+    """How far (pixels, + right) the content of frame `b` moved against frame `a`: phase
+    correlation of the two grey images. Independent of any coordinate convention."""
+    fa, fb = np.fft.fft2(a.mean(axis=2)), np.fft.fft2(b.mean(axis=2))
+    r = fb * np.conj(fa)
+    corr = np.fft.ifft2(r / (np.abs(r) + 1e-9)).real
+    _, dx = np.unravel_index(np.argmax(corr), corr.shape)
+    return int(dx if dx <= corr.shape[1] // 2 else dx - corr.shape[1])
+
+
+@pytest.mark.parametrize("release,steer", [("PPGEO_TEST_STEER_RIGHT_MODELS", 0.5), ("PPGEO_TEST_STEER_LEFT_MODELS", -0.5)])
+def test_steer_sign_end_to_end(world, tmp_path, release, steer):
+    """A release whose CILRS head outputs a constant steer (+0.5: right) drives through the
+    daemon: the published steer, the action MetaDrive applies, the car's offset from its lane
+    and the camera's own view (the scene moves left when the car turns right) all agree."""
+    d = DaemonDriver(need("PPGEO_BIN"), need(release), str(tmp_path), 640, 360, rate_hz=20)
+    try:
+        ep = run_episode(world, d, 100, strip_every=4)
+    finally:
+        d.close()
+    assert len(ep.steps) >= 10, ep.outcome
+    for s in ep.steps:
+        assert not s.failsafe and s.steer == pytest.approx(steer, abs=1e-5)
+        assert s.action[0] == pytest.approx(-steer, abs=1e-5)     # MetaDrive: + is left
+        assert s.action[1] == pytest.approx(0.6, abs=1e-5)
+    assert np.sign(ep.steps[-1].lateral_m) == -np.sign(steer), ep.steps[-1].lateral_m
+    assert abs(ep.steps[-1].lateral_m) > 0.2
+    frames = [f for _, f, _ in ep.strip]
+    shift = sum(image_shift_px(a, b) for a, b in zip(frames, frames[1:]))
+    assert np.sign(shift) == -np.sign(steer) and abs(shift) >= 10, shift
+
+
+def run_cli(out, *args):
+    cmd = [sys.executable, "-m", "ppgeo_sim", "eval", "--out", str(out), "--seeds", "100", "--max-steps", "20",
+           "--models", need("PPGEO_TEST_MODELS"), "--ppgeo", need("PPGEO_BIN"), "--rate-hz", "20", *args]
+    r = subprocess.run(cmd, env=dict(CLEAN_ENV, PYTHONPATH=SIM), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    steps = [json.loads(l) for l in open(out / "steps.jsonl")]
+    episodes = [json.loads(l) for l in open(out / "episodes.jsonl")]
+    return steps, episodes
+
+
+def test_lockstep_episodes_are_identical_and_every_frame_gets_one_control(tmp_path):
+    """The CLI twice on the same seed through the real daemon (untrained models, int8 where the
+    CPU has it): every frame gets a control naming it, MetaDrive applies exactly that control,
+    and the two runs' step logs and metrics are identical. The in-process fp32 references (torch,
+    onnxruntime) agree with each other, and with the daemon on the first frame (same state)
+    within the manifest's accuracy bound."""
+    steps1, eps1 = run_cli(tmp_path / "a", "--driver", "daemon", "--driver", "torch", "--driver", "ort",
+                           "--torch-python", need("PPGEO_TORCH_PYTHON"))
+    steps2, eps2 = run_cli(tmp_path / "b", "--driver", "daemon")
+    daemon1 = [s for s in steps1 if s["driver"].startswith("daemon")]
+    assert len(daemon1) == 20 and [s["frame_seq"] for s in daemon1] == list(range(20))
+    for s in daemon1:
+        assert s["action"] == pytest.approx(controls.to_metadrive(s["steer"], s["throttle"], s["brake"]), abs=1e-6)
+    assert daemon1 == steps2, "two lockstep runs differ"
+    strip = lambda e: {k: v for k, v in e.items() if k != "timing"}
+    assert strip(eps1[0]) == strip(eps2[0])
+    assert eps1[0]["timing"]["frames_without_control"] == 0
+    assert eps1[0]["timing"]["latency_ms"]["n"] == 20
+    assert (tmp_path / "a" / "summary.md").read_text().count("| daemon-lockstep-auto |") == 1
+    assert (tmp_path / "a" / "path_daemon-lockstep-auto_seed100.png").stat().st_size > 10_000
+
+    first = {s["driver"]: s for s in steps1 if s["step"] == 0}
+    bound = json.load(open(os.path.join(need("PPGEO_TEST_MODELS"), "manifest.json")))["accuracy_bound"]["control"]
+    for k in ("steer", "throttle", "brake"):
+        assert first["torch"][k] == pytest.approx(first["ort"][k], abs=1e-4), k
+        assert first["daemon-lockstep-auto"][k] == pytest.approx(first["ort"][k], abs=bound), k
+
+
+def test_collect_writes_frames_labels_and_the_true_camera(world, tmp_path):
+    """Two short expert episodes with steering noise: every step has its two frames and a label;
+    on perturbed steps the applied steer differs from the label, elsewhere it is the label; the
+    intrinsics in camera.json agree with panda3d's own projection of a point."""
+    from ppgeo_sim.collect import collect
+    from PIL import Image
+    index = collect(world, [3, 4], str(tmp_path), noise_prob=0.3, noise_steps=3, noise_std=0.3, log=lambda m: None)
+    assert [e["seed"] for e in index["episodes"]] == [3, 4] and index["frames"] == 40
+    assert index["frames_per_cpu_minute"] > 0
+    perturbed = 0
+    for e in index["episodes"]:
+        rows = [json.loads(line) for line in open(tmp_path / e["dir"] / "steps.jsonl")]
+        assert len(rows) == e["frames"] == 20
+        for r in rows:
+            assert Image.open(tmp_path / e["dir"] / r["native"]).size == (640, 360)
+            assert Image.open(tmp_path / e["dir"] / r["ppgeo"]).size == (320, 180)
+            assert r["command"] in ("LEFT", "RIGHT", "STRAIGHT", "LANE_FOLLOW")
+            assert (r["applied"]["steer"] != r["expert"]["steer"]) == r["perturbed"]
+            perturbed += r["perturbed"]
+    assert perturbed > 0
+    cam = json.load(open(tmp_path / "camera.json"))["native"]
+    from panda3d.core import Point2, Point3
+    lens = world.vehicle.image_sensors["rgb_camera"].get_lens()
+    film = Point2()
+    assert lens.project(Point3(1.5, 10.0, -0.8), film)   # panda3d camera space: x right, y forward, z up
+    u = cam["cx"] + cam["fx"] * 1.5 / 10.0
+    v = cam["cy"] + cam["fy"] * 0.8 / 10.0
+    assert u == pytest.approx((film.x + 1) / 2 * cam["width"], abs=0.01)
+    assert v == pytest.approx((1 - film.y) / 2 * cam["height"], abs=0.01)
