@@ -25,9 +25,9 @@ def seeds_of(a) -> list:
     return list(range(a.seed_start, a.seed_start + a.episodes))
 
 
-def add_world_args(p):
+def add_world_args(p, seed_start: int):
     p.add_argument("--episodes", type=int, default=3, help="episodes per driver (default 3)")
-    p.add_argument("--seed-start", type=int, default=100, help="first map seed (default 100)")
+    p.add_argument("--seed-start", type=int, default=seed_start, help=f"first map seed (default {seed_start})")
     p.add_argument("--seeds", default="", help="comma-separated map seeds (instead of --episodes/--seed-start)")
     p.add_argument("--width", type=int, default=640, help="camera width rendered (default 640)")
     p.add_argument("--height", type=int, default=360, help="camera height rendered (default 360)")
@@ -56,33 +56,31 @@ def cmd_eval(a) -> int:
     seeds = seeds_of(a)
     world = make_world(a)
     episodes_rows, step_rows, summaries = [], [], {}
+    maps, driven = {}, {}   # the pictured seeds: their lanes and route, and every driver's episode
     total = len(seeds) * len(a.driver)
     done, t_start = 0, time.monotonic()
     try:
         for name in a.driver:
-            label = f"{name}-{a.mode}-{a.conv}" if name == "daemon" else name
-            driver = drivers.make(name, a, os.path.join(out, label), a.width, a.height)
+            workdir = os.path.join(out, f"{name}-{a.mode}-{a.conv}" if name == "daemon" else name)
+            driver = drivers.make(name, a, workdir, a.width, a.height)
+            label = getattr(driver, "label", name)
             rows, latencies = [], []
             try:
                 for seed in seeds:
                     t0 = time.monotonic()
-                    health0 = driver.health() if name == "daemon" else None
                     ep = run_episode(world, driver, seed, strip_every=a.strip_every if seed in seeds[:a.plots] else 0)
                     row = dict(ep.metrics(), driver=label)
                     timing = {"wall_s": round(time.monotonic() - t0, 2)}
                     if name == "daemon":
-                        lat = driver.latencies_ms()
-                        latencies += lat
-                        h = driver.health()
-                        timing.update(latency_ms=percentiles(lat), frames_without_control=driver.frames_without_control(),
-                                      late_steps=driver.late_steps,
-                                      health_counters=counter_delta(health0, h))
+                        latencies += driver.latencies_ms()
+                        timing.update(driver.episode_timing())
                     row["timing"] = timing
                     rows.append(row)
                     step_rows += [dict(vars(s), seed=seed, driver=label) for s in ep.steps]
                     if seed in seeds[:a.plots]:
-                        report.plot_path(os.path.join(out, f"path_{label}_seed{seed}.png"), world.lanes_polylines(),
-                                         world.route_polylines(), [(label, ep)], f"seed {seed}: {label}")
+                        if seed not in maps:
+                            maps[seed] = (world.lanes_polylines(), world.route_polylines())
+                        driven.setdefault(seed, []).append((label, ep))
                         report.plot_strip(os.path.join(out, f"strip_{label}_seed{seed}.png"), ep.strip,
                                           f"seed {seed}: {label}, steer as published (+ right)")
                     done += 1
@@ -96,6 +94,8 @@ def cmd_eval(a) -> int:
             episodes_rows += rows
     finally:
         world.close()
+    for seed, eps in driven.items():
+        report.plot_path(os.path.join(out, f"path_seed{seed}.png"), *maps[seed], eps, f"map seed {seed}")
     report.write_jsonl(os.path.join(out, "episodes.jsonl"), episodes_rows)
     report.write_jsonl(os.path.join(out, "steps.jsonl"), step_rows)
     with open(os.path.join(out, "summary.json"), "w") as f:
@@ -106,14 +106,6 @@ def cmd_eval(a) -> int:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
-
-
-def counter_delta(before, after) -> dict:
-    if after is None:
-        return {}
-    a = after.get("counters", {})
-    b = (before or {}).get("counters", {})
-    return {k: v - b.get(k, 0) for k, v in a.items()}
 
 
 def cmd_collect(a) -> int:
@@ -127,8 +119,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m ppgeo_sim", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
+    # Evaluation maps (from 1000) are held out from the collected training maps (from 0).
     e = sub.add_parser("eval", help="closed-loop episodes with one or more drivers")
-    add_world_args(e)
+    add_world_args(e, 1000)
     e.add_argument("--driver", action="append", choices=["daemon", "torch", "ort", "expert"],
                    help="daemon: ppgeo-rt over iceoryx2 + zenoh; torch: the export's torch networks, no daemon; "
                         "ort: the fp32 ONNX files on onnxruntime, no daemon; expert: MetaDrive's IDM. "
@@ -148,7 +141,7 @@ def main(argv=None) -> int:
     e.add_argument("--plots", type=int, default=2, help="episodes per driver with pictures (default 2)")
     e.add_argument("--strip-every", type=int, default=15, help="steps between the strip's frames (default 15)")
     c = sub.add_parser("collect", help="record the IDM expert's episodes as a training dataset")
-    add_world_args(c)
+    add_world_args(c, 0)
     c.add_argument("--noise-prob", type=float, default=0.1, help="chance per step to start a steering perturbation")
     c.add_argument("--noise-steps", type=int, default=5, help="steps a perturbation lasts")
     c.add_argument("--noise-std", type=float, default=0.3, help="perturbation steer, standard deviation")

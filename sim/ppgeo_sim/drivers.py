@@ -7,6 +7,7 @@ controls.py turns them into MetaDrive's action.
 """
 import json
 import os
+import re
 import socket
 import subprocess
 import time
@@ -90,6 +91,9 @@ class DaemonDriver:
         self.camera = Camera(f"{tag}/camera", width, height)
         self.bus = Bus(tag, f"tcp/127.0.0.1:{port}")
         self._wait_ready()
+        # "auto" as the daemon resolved it, from its start-up line ("convolutions Int8").
+        found = re.search(r"thread\(s\), convolutions (\w+)\)", open(self.log_path).read())
+        self.label = f"daemon-{mode}-{found.group(1).lower() if found else conv}"
         self.seq = 0
         self.captures = {}          # frame seq -> capture ns, this episode
         self._deadline = None
@@ -110,9 +114,12 @@ class DaemonDriver:
             raise DriverError(f"ppgeo run exited with {self._proc.returncode}; its log ({self.log_path}) ends:\n{tail}")
 
     def start_episode(self, world):
+        """After the world's reset: what the daemon counted while the map loaded is not the
+        episode's."""
         self.captures = {}
         self._deadline = None
         self.late_steps = 0
+        self._health_from = len(self.bus.health)
 
     def control(self, obs, expert=None) -> dict:
         self._check_alive()
@@ -151,11 +158,22 @@ class DaemonDriver:
                 out.append((got[1] - cap) / 1e6)
         return out
 
-    def frames_without_control(self) -> int:
-        return sum(1 for seq in self.captures if self.bus.received_for(seq) is None)
-
-    def health(self):
-        return self.bus.last_health()
+    def episode_timing(self) -> dict:
+        """What depends on the machine's speed: latencies, and the daemon's health over the
+        episode (its counters' increase, and the ticks in each health state and reason)."""
+        from .episode import percentiles
+        health = self.bus.health[self._health_from:]
+        states = {}
+        for h in health:
+            key = h["state"] if h["state"] == "OK" else f"{h['state']} {h['reason']}"
+            states[key] = states.get(key, 0) + 1
+        counters = {}
+        if health:
+            first = self.bus.health[self._health_from - 1]["counters"] if self._health_from else {}
+            counters = {k: v - first.get(k, 0) for k, v in health[-1]["counters"].items()}
+        return {"latency_ms": percentiles(self.latencies_ms()),
+                "frames_without_control": sum(1 for s in self.captures if self.bus.received_for(s) is None),
+                "late_steps": self.late_steps, "health_ticks": states, "health_counters": counters}
 
     def close(self):
         try:

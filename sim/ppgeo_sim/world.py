@@ -87,7 +87,6 @@ class World:
 
     def reset(self, seed: int) -> Observation:
         seed_globals(seed)
-        self.env.config["start_seed"] = seed  # MetaDrive picks the map from force_seed
         obs = self.env.reset(force_seed=seed)
         if not self._outputs_pruned:
             self._prune_render_targets()

@@ -117,7 +117,8 @@ def test_lockstep_episodes_are_identical_and_every_frame_gets_one_control(tmp_pa
     steps1, eps1 = run_cli(tmp_path / "a", "--driver", "daemon", "--driver", "torch", "--driver", "ort",
                            "--torch-python", need("PPGEO_TORCH_PYTHON"))
     steps2, eps2 = run_cli(tmp_path / "b", "--driver", "daemon")
-    daemon1 = [s for s in steps1 if s["driver"].startswith("daemon")]
+    label = next(s["driver"] for s in steps1 if s["driver"].startswith("daemon-lockstep-"))
+    daemon1 = [s for s in steps1 if s["driver"] == label]
     assert len(daemon1) == 20 and [s["frame_seq"] for s in daemon1] == list(range(20))
     for s in daemon1:
         assert s["action"] == pytest.approx(controls.to_metadrive(s["steer"], s["throttle"], s["brake"]), abs=1e-6)
@@ -126,14 +127,14 @@ def test_lockstep_episodes_are_identical_and_every_frame_gets_one_control(tmp_pa
     assert strip(eps1[0]) == strip(eps2[0])
     assert eps1[0]["timing"]["frames_without_control"] == 0
     assert eps1[0]["timing"]["latency_ms"]["n"] == 20
-    assert (tmp_path / "a" / "summary.md").read_text().count("| daemon-lockstep-auto |") == 1
-    assert (tmp_path / "a" / "path_daemon-lockstep-auto_seed100.png").stat().st_size > 10_000
+    assert (tmp_path / "a" / "summary.md").read_text().count(f"| {label} |") == 1
+    assert (tmp_path / "a" / "path_seed100.png").stat().st_size > 10_000
 
     first = {s["driver"]: s for s in steps1 if s["step"] == 0}
     bound = json.load(open(os.path.join(need("PPGEO_TEST_MODELS"), "manifest.json")))["accuracy_bound"]["control"]
     for k in ("steer", "throttle", "brake"):
         assert first["torch"][k] == pytest.approx(first["ort"][k], abs=1e-4), k
-        assert first["daemon-lockstep-auto"][k] == pytest.approx(first["ort"][k], abs=bound), k
+        assert first[label][k] == pytest.approx(first["ort"][k], abs=bound), k
 
 
 def test_collect_writes_frames_labels_and_the_true_camera(world, tmp_path):
