@@ -142,9 +142,10 @@ def main(argv=None) -> int:
     e.add_argument("--strip-every", type=int, default=15, help="steps between the strip's frames (default 15)")
     c = sub.add_parser("collect", help="record the IDM expert's episodes as a training dataset")
     add_world_args(c, 0)
-    c.add_argument("--noise-prob", type=float, default=0.1, help="chance per step to start a steering perturbation")
-    c.add_argument("--noise-steps", type=int, default=5, help="steps a perturbation lasts")
-    c.add_argument("--noise-std", type=float, default=0.3, help="perturbation steer, standard deviation")
+    c.add_argument("--noise-prob", type=float, default=0.05,
+                   help="chance per step to start a steering perturbation (default 0.05)")
+    c.add_argument("--noise-steps", type=int, default=5, help="steps a perturbation lasts (default 5)")
+    c.add_argument("--noise-std", type=float, default=0.2, help="perturbation steer, standard deviation (default 0.2)")
     a = p.parse_args(argv)
     if a.cmd == "eval":
         a.driver = a.driver or ["daemon"]

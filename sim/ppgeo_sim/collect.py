@@ -2,8 +2,9 @@
 saved as the training step reads it.
 
 Behaviour cloning of a driver that never left the lane centre cannot recover from its own drift,
-so on a fraction of steps the applied steering is perturbed (for `noise_steps` steps) while the
-label stays the expert's corrective action at the state the perturbation produced.
+so from step NOISE_FREE_STEPS on, a perturbation of the applied steering starts with probability
+`noise_prob` per step and lasts `noise_steps` steps, while the label stays the expert's
+corrective action at the state the perturbation produced.
 
 Layout, per episode `episode_<seed>/`:
   native/<step>.jpg   the camera render at its native size (JPEG, quality 95)
@@ -42,16 +43,20 @@ def camera_intrinsics(world) -> dict:
             "fov_deg": [math.degrees(hfov), math.degrees(vfov)]}
 
 
-def collect(world, seeds, out: str, noise_prob: float = 0.1, noise_steps: int = 5, noise_std: float = 0.3,
+NOISE_FREE_STEPS = 20   # the car first gets up to speed in its lane
+
+
+def collect(world, seeds, out: str, noise_prob: float = 0.05, noise_steps: int = 5, noise_std: float = 0.2,
             log=print) -> dict:
     os.makedirs(out, exist_ok=True)
     index = {"episodes": [], "noise": {"prob": noise_prob, "steps": noise_steps, "std": noise_std}}
-    t_start, cpu_start, frames = time.monotonic(), time.process_time(), 0
+    t_start, cpu_s, frames = time.monotonic(), 0.0, 0
     for n, seed in enumerate(seeds):
         ep_dir = os.path.join(out, f"episode_{seed}")
         for sub in ("native", "ppgeo"):
             os.makedirs(os.path.join(ep_dir, sub), exist_ok=True)
         obs = world.reset(seed)
+        cpu0 = time.process_time()  # from here: rendering, physics, expert, encoding, writing
         if n == 0:
             with open(os.path.join(out, "camera.json"), "w") as f:
                 json.dump(camera_intrinsics(world), f, indent=1)
@@ -61,7 +66,7 @@ def collect(world, seeds, out: str, noise_prob: float = 0.1, noise_steps: int = 
         outcome, rows = None, []
         while outcome is None:
             label = expert.act()
-            if noise_left == 0 and rng.random() < noise_prob:
+            if noise_left == 0 and world.steps >= NOISE_FREE_STEPS and rng.random() < noise_prob:
                 noise_left, noise = noise_steps, float(rng.normal(0.0, noise_std))
             steer = label["steer"] + (noise if noise_left else 0.0)
             perturbed = noise_left > 0
@@ -81,15 +86,13 @@ def collect(world, seeds, out: str, noise_prob: float = 0.1, noise_steps: int = 
             for r in rows:
                 f.write(json.dumps(r) + "\n")
         frames += len(rows)
+        cpu_s += time.process_time() - cpu0
         index["episodes"].append({"seed": seed, "dir": f"episode_{seed}", "frames": len(rows), "outcome": outcome,
                                   "perturbed": sum(r["perturbed"] for r in rows)})
-        cpu_min = (time.process_time() - cpu_start) / 60
         log(f"collect seed {seed}: {outcome}, {len(rows)} frames [{n + 1}/{len(seeds)}; "
-            f"{frames / max(cpu_min, 1e-9):.0f} frames per CPU-minute]")
-    wall = time.monotonic() - t_start
-    cpu = time.process_time() - cpu_start
-    index.update(frames=frames, wall_s=round(wall, 1), cpu_s=round(cpu, 1),
-                 frames_per_cpu_minute=round(frames / (cpu / 60), 1) if cpu > 0 else None)
+            f"{frames / max(cpu_s / 60, 1e-9):.0f} frames per CPU-minute]")
+    index.update(frames=frames, wall_s=round(time.monotonic() - t_start, 1), cpu_s=round(cpu_s, 1),
+                 frames_per_cpu_minute=round(frames / (cpu_s / 60), 1) if cpu_s > 0 else None)
     with open(os.path.join(out, "index.json"), "w") as f:
         json.dump(index, f, indent=1)
     return index

@@ -72,7 +72,6 @@ class DaemonDriver:
         if not os.path.isfile(os.path.join(models, "manifest.json")):
             raise DriverError(f"no models at {models} (manifest.json missing): export them with python -m ppgeo_export")
         self.mode, self.period_s, self.step_timeout_s = mode, period_s, step_timeout_s
-        self.conv = conv
         tag = f"ppgeo_sim_{os.getpid()}"
         port = _free_port()
         os.makedirs(workdir, exist_ok=True)
@@ -88,9 +87,14 @@ class DaemonDriver:
         self.log_path = os.path.join(workdir, "daemon.log")
         self._proc = subprocess.Popen([ppgeo, "--config", cfg, "run"], stdin=subprocess.DEVNULL,
                                       stdout=subprocess.DEVNULL, stderr=open(self.log_path, "w"), env=CLEAN_ENV)
-        self.camera = Camera(f"{tag}/camera", width, height)
-        self.bus = Bus(tag, f"tcp/127.0.0.1:{port}")
-        self._wait_ready()
+        self.camera = self.bus = None
+        try:
+            self.camera = Camera(f"{tag}/camera", width, height)
+            self.bus = Bus(tag, f"tcp/127.0.0.1:{port}")
+            self._wait_ready()
+        except BaseException:
+            self.close()
+            raise
         # "auto" as the daemon resolved it, from its start-up line ("convolutions Int8").
         found = re.search(r"thread\(s\), convolutions (\w+)\)", open(self.log_path).read())
         self.label = f"daemon-{mode}-{found.group(1).lower() if found else conv}"
@@ -120,6 +124,7 @@ class DaemonDriver:
         self._deadline = None
         self.late_steps = 0
         self._health_from = len(self.bus.health)
+        self.bus.forget_before(self.seq)
 
     def control(self, obs, expert=None) -> dict:
         self._check_alive()
@@ -177,8 +182,10 @@ class DaemonDriver:
 
     def close(self):
         try:
-            self.camera.close()
-            self.bus.close()
+            if self.camera is not None:
+                self.camera.close()
+            if self.bus is not None:
+                self.bus.close()
         finally:
             if self._proc.poll() is None:
                 self._proc.terminate()

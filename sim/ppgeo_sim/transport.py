@@ -69,7 +69,10 @@ class Bus:
     """A zenoh peer of the daemon on loopback: vehicle state out; control and health in.
 
     Controls are kept by the camera frame they were computed from: `control_for(seq)` is the
-    first control that names frame `seq` (the daemon re-runs its newest frame every tick)."""
+    first control that names frame `seq` (the daemon re-runs its newest frame every tick) and is
+    not a deadline overrun's failsafe. An overrun says how busy the machine was, not what the
+    policy does with the frame: lockstep takes the tick that ran on time, real time applies
+    whatever came last (`latest_control`)."""
 
     def __init__(self, prefix: str, endpoint: str):
         import zenoh
@@ -92,7 +95,8 @@ class Bus:
         now = monotonic_ns()
         with self._cv:
             seq = msg.get("frame_seq")
-            if seq is not None and seq not in self._controls:
+            on_time = msg.get("reason") != "deadline_overrun"
+            if seq is not None and on_time and seq not in self._controls:
                 self._controls[seq] = (msg, now)
             self.latest_control = (msg, now)
             self._cv.notify_all()

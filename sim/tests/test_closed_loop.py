@@ -141,20 +141,25 @@ def test_collect_writes_frames_labels_and_the_true_camera(world, tmp_path):
     """Two short expert episodes with steering noise: every step has its two frames and a label;
     on perturbed steps the applied steer differs from the label, elsewhere it is the label; the
     intrinsics in camera.json agree with panda3d's own projection of a point."""
-    from ppgeo_sim.collect import collect
+    from ppgeo_sim.collect import NOISE_FREE_STEPS, collect
     from PIL import Image
-    index = collect(world, [3, 4], str(tmp_path), noise_prob=0.3, noise_steps=3, noise_std=0.3, log=lambda m: None)
-    assert [e["seed"] for e in index["episodes"]] == [3, 4] and index["frames"] == 40
+    world.cfg.max_steps = 30
+    try:
+        index = collect(world, [3, 4], str(tmp_path), noise_prob=0.5, noise_steps=3, noise_std=0.1, log=lambda m: None)
+    finally:
+        world.cfg.max_steps = 20
+    assert [e["seed"] for e in index["episodes"]] == [3, 4] and index["frames"] == 60
     assert index["frames_per_cpu_minute"] > 0
     perturbed = 0
     for e in index["episodes"]:
         rows = [json.loads(line) for line in open(tmp_path / e["dir"] / "steps.jsonl")]
-        assert len(rows) == e["frames"] == 20
+        assert len(rows) == e["frames"] == 30
         for r in rows:
             assert Image.open(tmp_path / e["dir"] / r["native"]).size == (640, 360)
             assert Image.open(tmp_path / e["dir"] / r["ppgeo"]).size == (320, 180)
             assert r["command"] in ("LEFT", "RIGHT", "STRAIGHT", "LANE_FOLLOW")
             assert (r["applied"]["steer"] != r["expert"]["steer"]) == r["perturbed"]
+            assert not r["perturbed"] or r["step"] >= NOISE_FREE_STEPS
             perturbed += r["perturbed"]
     assert perturbed > 0
     cam = json.load(open(tmp_path / "camera.json"))["native"]
