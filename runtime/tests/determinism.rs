@@ -47,8 +47,8 @@ fn a_head_that_ignores_its_inputs_runs_every_tick() {
          models with tests/fixtures/nan_models.py --factor 0 --offset 0.75,0.6,0)",
     );
     let index = Index::load(&common::models_dir()).unwrap();
-    let mut p = Pipeline::load(&dir, PipelineOptions { threads: None, geometry_lane: false, conv: ConvPath::Tract })
-        .unwrap();
+    let mut p =
+        Pipeline::load(&dir, PipelineOptions { threads: None, geometry_lane: false, conv: ConvPath::Tract }).unwrap();
     for (i, fx) in index.fixtures.iter().take(3).enumerate() {
         let rgb = index.read_frame(&fx.frame).unwrap();
         let f = FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8).unwrap();
