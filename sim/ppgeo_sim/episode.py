@@ -32,7 +32,7 @@ class Episode:
     steps: list = field(default_factory=list)
     outcome: str = "timeout"
     route_completion: float = 0.0
-    strip: list = field(default_factory=list)   # (step, frame_bgr, steer) for the picture
+    strip: list = field(default_factory=list)   # (step, frame_bgr, steer, command) for the picture
 
     def metrics(self) -> dict:
         s = self.steps
@@ -67,7 +67,7 @@ def run_episode(world, driver, seed: int, strip_every: int = 0) -> Episode:
         action = controls.to_metadrive(ctl["steer"], ctl["throttle"], ctl["brake"])
         step = world.steps
         if strip_every and step % strip_every == 0:
-            ep.strip.append((step, obs.frame_bgr, float(ctl["steer"])))
+            ep.strip.append((step, obs.frame_bgr, float(ctl["steer"]), obs.command))
         log = StepLog(
             step=step, frame_seq=ctl.get("frame_seq"), command=obs.command,
             speed_mps=obs.speed_mps, steer=float(ctl["steer"]), throttle=float(ctl["throttle"]),

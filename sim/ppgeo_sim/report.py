@@ -71,7 +71,8 @@ def plot_path(path: str, lanes, route, episodes, title: str) -> None:
 
 
 def plot_strip(path: str, strip, title: str, cols: int = 4) -> None:
-    """Camera frames with the steer the driver published on them (+ right), as an arrow."""
+    """Camera frames with the command given and the steer the driver published on them (+ right),
+    as an arrow."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -79,15 +80,15 @@ def plot_strip(path: str, strip, title: str, cols: int = 4) -> None:
     if not strip:
         return
     rows = -(-len(strip) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.0 * rows), dpi=90, squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.2 * rows), dpi=90, squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
-    for ax, (step, frame, steer) in zip(axes.flat, strip):
+    for ax, (step, frame, steer, command) in zip(axes.flat, strip):
         h, w, _ = frame.shape
         ax.imshow(frame[..., ::-1])
         ax.annotate("", xy=(w / 2 + steer * w / 2.5, h * 0.78), xytext=(w / 2, h * 0.78),
                     arrowprops=dict(arrowstyle="->", color="yellow", lw=3))
-        ax.set_title(f"step {step}: steer {steer:+.2f}", fontsize=9)
+        ax.set_title(f"step {step}, {command}: steer {steer:+.2f}", fontsize=9)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path)

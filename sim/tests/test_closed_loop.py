@@ -93,7 +93,7 @@ def test_steer_sign_end_to_end(world, tmp_path, release, steer):
         assert s.action[1] == pytest.approx(0.6, abs=1e-5)
     assert np.sign(ep.steps[-1].lateral_m) == -np.sign(steer), ep.steps[-1].lateral_m
     assert abs(ep.steps[-1].lateral_m) > 0.2
-    frames = [f for _, f, _ in ep.strip]
+    frames = [s[1] for s in ep.strip]
     shift = sum(image_shift_px(a, b) for a, b in zip(frames, frames[1:]))
     assert np.sign(shift) == -np.sign(steer) and abs(shift) >= 10, shift
 
