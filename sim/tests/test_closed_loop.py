@@ -14,6 +14,10 @@ from ppgeo_sim.episode import run_episode
 from ppgeo_sim.world import World, WorldConfig
 
 SIM = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The daemon's rate in these tests: a tick must fit its period on every CPU the suite runs on
+# (tract's own convolutions, where a CPU lacks ours, take about 120 ms), or lockstep waits for
+# a tick that never runs on time.
+RATE_HZ = 5
 
 
 def need(var: str) -> str:
@@ -81,7 +85,7 @@ def test_steer_sign_end_to_end(world, tmp_path, release, steer):
     """A release whose CILRS head outputs a constant steer (+0.5: right) drives through the
     daemon: the published steer, the action MetaDrive applies, the car's offset from its lane
     and the camera's own view (the scene moves left when the car turns right) all agree."""
-    d = DaemonDriver(need("PPGEO_BIN"), need(release), str(tmp_path), 640, 360, rate_hz=20)
+    d = DaemonDriver(need("PPGEO_BIN"), need(release), str(tmp_path), 640, 360, rate_hz=RATE_HZ)
     try:
         ep = run_episode(world, d, 100, strip_every=4)
     finally:
@@ -100,7 +104,7 @@ def test_steer_sign_end_to_end(world, tmp_path, release, steer):
 
 def run_cli(out, *args):
     cmd = [sys.executable, "-m", "ppgeo_sim", "eval", "--out", str(out), "--seeds", "100", "--max-steps", "20",
-           "--models", need("PPGEO_TEST_MODELS"), "--ppgeo", need("PPGEO_BIN"), "--rate-hz", "20", *args]
+           "--models", need("PPGEO_TEST_MODELS"), "--ppgeo", need("PPGEO_BIN"), "--rate-hz", str(RATE_HZ), *args]
     r = subprocess.run(cmd, env=dict(CLEAN_ENV, PYTHONPATH=SIM), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     steps = [json.loads(l) for l in open(out / "steps.jsonl")]
