@@ -51,7 +51,7 @@ def make_world(a):
 
 def cmd_eval(a) -> int:
     from . import drivers
-    from .episode import percentiles, run_episode
+    from .episode import run_episode
     out = report.ensure_dir(a.out)
     seeds = seeds_of(a)
     world = make_world(a)
@@ -90,7 +90,7 @@ def cmd_eval(a) -> int:
             finally:
                 driver.close()
             summaries[label] = dict(report.summary(rows),
-                                    latency_ms=percentiles(latencies) if name == "daemon" else None)
+                                    latency_ms=report.percentiles(latencies) if name == "daemon" else None)
             episodes_rows += rows
     finally:
         world.close()

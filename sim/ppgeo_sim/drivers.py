@@ -14,10 +14,9 @@ import time
 
 import numpy as np
 
-from . import CLEAN_ENV, controls
+from . import CLEAN_ENV, controls, daemon_config, report
 from .transport import Bus, Camera
 
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 COMMANDS = ["LEFT", "RIGHT", "STRAIGHT", "LANE_FOLLOW"]   # CILRS's one-hot order
 
 
@@ -29,23 +28,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def daemon_config(path, values: dict) -> str:
-    """config/default.toml with `key = value` lines replaced (TOML literals); every key must exist."""
-    seen, lines = set(), []
-    for line in open(os.path.join(REPO, "config", "default.toml")).read().splitlines():
-        key = line.split("=")[0].strip()
-        if "=" in line and key in values and not line.startswith("#"):
-            lines.append(f"{key} = {values[key]}")
-            seen.add(key)
-        else:
-            lines.append(line)
-    if seen != set(values):
-        raise DriverError(f"config/default.toml lacks keys {sorted(set(values) - seen)}")
-    with open(path, "w") as f:
-        f.write("\n".join(lines) + "\n")
-    return path
 
 
 class DaemonDriver:
@@ -79,7 +61,7 @@ class DaemonDriver:
         # the state it published must not age out meanwhile (a step can take a second on 2
         # cores). In real time the daemon's own limits hold.
         ages = {"max_frame_age_ms": "5000", "max_state_age_ms": "5000"} if mode == "lockstep" else {}
-        cfg = daemon_config(os.path.join(workdir, "daemon.toml"), {
+        cfg = daemon_config.write(os.path.join(workdir, "daemon.toml"), {
             "dir": json.dumps(os.path.abspath(models)), "threads": str(threads), "conv": json.dumps(conv),
             "service": json.dumps(f"{tag}/camera"), "prefix": json.dumps(tag),
             "listen": json.dumps([f"tcp/127.0.0.1:{port}"]), "rate_hz": repr(float(rate_hz)),
@@ -166,7 +148,6 @@ class DaemonDriver:
     def episode_timing(self) -> dict:
         """What depends on the machine's speed: latencies, and the daemon's health over the
         episode (its counters' increase, and the ticks in each health state and reason)."""
-        from .episode import percentiles
         health = self.bus.health[self._health_from:]
         states = {}
         for h in health:
@@ -176,7 +157,7 @@ class DaemonDriver:
         if health:
             first = self.bus.health[self._health_from - 1]["counters"] if self._health_from else {}
             counters = {k: v - first.get(k, 0) for k, v in health[-1]["counters"].items()}
-        return {"latency_ms": percentiles(self.latencies_ms()),
+        return {"latency_ms": report.percentiles(self.latencies_ms()),
                 "frames_without_control": sum(1 for s in self.captures if self.bus.received_for(s) is None),
                 "late_steps": self.late_steps, "health_ticks": states, "health_counters": counters}
 

@@ -82,14 +82,3 @@ def run_episode(world, driver, seed: int, strip_every: int = 0) -> Episode:
     if outcome == "arrived":
         ep.route_completion = 1.0
     return ep
-
-
-def percentiles(values, ps=(50, 90, 99)) -> dict:
-    if not values:
-        return {"n": 0}
-    v = np.asarray(values)
-    out = {"n": int(v.size), "min": round(float(v.min()), 2), "max": round(float(v.max()), 2)}
-    for p in ps:
-        out[f"p{p}"] = round(float(np.percentile(v, p)), 2)
-    return out
-

@@ -12,6 +12,16 @@ def write_jsonl(path: str, rows) -> None:
             f.write(json.dumps(r, sort_keys=True) + "\n")
 
 
+def percentiles(values, ps=(50, 90, 99)) -> dict:
+    if not values:
+        return {"n": 0}
+    v = np.asarray(values)
+    out = {"n": int(v.size), "min": round(float(v.min()), 2), "max": round(float(v.max()), 2)}
+    for p in ps:
+        out[f"p{p}"] = round(float(np.percentile(v, p)), 2)
+    return out
+
+
 def summary(rows: list) -> dict:
     """Mean and spread of the per-episode metrics of one driver."""
     rc = np.array([r["route_completion"] for r in rows])

@@ -42,13 +42,14 @@ class Camera:
                .subscriber_max_borrowed_samples(3).history_size(0).open_or_create())
         self._svc = svc
         self._pub = svc.publisher_builder().initial_max_slice_len(self.stride * height).create()
+        self._padded = np.zeros((height, self.stride), dtype=np.uint8)  # the padding stays 0
 
     def publish(self, frame_bgr, sequence: int) -> int:
         """Sends one frame; returns its capture stamp (CLOCK_MONOTONIC ns)."""
         h, w, _ = frame_bgr.shape
         if (w, h) != (self.width, self.height):
             raise ValueError(f"frame is {w}x{h}, the camera publishes {self.width}x{self.height}")
-        padded = np.zeros((h, self.stride), dtype=np.uint8)
+        padded = self._padded
         padded[:, :3 * w] = frame_bgr.reshape(h, 3 * w)
         sample = self._pub.loan_slice_uninit(padded.nbytes)
         ctypes.memmove(sample.payload().as_ptr(), padded.ctypes.data, padded.nbytes)

@@ -2,10 +2,13 @@
 and a config derived from config/default.toml."""
 import json
 import os
+import sys
 
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(REPO, "sim"))
+from ppgeo_sim import daemon_config  # noqa: E402  (standard library only)
 
 
 def ppgeo_bin():
@@ -28,19 +31,9 @@ def models():
 
 
 def write_config(path, values):
-    """config/default.toml with `key = value` lines replaced (values are TOML literals). Every
-    replaced key must exist, so a renamed key fails the test instead of being ignored."""
-    seen, lines = set(), []
-    for line in open(os.path.join(REPO, "config", "default.toml")).read().splitlines():
-        key = line.split("=")[0].strip()
-        if "=" in line and key in values and not line.startswith("#"):
-            lines.append(f"{key} = {values[key]}")
-            seen.add(key)
-        else:
-            lines.append(line)
-    assert seen == set(values), f"config/default.toml lacks keys {set(values) - seen}"
-    path.write_text("\n".join(lines) + "\n")
-    return str(path)
+    """config/default.toml with `key = value` lines replaced (values are TOML literals); a key
+    it lacks fails the test (sim/ppgeo_sim/daemon_config.py, shared with the closed loop)."""
+    return daemon_config.write(path, values)
 
 
 def ros2_daemon(tmp, port, prefix, domain, namespace, node, camera_args=(), frames=1, extra=None):
