@@ -226,8 +226,8 @@ impl Config {
 
     /// The compute path for the networks of `manifest`: `models.conv` resolved for this CPU and
     /// these models. "auto" is the fastest path within the accuracy bound: int8 where the export
-    /// calibrated it and found it within the bound (manifest `int8`) and the CPU multiplies 8-bit
-    /// values natively (VNNI or AMX), else bf16 on AMX, else fp32 (AVX-512 or AVX2 FMA), else
+    /// calibrated it and found it within the bound (manifest `int8`) and the CPU has an int8
+    /// kernel (AMX, VNNI, or ours on AVX-512 BW / AVX2), else bf16 on AMX, else fp32, else
     /// tract's own. A named path this CPU (or, for int8, the manifest) lacks falls back to the
     /// next slower one, with a warning.
     pub fn compute(&self, threads: usize, manifest: &Manifest) -> Compute {
@@ -238,7 +238,7 @@ impl Config {
         let usable = |p: ConvPath| {
             p.available()
                 && (p != ConvPath::Int8
-                    || (auto && manifest.int8_within_bound() && ConvPath::native_int8())
+                    || (auto && manifest.int8_within_bound())
                     || (!auto && manifest.files.values().any(|e| e.int8.is_some())))
         };
         let conv = order[start..].iter().copied().find(|&p| usable(p)).unwrap_or(ConvPath::Tract);
@@ -345,10 +345,8 @@ mod tests {
     fn auto_takes_int8_only_when_the_export_found_it_within_the_bound() {
         let c = Config::embedded_default();
         let float = [ConvPath::Bf16, ConvPath::Fp32, ConvPath::Tract].into_iter().find(|p| p.available()).unwrap();
-        // Only where the CPU multiplies 8 bits natively (VNNI, AMX): tract's AVX2 int8 kernel
-        // widens to 16 bits and loses to fp32.
-        let best = if ConvPath::Int8.available() && ConvPath::native_int8() { ConvPath::Int8 } else { float };
-        let named_int8 = if ConvPath::Int8.available() { ConvPath::Int8 } else { float };
+        let best = if ConvPath::Int8.available() { ConvPath::Int8 } else { float };
+        let named_int8 = best;
         assert_eq!(c.compute(1, &manifest(true, Some(true))).conv, best);
         assert_eq!(c.compute(1, &manifest(true, Some(false))).conv, float);
         assert_eq!(c.compute(1, &manifest(true, None)).conv, float);

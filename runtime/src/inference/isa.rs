@@ -1,11 +1,12 @@
 //! Which instruction-set tiers our own kernels may use: what the CPU has, capped by the
 //! `PPGEO_ISA` environment variable so that one machine can run (and test) every lower tier.
 //! The x86-64 tiers, lowest first:
-//! - `avx2`: AVX2 + FMA (fp32 FMA kernel; int8 on tract's AVX2 kernel, without an 8-bit dot
-//!   product; the resize takes its scalar pass), as on AMD Zen 2/3 or an older Intel Core;
+//! - `avx2`: AVX2 + FMA (fp32 FMA kernel; int8 on our 256-bit VPMADDUBSW kernel, without an
+//!   8-bit dot product; the resize takes its scalar pass), as on AMD Zen 2/3 or an older Intel Core;
 //! - `avxvnni`: also AVX-VNNI (int8 on 256-bit VPDPBUSD), as on Intel Alder Lake and later cores;
-//! - `avx512`: also AVX-512 F/BW and AVX-512 VNNI (fp32 and int8 on 512-bit kernels), as on AMD
-//!   Zen 4 or Intel Ice Lake;
+//! - `avx512`: also AVX-512 F/BW, and AVX-512 VNNI where the CPU has it (fp32 and int8 on 512-bit
+//!   kernels; without VNNI, int8 on our 512-bit VPMADDUBSW kernel), as on AMD Zen 4 or Intel Ice
+//!   Lake (with VNNI) and Intel Skylake-SP (without);
 //! - `amx` (or unset, or `native`): also AMX (int8 and bf16 tiles), as on Intel Sapphire Rapids.
 //!
 //! The cap only removes tiers; it never claims a feature the CPU lacks. On other architectures

@@ -73,20 +73,6 @@ pub(super) unsafe fn pack_i8_k4(x: &Im2col, pi: usize, kp: usize, inv_scale: f32
     }
 }
 
-/// int8 panel (tract's PackedFormat i8, 8 wide): for each k, the 8 columns' bytes.
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn pack_i8(x: &Im2col, pi: usize, inv_scale: f32, dst: *mut u8) {
-    let (col, contiguous) = x.column_offsets(pi, 8);
-    let (vcol, all) = (_mm256_loadu_si256(col.as_ptr() as *const _), lanes(8));
-    let vinv = _mm256_set1_ps(inv_scale);
-    for kk in 0..x.k_offsets.len() {
-        let q = quantize_lanes(row(x, kk, &col, vcol, contiguous, all), vinv);
-        // Already within [-127, 127]: the saturating packs are exact.
-        let w = _mm_packs_epi32(_mm256_castsi256_si128(q), _mm256_extracti128_si256::<1>(q));
-        _mm_storel_epi64(dst.add(kk * 8) as *mut __m128i, _mm_packs_epi16(w, w));
-    }
-}
-
 /// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), then ReLU if asked.
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {

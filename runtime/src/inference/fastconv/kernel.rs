@@ -4,9 +4,11 @@
 use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
-use super::packing::{b_panel_bytes, k_offsets, pack_panel, pack_weights, pad_input, Im2col};
+#[cfg(target_arch = "x86_64")]
+use super::maddubs;
+use super::packing::{b_panel_bytes, k_offsets, pack_panel, pack_weights, pad_input, padded_k, Im2col};
 use super::quant::{dequantize_row, quantize_weights};
-use super::table::{self, KernelChoice};
+use super::table::{self, Engine, KernelChoice};
 use super::team::Team;
 use super::{ConvPath, Geometry};
 
@@ -90,6 +92,34 @@ impl Precision {
     }
 }
 
+/// The matrix kernel with its packed weights.
+enum Matmul {
+    /// tract-linalg's, through its fused-op interface.
+    Tract {
+        mmm: Box<dyn MatMatMul>,
+        /// The kernel's scratch space, one per part of the team.
+        scratch: Vec<Mutex<Box<dyn ScratchSpace>>>,
+        _a_packed: Box<dyn MMMInputValue>, // owns the packed weights that a_base points into
+        a_base: usize,
+        a_panel_bytes: usize,
+        a_fact: PackedExoticFact,
+        b_fact: PackedExoticFact,
+    },
+    /// Ours: i32 sums only (int8).
+    #[cfg(target_arch = "x86_64")]
+    Maddubs { width: maddubs::Width, a: maddubs::PackedA },
+}
+
+impl Matmul {
+    fn mr_nr(&self) -> (usize, usize) {
+        match self {
+            Matmul::Tract { mmm, .. } => (mmm.mr(), mmm.nr()),
+            #[cfg(target_arch = "x86_64")]
+            Matmul::Maddubs { width, .. } => (maddubs::MR, width.nr()),
+        }
+    }
+}
+
 /// One lowered convolution: packed weights, kernel, geometry, workspace.
 pub struct ConvKernel {
     pub(super) cin: usize,
@@ -100,23 +130,16 @@ pub struct ConvKernel {
     /// int8: per output channel, act_scale * weight_scale (i32 accumulator -> f32).
     dequant: Vec<f32>,
     team: Option<Arc<Team>>,
-    /// The kernel's scratch space, one per part of the team.
-    scratch: Vec<Mutex<Box<dyn ScratchSpace>>>,
     pub(super) choice: KernelChoice,
-    mmm: Box<dyn MatMatMul>,
-    _a_packed: Box<dyn MMMInputValue>, // owns the packed weights that a_base points into
-    a_base: usize,
-    a_panel_bytes: usize,
-    a_fact: PackedExoticFact,
-    b_fact: PackedExoticFact,
+    matmul: Matmul,
     b_panel_bytes: usize,
     bias: Tensor,
     zero: Tensor,
     work: Mutex<Workspace>,
 }
 
-// SAFETY: the raw addresses point into `_a_packed`, owned and never mutated after load; the
-// mutable workspace is behind a mutex.
+// SAFETY: the raw addresses point into the packed weights, owned and never mutated after load;
+// the mutable workspace is behind a mutex.
 unsafe impl Sync for ConvKernel {}
 unsafe impl Send for ConvKernel {}
 
@@ -136,8 +159,6 @@ impl ConvKernel {
     ) -> TractResult<Self> {
         let k = cin * g.kh * g.kw;
         ensure!(w.len() == cout * k, "conv weights: {} values for {cout}x{k}", w.len());
-        let mmm = table::kernel(choice.name).context("kernel table names a kernel tract-linalg lacks")?;
-        let (a_fmt, b_fmt) = &mmm.packings()[choice.packing];
         let (weights, dequant) = match precision {
             Precision::Int8 { act_scale } => {
                 let (q, scales) = quantize_weights(w, cout, k);
@@ -145,13 +166,28 @@ impl ConvKernel {
             }
             Precision::Float(_) => (tensor1(w).into_shape(&[cout, k])?, vec![]),
         };
-        let (a_packed, a_base, a_panel_bytes, a_fact) = pack_weights(&**a_fmt, &weights)?;
-        let b_panel_bytes = b_panel_bytes(&choice, &*mmm, &**b_fmt, k)?;
-        let b_fact = PackedExoticFact { format: b_fmt.clone(), mn: 0.to_dim(), k };
+        let (matmul, b_panel_bytes) = match choice.engine {
+            Engine::Tract => {
+                let mmm = table::kernel(choice.name).context("kernel table names a kernel tract-linalg lacks")?;
+                let (a_fmt, b_fmt) = &mmm.packings()[choice.packing];
+                let (a_packed, a_base, a_panel_bytes, a_fact) = pack_weights(&**a_fmt, &weights)?;
+                let b_panel_bytes = b_panel_bytes(&choice, mmm.nr(), Some(&**b_fmt), k)?;
+                let b_fact = PackedExoticFact { format: b_fmt.clone(), mn: 0.to_dim(), k };
+                let parts = team.as_ref().map_or(1, |t| t.size());
+                let scratch = (0..parts).map(|_| Mutex::new(unsafe { mmm.allocate_scratch_space() })).collect();
+                let matmul = Matmul::Tract { mmm, scratch, _a_packed: a_packed, a_base, a_panel_bytes, a_fact, b_fact };
+                (matmul, b_panel_bytes)
+            }
+            #[cfg(target_arch = "x86_64")]
+            Engine::Maddubs(width) => {
+                ensure!(matches!(precision, Precision::Int8 { .. }), "the maddubs kernel is int8 only");
+                let kp = padded_k(&choice, k);
+                let a = maddubs::PackedA::new(weights.try_as_plain_ram()?.as_slice::<i8>()?, cout, k, kp);
+                (Matmul::Maddubs { width, a }, b_panel_bytes(&choice, width.nr(), None, k)?)
+            }
+        };
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
         let k_offsets = k_offsets(cin, &g);
-        let parts = team.as_ref().map_or(1, |t| t.size());
-        let scratch = (0..parts).map(|_| Mutex::new(unsafe { mmm.allocate_scratch_space() })).collect();
         let padded = if g.pad > 0 { vec![0.0; cin * hp * wp] } else { vec![] };
         Ok(ConvKernel {
             cin,
@@ -161,14 +197,8 @@ impl ConvKernel {
             precision,
             dequant,
             team,
-            scratch,
             choice,
-            mmm,
-            _a_packed: a_packed,
-            a_base,
-            a_panel_bytes,
-            a_fact,
-            b_fact,
+            matmul,
             b_panel_bytes,
             bias: tensor1(bias),
             zero: tensor0(0f32),
@@ -196,10 +226,11 @@ impl ConvKernel {
             pad_input(input, padded, self.cin, &g);
             padded
         };
-        let (mr, nr) = (self.mmm.mr(), self.mmm.nr());
+        let (mr, nr) = self.matmul.mr_nr();
+        let parts = self.team.as_ref().map_or(1, |t| t.size());
         let n_panels = n.div_ceil(nr);
         let m_panels = self.cout.div_ceil(mr);
-        let t = self.scratch.len().min(n_panels.max(m_panels)).max(1);
+        let t = parts.min(n_panels.max(m_panels)).max(1);
         // Few column panels (the last ResNet stage): split the rows instead, over one shared B.
         let split_m = t > 1 && n_panels < 4 * t && m_panels >= 2 * t;
         let chunk = if split_m { n_panels } else { (CHUNK_BYTES / self.b_panel_bytes).max(1) };
@@ -213,35 +244,53 @@ impl ConvKernel {
         let barrier = Barrier::new(t);
         let k_offsets: &[u32] = k_offsets;
         let matmul = |ti: usize, m0: usize, m1: usize, n0: usize, n1: usize, b_base: usize| -> TractResult<()> {
-            let a = PanelView {
-                base: self.a_base + (m0 / mr) * self.a_panel_bytes,
-                panel_bytes: self.a_panel_bytes,
-                mn: m1 - m0,
-                fact: self.a_fact.clone(),
-            };
-            let b = PanelView { base: b_base, panel_bytes: self.b_panel_bytes, mn: n1 - n0, fact: self.b_fact.clone() };
             let int8 = matches!(self.precision, Precision::Int8 { .. });
             // SAFETY: [m0, m1) x [n0, n1) lies inside `out` ([cout, n] row-major), and each thread
             // writes a disjoint block of it.
             unsafe {
-                let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
-                let store = self.mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
-                let mut ops: TVec<FusedSpec> = tvec![FusedSpec::AddMatMul {
-                    a: AsInputValue::Borrowed(&a),
-                    b: AsInputValue::Borrowed(&b),
-                    packing: self.choice.packing
-                },];
-                // Float: bias and ReLU in the kernel. int8: the kernel stores i32 sums straight into
-                // the f32 output's memory; scale, bias and ReLU follow below, while the block is hot.
-                if !int8 {
-                    ops.push(FusedSpec::BinPerRow(TensorView::offsetting_unchecked(&self.bias, &[m0]), BinOp::Add));
-                    if self.relu {
-                        ops.push(FusedSpec::BinScalar(&self.zero, BinOp::Max));
+                match &self.matmul {
+                    Matmul::Tract { mmm, scratch, a_base, a_panel_bytes, a_fact, b_fact, .. } => {
+                        let a = PanelView {
+                            base: a_base + (m0 / mr) * a_panel_bytes,
+                            panel_bytes: *a_panel_bytes,
+                            mn: m1 - m0,
+                            fact: a_fact.clone(),
+                        };
+                        let b = PanelView {
+                            base: b_base,
+                            panel_bytes: self.b_panel_bytes,
+                            mn: n1 - n0,
+                            fact: b_fact.clone(),
+                        };
+                        let c = TensorView::offsetting_unchecked(&out, &[m0, n0]);
+                        let store = mmm.c_from_data_and_strides(4, n as isize, 1).wrap(&c);
+                        let mut ops: TVec<FusedSpec> = tvec![FusedSpec::AddMatMul {
+                            a: AsInputValue::Borrowed(&a),
+                            b: AsInputValue::Borrowed(&b),
+                            packing: self.choice.packing
+                        },];
+                        // Float: bias and ReLU in the kernel. int8: the kernel stores i32 sums
+                        // straight into the f32 output's memory; scale, bias and ReLU follow below,
+                        // while the block is hot.
+                        if !int8 {
+                            ops.push(FusedSpec::BinPerRow(
+                                TensorView::offsetting_unchecked(&self.bias, &[m0]),
+                                BinOp::Add,
+                            ));
+                            if self.relu {
+                                ops.push(FusedSpec::BinScalar(&self.zero, BinOp::Max));
+                            }
+                        }
+                        ops.push(FusedSpec::Store(store));
+                        let mut s = scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
+                        mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut **s, &ops)?;
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    Matmul::Maddubs { width, a } => {
+                        let c = (out.as_ptr_unchecked::<f32>() as *mut i32).add(m0 * n + n0);
+                        maddubs::matmul(*width, a, m0, m1, b_base as *const u8, self.b_panel_bytes, n1 - n0, c, n);
                     }
                 }
-                ops.push(FusedSpec::Store(store));
-                let mut s = self.scratch[ti].lock().unwrap_or_else(|p| p.into_inner());
-                self.mmm.run_with_scratch_space(m1 - m0, n1 - n0, &mut **s, &ops)?;
                 if int8 {
                     let base = out.as_ptr_unchecked::<f32>() as *mut f32;
                     let bias = self.bias.as_slice_unchecked::<f32>();

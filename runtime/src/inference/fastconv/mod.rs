@@ -15,8 +15,8 @@
 //! FMA, the same arithmetic as tract's); `Bf16` rounds weights and im2col values to bf16 (round to
 //! nearest even) and accumulates in f32 on AMX; `Int8` quantises weights per output channel and
 //! the input with the export's calibrated per-tensor scale (symmetric, [-127, 127]), accumulates
-//! exact i32 sums (AMX, AVX-512 VNNI, AVX-VNNI, or AVX2 widening to 16 bits: the same sums on
-//! every tier) and turns the i32 block into f32 with scale, bias and ReLU in one pass while it is
+//! exact i32 sums (AMX, AVX-512 VNNI, AVX-VNNI, or our VPMADDUBSW kernel at 512 or 256 bits: the
+//! same sums on every tier) and turns the i32 block into f32 with scale, bias and ReLU in one pass while it is
 //! in cache. tract stays the graph engine and loader:
 //! [`lower_convolutions`] is a model transform on its typed graph, and every convolution it cannot
 //! take (groups, dilation, asymmetric padding, another CPU) stays tract's.
@@ -24,7 +24,8 @@
 //! Files, one job each:
 //! - `rewrite`: the model transform that finds the convolutions we can take and replaces them
 //! - `packing`: input padding, im2col into the kernels' B panels, weight (A) packing
-//! - `table`: tract-linalg's kernels per path and ISA tier, best first
+//! - `table`: the kernels per path and ISA tier, best first (tract-linalg's, and ours)
+//! - `maddubs`: our int8 kernel for x86 CPUs without an 8-bit dot product
 //! - `avx512`, `avx2`: the SIMD of packing and requantisation at each vector width
 //! - `kernel`: one convolution's packed weights and its run, split over the team
 //! - `quant`: int8 quantisation (weights per channel, activations per tensor) and requantisation
@@ -36,6 +37,8 @@ mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 mod kernel;
+#[cfg(target_arch = "x86_64")]
+mod maddubs;
 mod op;
 mod packing;
 mod quant;
@@ -65,7 +68,7 @@ pub enum ConvPath {
     Fp32,
     /// Ours, bf16 inputs and weights with f32 accumulation on AMX.
     Bf16,
-    /// Ours, int8 (AMX, AVX-512 VNNI, AVX-VNNI or AVX2): per-output-channel symmetric weights, per-tensor symmetric activations
+    /// Ours, int8 (AMX, AVX-512 VNNI, AVX-VNNI, or VPMADDUBSW on AVX-512 BW / AVX2): per-output-channel symmetric weights, per-tensor symmetric activations
     /// with the scale calibrated at export (the manifest's int8 table). A convolution without a
     /// calibrated scale runs on bf16 (or fp32 where bf16 is not available).
     Int8,
@@ -121,11 +124,6 @@ impl ConvPath {
     /// path the CPU lacks).
     pub fn kernel(self) -> Option<&'static str> {
         table::choose(self).map(|k| k.name)
-    }
-
-    /// The path multiplies in 8 bits natively here (VNNI or AMX), not by widening to 16 bits.
-    pub fn native_int8() -> bool {
-        table::choose(ConvPath::Int8).is_some_and(|k| k.native_int8)
     }
 
     /// The float path an int8 model uses for its uncalibrated convolutions.

@@ -5,7 +5,7 @@
 use super::table::{BLayout, KernelChoice, Simd};
 use super::Geometry;
 
-use tract_linalg::mmm::{EagerPackedInput, MMMInputFormat, MMMInputValue, MatMatMul, PackedExoticFact};
+use tract_linalg::mmm::{EagerPackedInput, MMMInputFormat, MMMInputValue, PackedExoticFact};
 use tract_linalg::pack::PackedFormat;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -26,7 +26,7 @@ pub(super) fn pack_weights(
 /// the kernel's tile (`k_tile`), with zeros.
 pub(super) fn padded_k(choice: &KernelChoice, k: usize) -> usize {
     let block = match choice.b {
-        BLayout::F32 | BLayout::I8 => 1,
+        BLayout::F32 => 1,
         BLayout::Bf16K2 => 2,
         BLayout::I8K4 => 4,
     };
@@ -35,23 +35,24 @@ pub(super) fn padded_k(choice: &KernelChoice, k: usize) -> usize {
 }
 
 /// Bytes of one packed B panel (nr output columns over the full K) for `choice`'s kernel.
+/// `b_fmt` is tract's B packing, for tract's kernels.
 pub(super) fn b_panel_bytes(
     choice: &KernelChoice,
-    mmm: &dyn MatMatMul,
-    b_fmt: &dyn MMMInputFormat,
+    nr: usize,
+    b_fmt: Option<&dyn MMMInputFormat>,
     k: usize,
 ) -> TractResult<usize> {
     Ok(match choice.b {
         // tract's own panel length (with the record its kernels may read past K).
-        BLayout::F32 | BLayout::I8 => {
-            let pf = b_fmt.downcast_ref::<PackedFormat>().context("B packing is not a PackedFormat")?;
-            ensure!(pf.r == mmm.nr(), "B packing width");
-            pf.single_panel_len(k) * if choice.b == BLayout::F32 { 4 } else { 1 }
+        BLayout::F32 => {
+            let pf = b_fmt.and_then(|f| f.downcast_ref::<PackedFormat>()).context("B packing is not a PackedFormat")?;
+            ensure!(pf.r == nr, "B packing width");
+            pf.single_panel_len(k) * 4
         }
         // The AMX kernels read whole K tiles of B while their packers pad K only to 2 or 4: the
         // panel holds the tile's zeros so that the last tile never reads the next panel.
-        BLayout::Bf16K2 => padded_k(choice, k) * mmm.nr() * 2,
-        BLayout::I8K4 => padded_k(choice, k) * mmm.nr(),
+        BLayout::Bf16K2 => padded_k(choice, k) * nr * 2,
+        BLayout::I8K4 => padded_k(choice, k) * nr,
     })
 }
 
@@ -138,7 +139,6 @@ pub(super) unsafe fn pack_panel(choice: &KernelChoice, nr: usize, x: &Im2col, in
             (BLayout::Bf16K2, Simd::Avx512) => avx512::pack_bf16_k2(x, pi, kp, dst),
             (BLayout::I8K4, Simd::Avx512) => avx512::pack_i8_k4(x, pi, kp, inv_scale, dst),
             (BLayout::I8K4, Simd::Avx2) => avx2::pack_i8_k4(x, pi, kp, inv_scale, dst),
-            (BLayout::I8, Simd::Avx2) => avx2::pack_i8(x, pi, inv_scale, dst),
             (b, s) => unreachable!("no {s:?} packing for {b:?}: the kernel table names only written ones"),
         }
     }

@@ -6,6 +6,8 @@
 
 use std::sync::OnceLock;
 
+#[cfg(target_arch = "x86_64")]
+use super::maddubs::Width;
 use super::ConvPath;
 use crate::inference::isa;
 
@@ -18,8 +20,6 @@ pub(super) enum BLayout {
     Bf16K2,
     /// int8, per block of 4 k each column's 4 bytes (`PackedI8K4(nr)`).
     I8K4,
-    /// int8, for each k the panel's `nr` bytes (`PackedFormat` i8).
-    I8,
 }
 
 /// The vector width our packing and requantisation use beside the kernel.
@@ -31,25 +31,39 @@ pub(super) enum Simd {
     Avx2,
 }
 
+/// Whose matrix kernel an entry is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Engine {
+    /// tract-linalg's, found by name.
+    Tract,
+    /// Ours (`maddubs`), for int8 where the CPU has no 8-bit dot product.
+    #[cfg(target_arch = "x86_64")]
+    Maddubs(Width),
+}
+
 /// One kernel of the table.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) struct KernelChoice {
-    /// tract-linalg's name of the kernel.
+    /// The kernel's name (tract-linalg's, or ours: `ppgeo_...`).
     pub name: &'static str,
-    /// Which of the kernel's packings (its `packings()` index) it runs with.
+    pub engine: Engine,
+    /// Which of the kernel's packings (its `packings()` index) it runs with (tract's only).
     pub packing: usize,
     pub b: BLayout,
     pub simd: Simd,
     /// B panels hold K padded to a multiple of this, with zeros (the AMX tiles read 64 int8 or
     /// 32 bf16 values of K at once; the other kernels take their packer's own padding: 1).
     pub k_tile: usize,
-    /// The kernel multiplies 8-bit values natively (VNNI, AMX). tract's AVX2 int8 kernel widens
-    /// to 16 bits and is slower than the fp32 FMA kernel: "auto" does not pick int8 on it.
-    pub native_int8: bool,
 }
 
 const fn entry(name: &'static str, packing: usize, b: BLayout, simd: Simd, k_tile: usize) -> KernelChoice {
-    KernelChoice { name, packing, b, simd, k_tile, native_int8: true }
+    KernelChoice { name, engine: Engine::Tract, packing, b, simd, k_tile }
+}
+
+/// Our VPMADDUBSW kernel at `width`, on the packer's K4 panels of that width.
+#[cfg(target_arch = "x86_64")]
+const fn maddubs(name: &'static str, width: Width, simd: Simd) -> KernelChoice {
+    KernelChoice { name, engine: Engine::Maddubs(width), packing: 0, b: BLayout::I8K4, simd, k_tile: 1 }
 }
 
 /// The kernels of `path`, best first, each with the ISA query that allows it.
@@ -71,7 +85,10 @@ fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
             (dual_fma, entry("avx512vnni_mmm_i32_16x16", 1, I8K4, Avx512, 1)),
             (isa::avx512_vnni, entry("avx512vnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
             (isa::avx_vnni, entry("avxvnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
-            (isa::avx2, KernelChoice { native_int8: false, ..entry("avx2_mmm_i32_8x8", 1, I8, Avx2, 1) }),
+            // No 8-bit dot product: ours, on VPMADDUBSW (tract's AVX2 int8 kernel widens to 16
+            // bits and is slower than its fp32 one).
+            (isa::avx512, maddubs("ppgeo_maddubs_i32_8x16", Width::Avx512, Avx512)),
+            (isa::avx2, maddubs("ppgeo_maddubs_i32_8x8", Width::Avx2, Avx2)),
         ],
     }
 }
@@ -87,8 +104,7 @@ fn candidates(_: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
 /// the process runs: the table is read once.
 pub(super) fn choose(path: ConvPath) -> Option<KernelChoice> {
     static CHOSEN: OnceLock<Vec<(ConvPath, Option<KernelChoice>)>> = OnceLock::new();
-    let first =
-        |p| candidates(p).into_iter().find(|(allowed, k)| allowed() && kernel(k.name).is_some()).map(|(_, k)| k);
+    let first = |p| candidates(p).into_iter().find(|(allowed, k)| allowed() && runnable(k)).map(|(_, k)| k);
     let chosen = CHOSEN.get_or_init(|| {
         [ConvPath::Tract, ConvPath::Fp32, ConvPath::Bf16, ConvPath::Int8].into_iter().map(|p| (p, first(p))).collect()
     });
@@ -99,7 +115,21 @@ pub(super) fn choose(path: ConvPath) -> Option<KernelChoice> {
 /// compare the tiers in one process).
 #[cfg(test)]
 pub(super) fn all_runnable(path: ConvPath) -> Vec<KernelChoice> {
-    candidates(path).into_iter().map(|(_, k)| k).filter(|k| kernel(k.name).is_some()).collect()
+    candidates(path).into_iter().map(|(_, k)| k).filter(runnable).collect()
+}
+
+/// This CPU runs the kernel (whatever the cap): tract-linalg has it and its runtime probe passes,
+/// or it is ours and the CPU has its ISA.
+fn runnable(k: &KernelChoice) -> bool {
+    match k.engine {
+        Engine::Tract => kernel(k.name).is_some(),
+        #[cfg(target_arch = "x86_64")]
+        Engine::Maddubs(Width::Avx2) => std::arch::is_x86_feature_detected!("avx2"),
+        #[cfg(target_arch = "x86_64")]
+        Engine::Maddubs(Width::Avx512) => {
+            std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw")
+        }
+    }
 }
 
 /// tract-linalg's kernel of that name, if it was built in and this CPU runs it.
@@ -147,15 +177,22 @@ mod tests {
                 "avx512vnni"
             } else if cap >= Tier::AvxVnni && has("avxvnni") {
                 "avxvnni"
+            } else if cap >= Tier::Avx512 && has("avx512") {
+                "ppgeo_maddubs_i32_8x16"
             } else if has("avx2") {
-                "avx2"
+                "ppgeo_maddubs_i32_8x8"
             } else {
                 "none"
             };
-            let prefix = int8.map(|n| n.split("_mmm").next().unwrap().replace("avx512amx", "amx"));
+            let prefix = int8.map(|n| {
+                if n.starts_with("ppgeo_") {
+                    n.to_string()
+                } else {
+                    n.split("_mmm").next().unwrap().replace("avx512amx", "amx")
+                }
+            });
             assert_eq!(prefix.as_deref().unwrap_or("none"), int8_tier);
             assert_eq!(choose(ConvPath::Bf16).is_some(), isa::amx_bf16());
-            assert_eq!(ConvPath::native_int8(), !matches!(int8_tier, "avx2" | "none"));
         }
     }
 

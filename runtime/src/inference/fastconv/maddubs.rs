@@ -1,0 +1,250 @@
+//! Our int8 matrix kernel for x86 CPUs without an 8-bit dot product (AVX2, or AVX-512 without
+//! VNNI: AMD Zen 2/3, Intel Skylake): VPMADDUBSW (u8 x s8 pairs to i16) then VPMADDWD by ones
+//! (i16 pairs to i32) stand in for VNNI's VPDPBUSD, over the same K4 layouts.
+//!
+//! Why it is exact: activations and weights are both in [-127, 127]. An activation block with no
+//! negative byte (every convolution fed by a ReLU) is the u8 operand as it is; otherwise the
+//! activation's sign moves onto the weight (|b| x sign(b)·a, the `SIGNED` variant, one more op).
+//! Either way a pair sums to at most 2 x 127 x 127 = 32258 < 2^15: VPMADDUBSW never saturates,
+//! and the i32 sums are the ones every other int8 kernel computes, bit for bit.
+//!
+//! Layout: the vector lanes are output columns. B is the packer's K4 panel (per block of 4 k,
+//! each column's 4 bytes: 8 columns in a ymm, 16 in a zmm); A is packed here in panels of
+//! [`MR`] rows (per block of 4 k, each row's 4 bytes, broadcast one row at a time). A tile's row
+//! of accumulators is then a run of consecutive columns of one output channel, stored as is.
+
+use std::arch::x86_64::*;
+
+/// Output channels per A panel (accumulator registers per tile).
+pub(super) const MR: usize = 8;
+
+/// The A panels: weights [cout, k] as int8, rows padded to a multiple of [`MR`] and K to `kp` (a
+/// multiple of 4) with zeros. Panel p holds rows p*MR.. ; its bytes are [kb][row][4].
+pub(super) struct PackedA {
+    bytes: Vec<i32>,
+    kp: usize,
+}
+
+impl PackedA {
+    pub(super) fn new(q: &[i8], cout: usize, k: usize, kp: usize) -> Self {
+        debug_assert!(kp.is_multiple_of(4) && kp >= k && q.len() == cout * k);
+        let panels = cout.div_ceil(MR);
+        let mut bytes = vec![0i32; panels * MR * kp / 4];
+        for (o, row) in q.chunks_exact(k).enumerate() {
+            let (p, r) = (o / MR, o % MR);
+            for kb in 0..kp / 4 {
+                let mut d = [0u8; 4];
+                for (i, byte) in d.iter_mut().enumerate() {
+                    *byte = row.get(4 * kb + i).map_or(0, |&v| v as u8);
+                }
+                bytes[(p * kp / 4 + kb) * MR + r] = i32::from_le_bytes(d);
+            }
+        }
+        PackedA { bytes, kp }
+    }
+
+    /// Panel `p`'s first dword.
+    fn panel(&self, p: usize) -> *const i32 {
+        self.bytes[p * MR * self.kp / 4..].as_ptr()
+    }
+}
+
+/// Which register width the kernel runs at (the packer's B panel width follows).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Width {
+    /// ymm, 8 columns per B panel.
+    Avx2,
+    /// zmm, 16 columns per B panel (AVX-512 BW).
+    Avx512,
+}
+
+impl Width {
+    pub(super) fn nr(self) -> usize {
+        match self {
+            Width::Avx2 => 8,
+            Width::Avx512 => 16,
+        }
+    }
+}
+
+/// The i32 sums of rows [m0, m1) (m0 a multiple of MR) of A times the B panels at `b` (each
+/// `b_panel_bytes` apart, `kp` deep) for output columns [0, cols), stored into `c` (row stride
+/// `ldc` i32, column 0 at `c`, row m0 first).
+///
+/// # Safety
+/// `b` holds ceil(cols / nr) panels, `c` has the rows and columns written, and the CPU has the
+/// width's ISA (AVX2, or AVX-512 F/BW).
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn matmul(
+    width: Width,
+    a: &PackedA,
+    m0: usize,
+    m1: usize,
+    b: *const u8,
+    b_panel_bytes: usize,
+    cols: usize,
+    c: *mut i32,
+    ldc: usize,
+) {
+    debug_assert!(m0.is_multiple_of(MR));
+    let nr = width.nr();
+    for p in m0 / MR..m1.div_ceil(MR) {
+        let rows = (m1 - p * MR).min(MR);
+        let a_panel = a.panel(p);
+        let c_rows = c.add((p * MR - m0) * ldc);
+        for j in 0..cols.div_ceil(nr) {
+            let bp = b.add(j * b_panel_bytes);
+            let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
+            match width {
+                Width::Avx2 if has_negative_avx2(bp, a.kp * 8) => {
+                    tile_avx2::<true>(a_panel, bp, a.kp, cp, ldc, rows, n)
+                }
+                Width::Avx2 => tile_avx2::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                Width::Avx512 if has_negative_avx512(bp, a.kp * 16) => {
+                    tile_avx512::<true>(a_panel, bp, a.kp, cp, ldc, rows, n)
+                }
+                Width::Avx512 => tile_avx512::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+            }
+        }
+    }
+}
+
+/// Whether any of the `len` bytes at `p` (a multiple of 32) is negative.
+#[target_feature(enable = "avx2")]
+unsafe fn has_negative_avx2(p: *const u8, len: usize) -> bool {
+    let mut any = _mm256_setzero_si256();
+    for i in (0..len).step_by(32) {
+        any = _mm256_or_si256(any, _mm256_loadu_si256(p.add(i) as *const __m256i));
+    }
+    _mm256_movemask_epi8(any) != 0
+}
+
+/// Whether any of the `len` bytes at `p` (a multiple of 64) is negative.
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn has_negative_avx512(p: *const u8, len: usize) -> bool {
+    let mut any = _mm512_setzero_si512();
+    for i in (0..len).step_by(64) {
+        any = _mm512_or_si512(any, _mm512_loadu_si512(p.add(i) as *const _));
+    }
+    _mm512_movepi8_mask(any) != 0
+}
+
+/// Lanes 0..n all ones, the others zero.
+#[inline(always)]
+unsafe fn lanes8(n: usize) -> __m256i {
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+}
+
+/// One tile: MR rows x 8 columns, `kp` deep; stores `rows` x `cols` of it.
+#[target_feature(enable = "avx2")]
+unsafe fn tile_avx2<const SIGNED: bool>(
+    a: *const i32,
+    b: *const u8,
+    kp: usize,
+    c: *mut i32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+) {
+    let ones = _mm256_set1_epi16(1);
+    let mut acc = [_mm256_setzero_si256(); MR];
+    for kb in 0..kp / 4 {
+        let bv = _mm256_loadu_si256(b.add(kb * 32) as *const __m256i);
+        let ub = if SIGNED { _mm256_abs_epi8(bv) } else { bv };
+        let ak = a.add(kb * MR);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let av = _mm256_set1_epi32(*ak.add(r));
+            let sv = if SIGNED { _mm256_sign_epi8(av, bv) } else { av };
+            *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(_mm256_maddubs_epi16(ub, sv), ones));
+        }
+    }
+    let mask = lanes8(cols);
+    for (r, acc) in acc.iter().enumerate().take(rows) {
+        _mm256_maskstore_epi32(c.add(r * ldc), mask, *acc);
+    }
+}
+
+/// One tile: MR rows x 16 columns, `kp` deep; stores `rows` x `cols` of it.
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn tile_avx512<const SIGNED: bool>(
+    a: *const i32,
+    b: *const u8,
+    kp: usize,
+    c: *mut i32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+) {
+    let (ones, zero) = (_mm512_set1_epi16(1), _mm512_setzero_si512());
+    let mut acc = [_mm512_setzero_si512(); MR];
+    for kb in 0..kp / 4 {
+        let bv = _mm512_loadu_si512(b.add(kb * 64) as *const _);
+        // AVX-512 has no VPSIGNB: negate the weight bytes under the activations' sign mask.
+        let (ub, neg) = if SIGNED { (_mm512_abs_epi8(bv), _mm512_movepi8_mask(bv)) } else { (bv, 0) };
+        let ak = a.add(kb * MR);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let av = _mm512_set1_epi32(*ak.add(r));
+            let sv = if SIGNED { _mm512_mask_sub_epi8(av, neg, zero, av) } else { av };
+            *acc = _mm512_add_epi32(*acc, _mm512_madd_epi16(_mm512_maddubs_epi16(ub, sv), ones));
+        }
+    }
+    let mask = if cols >= 16 { 0xFFFF } else { ((1u32 << cols) - 1) as u16 };
+    for (r, acc) in acc.iter().enumerate().take(rows) {
+        _mm512_mask_storeu_epi32(c.add(r * ldc), mask, *acc);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against plain i32 arithmetic, at the extremes (-127 x -127 in every pair, where a
+    /// saturating i16 would show) and with mixed signs, odd K and partial tiles, at each width.
+    #[test]
+    fn tiles_sum_int8_products_exactly() {
+        let widths: Vec<Width> =
+            [(Width::Avx2, crate::inference::isa::avx2()), (Width::Avx512, crate::inference::isa::avx512())]
+                .into_iter()
+                .filter_map(|(w, has)| {
+                    if !has {
+                        eprintln!("SKIPPED: maddubs int8 kernel at {w:?}: this CPU (within PPGEO_ISA) lacks it");
+                    }
+                    has.then_some(w)
+                })
+                .collect();
+        let (cout, k, cols): (usize, usize, usize) = (19, 37, 21);
+        let kp = k.div_ceil(4) * 4;
+        let mut s = 7u64;
+        let mut next = |lo: i32| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (lo + ((s >> 33) % (128 - lo) as u64) as i32) as i8
+        };
+        for (case, lo) in [("extremes", 127), ("non-negative", 0), ("mixed", -127)] {
+            let pick = |next: &mut dyn FnMut(i32) -> i8| if lo == 127 { -127 } else { next(lo) };
+            let a: Vec<i8> = (0..cout * k).map(|_| if lo == 127 { -127 } else { next(-127) }).collect();
+            let bm: Vec<i8> = (0..k * cols).map(|_| pick(&mut next)).collect(); // [k][col]
+            let want: Vec<i32> = (0..cout * cols)
+                .map(|i| (0..k).map(|kk| a[i / cols * k + kk] as i32 * bm[kk * cols + i % cols] as i32).sum())
+                .collect();
+            let packed = PackedA::new(&a, cout, k, kp);
+            for &width in &widths {
+                let nr = width.nr();
+                let panels = cols.div_ceil(nr);
+                let mut b = vec![0u8; panels * kp * nr];
+                for j in 0..cols {
+                    for kk in 0..k {
+                        b[(j / nr) * kp * nr + (kk / 4) * nr * 4 + (j % nr) * 4 + kk % 4] = bm[kk * cols + j] as u8;
+                    }
+                }
+                // Rows split as two threads would: [0, 8) and [8, cout).
+                let mut c = vec![i32::MIN; cout * cols];
+                for (m0, m1) in [(0, 8), (8, cout)] {
+                    unsafe {
+                        matmul(width, &packed, m0, m1, b.as_ptr(), kp * nr, cols, c.as_mut_ptr().add(m0 * cols), cols)
+                    };
+                }
+                assert_eq!(c, want, "{case} at {width:?}");
+            }
+        }
+    }
+}
