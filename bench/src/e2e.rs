@@ -87,6 +87,10 @@ pub struct Soak {
     pub ticks: u64,
     pub overruns: u64,
     pub overrun_ticks: u64,
+    /// Of the overrun ticks, those whose own run took longer than the period (the tick cannot
+    /// fit), and those that fit but started late (the host woke the loop late: a stall).
+    pub overruns_tick_too_long: u64,
+    pub overruns_woke_late: u64,
     pub max_lateness_ms: f64,
     pub max_tick_ms: f64,
     pub frame_drops: u64,
@@ -122,12 +126,15 @@ pub fn soak(live: &Live, period_ms: f64, soak_secs: u64) -> Soak {
     let delta = |k: &str| counter(end, k).saturating_sub(counter(base, k));
     let max_of = |k: &str| in_soak.iter().filter_map(|h| h["latency"][k].as_f64()).fold(f64::NAN, f64::max);
     let warm_up = (0.2 * soak_secs as f64).min(10.0);
+    let (too_long, woke_late) = attribute_overruns(&in_soak, period_ms);
     Soak {
         secs: soak_secs as f64,
         period_ms,
         ticks,
         overruns: delta("overruns"),
-        overrun_ticks: in_soak.iter().filter(|h| h["reason"] == "deadline_overrun").count() as u64,
+        overrun_ticks: too_long + woke_late,
+        overruns_tick_too_long: too_long,
+        overruns_woke_late: woke_late,
         max_lateness_ms: max_of("lateness_ms"),
         max_tick_ms: max_of("tick_ms"),
         frame_drops: delta("frame_drops"),
@@ -139,6 +146,22 @@ pub fn soak(live: &Live, period_ms: f64, soak_secs: u64) -> Soak {
         rss_end: live.rss.last().copied(),
         exit: live.exit.clone(),
     }
+}
+
+/// The ticks with reason deadline_overrun, split by cause: (the tick's own run was longer than
+/// the period, it fit but started late). The daemon flags a tick whose end passed the next slot,
+/// so a late wake-up with a short tick is the host's stall, not the networks'.
+fn attribute_overruns(health: &[&Value], period_ms: f64) -> (u64, u64) {
+    let overran = health.iter().filter(|h| h["reason"] == "deadline_overrun");
+    let (mut too_long, mut woke_late) = (0, 0);
+    for h in overran {
+        if h["latency"]["tick_ms"].as_f64().is_some_and(|t| t > period_ms) {
+            too_long += 1;
+        } else {
+            woke_late += 1;
+        }
+    }
+    (too_long, woke_late)
 }
 
 pub fn soak_table(s: &Soak) -> Table {
@@ -153,6 +176,10 @@ pub fn soak_table(s: &Soak) -> Table {
         ["ticks".into(), s.ticks.to_string()],
         ["deadline misses (counters.overruns)".into(), s.overruns.to_string()],
         ["ticks with reason deadline_overrun".into(), s.overrun_ticks.to_string()],
+        [
+            "... of which the tick ran longer than the period / started late (host stall)".into(),
+            format!("{} / {}", s.overruns_tick_too_long, s.overruns_woke_late),
+        ],
         ["max wake-up lateness (latency.lateness_ms)".into(), format!("{:.2} ms", s.max_lateness_ms)],
         [
             "max tick_ms vs period".into(),
@@ -182,7 +209,8 @@ pub fn soak_table(s: &Soak) -> Table {
 pub fn soak_json(s: &Soak, live: &Live) -> Value {
     let rss = |r: &Rss| json!({"t_s": r.t_s, "vm_rss_kib": r.vm, "rss_anon_kib": r.anon, "rss_shmem_kib": r.shmem});
     json!({"secs": s.secs, "period_ms": s.period_ms, "ticks": s.ticks, "overruns": s.overruns,
-        "overrun_ticks": s.overrun_ticks, "deadline_misses": s.deadline_misses(), "max_lateness_ms": s.max_lateness_ms,
+        "overrun_ticks": s.overrun_ticks, "overruns_tick_too_long": s.overruns_tick_too_long,
+        "overruns_woke_late": s.overruns_woke_late, "deadline_misses": s.deadline_misses(), "max_lateness_ms": s.max_lateness_ms,
         "max_tick_ms": s.max_tick_ms, "frame_drops": s.frame_drops, "frames_superseded": s.superseded,
         "failsafe_ticks": s.failsafe_ticks, "health_missing": s.health_missing, "controls_missing": s.controls_missing,
         "rss_start": s.rss_start.as_ref().map(rss), "rss_end": s.rss_end.as_ref().map(rss),
@@ -225,4 +253,23 @@ pub fn tick_latency(live: &Live, period_ms: f64) -> String {
             svg::Mark::HLine { label: "period", color: "#2ca02c", y: period_ms },
         ],
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overruns_are_attributed_to_the_tick_or_to_a_late_wake_up() {
+        let h = |reason: &str, tick_ms: f64, lateness_ms: f64| json!({"reason": reason, "latency": {"tick_ms": tick_ms, "lateness_ms": lateness_ms}});
+        let ticks = [
+            h("none", 40.0, 0.1),              // fits
+            h("deadline_overrun", 61.0, 0.2),  // the tick alone is past a 50 ms period
+            h("deadline_overrun", 30.0, 35.0), // 30 ms fits, but it woke 35 ms late
+            h("deadline_overrun", 50.0, 9.0),  // exactly the period: fits, the lateness made it miss
+        ];
+        let refs: Vec<&Value> = ticks.iter().collect();
+        assert_eq!(attribute_overruns(&refs, 50.0), (1, 2));
+        assert_eq!(attribute_overruns(&refs[..1], 50.0), (0, 0));
+    }
 }

@@ -8,10 +8,16 @@ use ppgeo_tests::*;
 
 const SEC: Duration = Duration::from_secs(1);
 
+/// The daemon's rate in these tests: a policy tick fits its period with room to spare on every
+/// CPU the suite runs on (about 170 ms int8 on a 2-core Skylake-SP without VNNI), so an overrun
+/// here is a fault of what is tested, not of the CPU.
+const RATE_HZ: f64 = 2.5;
+
 #[test]
 fn ready_once_when_warm_watchdog_every_tick_and_none_while_stalled() {
     let _g = serial();
-    let env = TestEnv::new("notify", 17481, &[("rate_hz", "5.0"), ("lane_every", "5"), ("max_frame_age_ms", "1000")]);
+    let rate = RATE_HZ.to_string();
+    let env = TestEnv::new("notify", 17481, &[("rate_hz", &rate), ("lane_every", "5"), ("max_frame_age_ms", "1000")]);
     let frames = env.frame_dir();
     let notify = NotifySocket::bind(env.dir.join("notify.sock"));
     let listener = env.listener();
@@ -22,8 +28,9 @@ fn ready_once_when_warm_watchdog_every_tick_and_none_while_stalled() {
         env.spawn("camera", &["camera", "--frames", frames.to_str().unwrap(), "--rate", "10", "--speed", "5"]);
     notify.wait_for("READY=1", 60 * SEC);
     let ready_at = notify.with_line("READY=1")[0].0;
-    // The watchdog timeout follows the rate: 10 periods of 200 ms, at least 1 s.
-    assert_eq!(notify.values("WATCHDOG_USEC"), vec!["2000000".to_string()], "{}", daemon.log_text());
+    // The watchdog timeout follows the rate: 10 periods, at least 1 s.
+    let want_usec = (10.0 * 1e6 / RATE_HZ).round().max(1e6) as u64;
+    assert_eq!(notify.values("WATCHDOG_USEC"), vec![want_usec.to_string()], "{}", daemon.log_text());
     listener.wait_for("10 policy controls", 30 * SEC, |m| m.iter().filter(|(_, v)| is_policy_control(v)).count() >= 10);
 
     // READY comes before the first tick's outputs, once; the networks were warm by then, so no
@@ -42,14 +49,15 @@ fn ready_once_when_warm_watchdog_every_tick_and_none_while_stalled() {
         notify.values("STATUS")
     );
 
-    // WATCHDOG after every tick: as many pings as ticks over 3 s at 5 Hz.
+    // WATCHDOG after every tick: as many pings as ticks over 4 s (10 at 2.5 Hz).
     let count =
         |from: u64, to: u64| notify.with_line("WATCHDOG=1").iter().filter(|(t, _)| (from..to).contains(t)).count();
     let t0 = ppgeo_runtime::clock::monotonic_ns();
-    std::thread::sleep(3 * SEC);
+    std::thread::sleep(4 * SEC);
     let t1 = ppgeo_runtime::clock::monotonic_ns();
     let pings = count(t0, t1);
-    assert!((13..=17).contains(&pings), "{pings} WATCHDOG pings in 3 s at 5 Hz");
+    let expected = 4.0 * RATE_HZ;
+    assert!((pings as f64 - expected).abs() <= 2.0, "{pings} WATCHDOG pings in 4 s at {RATE_HZ} Hz");
     let ticks = listener
         .of_type("health")
         .into_iter()
@@ -64,7 +72,7 @@ fn ready_once_when_warm_watchdog_every_tick_and_none_while_stalled() {
     let resumed = ppgeo_runtime::clock::monotonic_ns();
     daemon.signal(libc::SIGCONT);
     assert_eq!(count(stopped + 50_000_000, resumed), 0, "WATCHDOG while the loop was stopped");
-    std::thread::sleep(SEC);
+    std::thread::sleep(2 * SEC);
     assert!(count(resumed, ppgeo_runtime::clock::monotonic_ns()) >= 2, "no WATCHDOG after SIGCONT");
 
     daemon.signal(libc::SIGTERM);
@@ -117,11 +125,12 @@ fn sighup_swaps_models_at_one_tick_boundary_and_refuses_a_corrupted_release() {
     let _ = std::fs::remove_dir_all(&vehicle);
     std::fs::create_dir_all(&vehicle).unwrap();
     let link = vehicle.join("models");
+    let rate = RATE_HZ.to_string();
     let env = TestEnv::new(
         "reload",
         17482,
         &[
-            ("rate_hz", "4.0"),
+            ("rate_hz", &rate),
             ("lane_every", "5"),
             ("max_frame_age_ms", "1000"),
             ("dir", &format!("{:?}", link.display().to_string())),
@@ -145,16 +154,25 @@ fn sighup_swaps_models_at_one_tick_boundary_and_refuses_a_corrupted_release() {
 
     let (health, controls) = ticks(&listener);
     let t: Vec<u64> = health.iter().map(|h| h["tick"].as_u64().unwrap()).collect();
-    assert!(t.windows(2).all(|w| w[1] == w[0] + 1), "a tick is missing or repeated: {t:?}");
+    assert!(t.windows(2).all(|w| w[1] > w[0]), "a tick is repeated: {t:?}");
+    // The outputs are published with congestion control Drop (the loop never waits for the
+    // transport): on a loaded 2-core machine a message can be dropped on loopback. A lost
+    // message is not a lost tick; the swap itself must be seen whole (checked below).
+    let lost: Vec<u64> = t.windows(2).flat_map(|w| w[0] + 1..w[1]).collect();
+    if !lost.is_empty() {
+        eprintln!("health messages not received (dropped by the transport): ticks {lost:?}");
+    }
+    assert!(lost.len() <= 2, "ticks missing at the listener: {lost:?} of {t:?}");
     // A, then the reload (failsafe, still naming A), then B from one tick on, never back.
     let first_b = health.iter().position(|h| h["models"] == id_b.as_str()).unwrap();
     assert!(health[..first_b].iter().all(|h| h["models"] == id_a.as_str()));
     assert!(health[first_b..].iter().all(|h| h["models"] == id_b.as_str()));
     let reloading: Vec<_> = health.iter().filter(|h| h["reason"] == "models_reloading").collect();
     assert!(!reloading.is_empty(), "no tick reported the reload");
-    eprintln!("reload: {} failsafe ticks at 4 Hz ({:.2} s)", reloading.len(), reloading.len() as f64 / 4.0);
+    eprintln!("reload: {} failsafe ticks at {RATE_HZ} Hz ({:.2} s)", reloading.len(), reloading.len() as f64 / RATE_HZ);
     assert!(reloading.iter().all(|h| h["state"] == "FAILSAFE" && h["models"] == id_a.as_str()));
     assert_eq!(health[first_b - 1]["reason"], "models_reloading", "B starts right after the reload's last tick");
+    assert_eq!(t[first_b - 1] + 1, t[first_b], "the tick before B's first was not received");
     // Each tick's control comes from the release its health names: B's throttle and brake are
     // exactly half A's (its CILRS output is scaled by 0.5) on the same frame.
     let policy = |id: &str| -> Vec<&serde_json::Value> {
