@@ -95,38 +95,27 @@ pub(super) unsafe fn matmul(
         for j in 0..cols.div_ceil(nr) {
             let bp = b.add(j * b_panel_bytes);
             let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
-            match width {
-                Width::Avx2 if has_negative_avx2(bp, a.kp * 8) => {
-                    tile_avx2::<true>(a_panel, bp, a.kp, cp, ldc, rows, n)
-                }
-                Width::Avx2 => tile_avx2::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
-                Width::Avx512 if has_negative_avx512(bp, a.kp * 16) => {
-                    tile_avx512::<true>(a_panel, bp, a.kp, cp, ldc, rows, n)
-                }
-                Width::Avx512 => tile_avx512::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+            let signed = has_negative(bp, a.kp * nr);
+            match (width, signed) {
+                (Width::Avx2, true) => tile_avx2::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                (Width::Avx2, false) => tile_avx2::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                (Width::Avx512, true) => tile_avx512::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                (Width::Avx512, false) => tile_avx512::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
             }
         }
     }
 }
 
-/// Whether any of the `len` bytes at `p` (a multiple of 32) is negative.
+/// Whether any of the `len` bytes at `p` (a multiple of 32) is negative: the sign check of a B
+/// panel at either width (every CPU with AVX-512 BW has AVX2, and the check is a small part of a
+/// tile's time).
 #[target_feature(enable = "avx2")]
-unsafe fn has_negative_avx2(p: *const u8, len: usize) -> bool {
+unsafe fn has_negative(p: *const u8, len: usize) -> bool {
     let mut any = _mm256_setzero_si256();
     for i in (0..len).step_by(32) {
         any = _mm256_or_si256(any, _mm256_loadu_si256(p.add(i) as *const __m256i));
     }
     _mm256_movemask_epi8(any) != 0
-}
-
-/// Whether any of the `len` bytes at `p` (a multiple of 64) is negative.
-#[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn has_negative_avx512(p: *const u8, len: usize) -> bool {
-    let mut any = _mm512_setzero_si512();
-    for i in (0..len).step_by(64) {
-        any = _mm512_or_si512(any, _mm512_loadu_si512(p.add(i) as *const _));
-    }
-    _mm512_movepi8_mask(any) != 0
 }
 
 /// Lanes 0..n all ones, the others zero.
