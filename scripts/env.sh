@@ -27,7 +27,7 @@ log() { echo "[ppgeo-rt] $*" >&2; }
 setup_python() {
     local stamp="$PPGEO_VENV/.requirements.sha256"
     local want
-    want="$(cat "$REPO/requirements.txt" "$REPO/export/pyproject.toml" | sha256sum | cut -d' ' -f1)"
+    want="$(cat "$REPO/requirements.txt" "$REPO/export/pyproject.toml" "$REPO/train/pyproject.toml" | sha256sum | cut -d' ' -f1)"
     if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then return; fi
     log "creating the Python environment in $PPGEO_VENV (first run downloads torch: several minutes)"
     python3 -m venv "$PPGEO_VENV"

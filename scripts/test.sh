@@ -48,9 +48,9 @@ bash scripts/package.sh --install-test
 log "Bench, short mode: per network vs onnxruntime, end to end, 60 s soak (fails on a deadline miss or memory growth)"
 "$PPGEO_BENCH" --models "$PPGEO_TEST_MODELS" --ppgeo "$PPGEO" --short --check --accuracy-frames "$PPGEO_TEST_DASHCAM" \
     --out "$REPO/target-models/bench-report"
-log "Python tests (export; Python peers, security and calibration against the daemon)"
+log "Python tests (export; training; Python peers, security and calibration against the daemon)"
 export PPGEO_BIN="$PPGEO"
-"$PY" -m pytest -q export/tests tests/python
+"$PY" -m pytest -q export/tests train/tests tests/python
 log "Closed loop in MetaDrive, headless (the simulator's own environment): the daemon drives, lockstep"
 if setup_sim; then
     PPGEO_TORCH_PYTHON="$PY" "$SIM_PY" -m pytest -q sim/tests

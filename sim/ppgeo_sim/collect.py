@@ -14,7 +14,8 @@ Layout, per episode `episode_<seed>/`:
                       it was perturbed, and the pose (x, y metres, heading rad, MetaDrive's map
                       frame), route completion
 and `camera.json` (the camera's true intrinsics at both sizes, and the step interval) and
-`index.json` (episodes, outcomes, frames, timing) at the top.
+`index.json` (episodes, outcomes, frames, timing) at the top, rewritten after every episode
+(a collection run again into the same folder skips the seeds it holds).
 """
 import json
 import math
@@ -51,6 +52,19 @@ def collect(world, seeds, out: str, noise_prob: float = 0.05, noise_steps: int =
     os.makedirs(out, exist_ok=True)
     index = {"episodes": [], "noise": {"prob": noise_prob, "steps": noise_steps, "std": noise_std}}
     t_start, cpu_s, frames = time.monotonic(), 0.0, 0
+    index_path = os.path.join(out, "index.json")
+    if os.path.isfile(index_path):  # resume: keep the episodes an earlier run finished
+        with open(index_path) as f:
+            done = json.load(f)
+        if done.get("noise") != index["noise"]:
+            raise ValueError(f"{out} holds episodes collected with other noise settings ({done.get('noise')}); "
+                             f"give another --out")
+        index["episodes"] = done["episodes"]
+        frames, cpu_s = done.get("frames", 0), done.get("cpu_s", 0.0)
+        finished = {e["seed"] for e in index["episodes"]}
+        if finished & set(seeds):
+            log(f"collect: resuming {out}: seeds {sorted(finished & set(seeds))} are done")
+        seeds = [s for s in seeds if s not in finished]
     for n, seed in enumerate(seeds):
         ep_dir = os.path.join(out, f"episode_{seed}")
         for sub in ("native", "ppgeo"):
@@ -91,8 +105,10 @@ def collect(world, seeds, out: str, noise_prob: float = 0.05, noise_steps: int =
                                   "perturbed": sum(r["perturbed"] for r in rows)})
         log(f"collect seed {seed}: {outcome}, {len(rows)} frames [{n + 1}/{len(seeds)}; "
             f"{frames / max(cpu_s / 60, 1e-9):.0f} frames per CPU-minute]")
-    index.update(frames=frames, wall_s=round(time.monotonic() - t_start, 1), cpu_s=round(cpu_s, 1),
-                 frames_per_cpu_minute=round(frames / (cpu_s / 60), 1) if cpu_s > 0 else None)
-    with open(os.path.join(out, "index.json"), "w") as f:
-        json.dump(index, f, indent=1)
+        # After every episode: an interrupted collection keeps what it finished.
+        index.update(frames=frames, wall_s=round(time.monotonic() - t_start, 1), cpu_s=round(cpu_s, 1),
+                     frames_per_cpu_minute=round(frames / (cpu_s / 60), 1) if cpu_s > 0 else None)
+        with open(index_path + ".tmp", "w") as f:
+            json.dump(index, f, indent=1)
+        os.replace(index_path + ".tmp", index_path)
     return index

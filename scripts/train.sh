@@ -1,0 +1,102 @@
+#!/usr/bin/env bash
+# PPGeo from the simulator's camera to a policy ppgeo-rt deploys (docs/training.md):
+#   expert episodes -> stage 1 -> stage 2 -> behaviour cloning (PPGeo-pretrained encoder, and a
+#   randomly initialised one at the same budget) -> export (fp32, int8) -> closed loop on held-out maps
+#
+#   bash scripts/train.sh [cpu|gpu|smoke] [OUT]      (default: cpu into runs/train-<recipe>)
+#
+# cpu: sized for a 2-core machine (training about two hours, the closed loop about two more), gpu:
+# the full recipe (torchrun over every GPU), smoke: every step at toy size (a quarter of an hour). Run it again after an interruption:
+# finished steps are skipped and a training stage resumes from its state.pt. Progress on stderr.
+source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
+cd "$REPO"
+recipe="${1:-cpu}"
+out="${2:-runs/train-$recipe}"
+train=("$PY" -m ppgeo_train)
+case "$recipe" in
+    smoke)
+        episodes=2; ep_steps=60; heldout=1; size=(--size 64x128); interval=1
+        s1=(--max-steps 6 --batch-size 2); s2=(--max-steps 6 --batch-size 2); bc=(--max-steps 6 --batch-size 4)
+        eval_episodes=1; eval_steps=20; eval_rate=2 ;;
+    cpu)
+        episodes=12; ep_steps=300; heldout=2; size=(); interval=3
+        s1=(--size 128x256 --epochs 1 --batch-size 4 --lr-cycle-steps 400)
+        s2=(--epochs 1 --batch-size 4 --max-steps 600 --lr-cycle-steps 300)
+        bc=(--epochs 2 --batch-size 8 --lr-cycle-steps 400)
+        # lockstep waits for a tick that ran on time: at 2 Hz one fits beside the renderer on 2 cores
+        eval_episodes=10; eval_steps=300; eval_rate=2 ;;
+    gpu)
+        episodes=200; ep_steps=600; heldout=5; size=(); interval=3
+        s1=(--epochs 20 --batch-size 32 --workers 4); s2=(--epochs 20 --batch-size 32 --workers 4)
+        bc=(--epochs 20 --batch-size 64 --workers 4)
+        eval_episodes=10; eval_steps=600; eval_rate=10
+        train=(torchrun --standalone --nproc_per_node "$(nvidia-smi -L | wc -l)" -m ppgeo_train) ;;
+    *)
+        echo "usage: bash scripts/train.sh [cpu|gpu|smoke] [OUT]" >&2; exit 2 ;;
+esac
+setup_python
+setup_sim || { log "the simulator's environment is needed for the data and the closed loop"; exit 1; }
+build_rust
+mkdir -p "$out"
+data="$out/data"
+
+log "[1/7] expert episodes: $episodes maps from seed 0 (training), $heldout from seed 1000 (held out)"
+"$SIM_PY" -m ppgeo_sim collect --episodes "$episodes" --max-steps "$ep_steps" --out "$data"
+"$SIM_PY" -m ppgeo_sim collect --episodes "$heldout" --seed-start 1000 --max-steps "$ep_steps" --out "$out/data-heldout"
+
+log "[2/7] stage 1: DepthNet + PoseNet with the intrinsics heads"
+"${train[@]}" stage1 --data "$data" --out "$out/stage1" --interval "$interval" "${s1[@]}" "${size[@]}"
+for which in untrained trained; do
+    ck=(); [[ $which == trained ]] && ck=(--stage1 "$out/stage1/stage1.ckpt")
+    "$PY" -m ppgeo_train eval-geometry --data "$out/data-heldout" --interval "$interval" "${ck[@]}" "${size[@]}" \
+        --out "$out/geometry-$which.json" >/dev/null
+done
+
+log "[3/7] stage 2: the visual encoder's ego-motion through the frozen stage 1"
+"${train[@]}" stage2 --data "$data" --stage1 "$out/stage1/stage1.ckpt" --out "$out/stage2" \
+    --interval "$interval" "${s2[@]}" "${size[@]}"
+
+log "[4/7] behaviour cloning: CILRS + planner on the PPGeo encoder, and on a random one"
+"${train[@]}" bc --data "$data" --encoder "$out/stage2/stage2.ckpt" --out "$out/bc-ppgeo" "${bc[@]}" "${size[@]}"
+"${train[@]}" bc --data "$data" --random-encoder --out "$out/bc-random" "${bc[@]}" "${size[@]}"
+
+log "[5/7] export (fp32 and int8, calibrated on held-out camera frames)"
+calib="$(ls -d "$out"/data-heldout/episode_*/native | head -1)"
+for init in ppgeo random; do
+    if [[ -f "$out/models-$init/manifest.json" ]]; then continue; fi
+    "$PY" -m ppgeo_export --out "$out/models-$init" -c "$out/stage2/stage2.ckpt" \
+        -c "$out/bc-$init/cilrs.ckpt" -c "$out/bc-$init/planner.ckpt" --calibration-frames "$calib"
+done
+
+log "[6/7] intrinsics from the trained PoseNet: ppgeo calib estimate on held-out frames"
+"$PPGEO" --models "$out/models-ppgeo" calib estimate --frames "$(dirname "$calib")/ppgeo" \
+    --out "$out/calib-estimate.toml"
+
+log "[7/7] closed loop on $eval_episodes held-out maps (seeds from 1000): torch, ppgeo-rt fp32 and int8"
+for init in ppgeo random; do
+    ck=(--checkpoint "$out/stage2/stage2.ckpt" --checkpoint "$out/bc-$init/cilrs.ckpt"
+        --checkpoint "$out/bc-$init/planner.ckpt")
+    for conv in auto fp32; do
+        drivers=(--driver daemon); [[ $conv == auto ]] && drivers+=(--driver torch)
+        [[ -f "$out/eval-$init-$conv/summary.json" ]] && continue
+        "$SIM_PY" -m ppgeo_sim eval "${drivers[@]}" --conv "$conv" --rate-hz "$eval_rate" --models "$out/models-$init" \
+            "${ck[@]}" --episodes "$eval_episodes" --seed-start 1000 --max-steps "$eval_steps" \
+            --out "$out/eval-$init-$conv" >/dev/null
+    done
+done
+"$PY" - "$out" <<'EOF'
+import json, os, sys
+out = sys.argv[1]
+for which in ("untrained", "trained"):
+    g = json.load(open(os.path.join(out, f"geometry-{which}.json")))
+    print(f"stage 1 {which}: fx {g['fx']:.1f} fy {g['fy']:.1f} cx {g['cx']:.1f} cy {g['cy']:.1f} (true "
+          f"{g['true']['fx']:.1f} {g['true']['fy']:.1f} {g['true']['cx']:.1f} {g['true']['cy']:.1f}); rotation "
+          f"{g['rotation_error_deg']:.3f} deg, translation direction {g['translation_direction_error_deg']:.2f} deg")
+for init in ("ppgeo", "random"):
+    for conv in ("auto", "fp32"):
+        s = json.load(open(os.path.join(out, f"eval-{init}-{conv}", "summary.json")))
+        for driver, v in s.items():
+            print(f"{init:6s} {driver:28s} route completion {v['route_completion_mean']:.3f} "
+                  f"+- {v['route_completion_std']:.3f} over {v['episodes']} episodes, {v['outcomes']}")
+EOF
+log "done: $out"

@@ -1,0 +1,198 @@
+"""`python -m ppgeo_train`: PPGeo's two pre-training stages and policy fine-tuning.
+
+Each stage writes its checkpoint in the official layout into --out, where
+`python -m ppgeo_export -c ...` picks it up; run it under `torchrun --nproc_per_node N` to train
+on N processes (gloo on CPU, nccl on GPU). Running a command again resumes it.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+EPILOG = """recipe (docs/training.md):
+  python -m ppgeo_train stage1 --data data/metadrive --out runs/stage1
+  python -m ppgeo_train stage2 --data data/metadrive --stage1 runs/stage1/stage1.ckpt --out runs/stage2
+  python -m ppgeo_train bc --data data/metadrive --encoder runs/stage2/stage2.ckpt --out runs/bc
+  python -m ppgeo_export -c runs/stage2/stage2.ckpt -c runs/bc/cilrs.ckpt -c runs/bc/planner.ckpt --out models
+
+Exit status: 0 on success, 1 when training fails (bad data, a diverging loss), 2 on bad arguments.
+"""
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH, e.g. 160x320, not {text!r}") from None
+    if h % 32 or w % 32 or h <= 0 or w <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: height and width must be positive multiples of 32")
+    return h, w
+
+
+def _common(p: argparse.ArgumentParser, epochs: int, batch: int) -> None:
+    p.add_argument("--data", action="append", required=True, metavar="DIR",
+                   help="a data folder: simulator episodes, camera frames or the synthetic sequence (repeatable)")
+    p.add_argument("--out", required=True, metavar="DIR", help="the run's folder (resumed when it holds one)")
+    p.add_argument("--size", type=_size, default=(160, 320), metavar="HxW",
+                   help="training resolution (default 160x320, PPGeo's and the runtime's)")
+    p.add_argument("--epochs", type=int, default=epochs, help=f"epochs (default {epochs})")
+    p.add_argument("--max-steps", type=int, metavar="N", help="stop after N steps in all")
+    p.add_argument("--batch-size", type=int, default=batch, help=f"global batch, split over the processes (default {batch})")
+    p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate (default 1e-4)")
+    p.add_argument("--lr-cycle-steps", type=int, default=2000, metavar="N",
+                   help="steps of the cyclic schedule's rise from 1e-6 to --lr (default 2000)")
+    p.add_argument("--seed", type=int, default=0, help="initialisation, order and augmentation (default 0)")
+    p.add_argument("--no-augment", action="store_true", help="no colour augmentation of the inputs")
+    p.add_argument("--workers", type=int, default=0, help="data-loading processes per rank (default 0)")
+    p.add_argument("--threads", type=int, help="torch threads per process (default: cores / processes)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="default: cuda where present")
+    p.add_argument("--save-every", type=int, default=100, metavar="N", help="write state.pt every N steps (default 100)")
+    p.add_argument("--log-every", type=float, default=30.0, metavar="S", help="progress line every S seconds (default 30)")
+
+
+def _triplet_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--interval", type=int, default=1, metavar="D",
+                   help="frames between the triplet's (t-D, t, t+D) (default 1)")
+    p.add_argument("--min-speed", type=float, default=1.0, metavar="M/S",
+                   help="leave out simulator frames slower than this (default 1.0; a standing car shows no motion)")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m ppgeo_train", description=__doc__.splitlines()[0],
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    s1 = sub.add_parser("stage1", help="DepthNet + PoseNet (and intrinsics) from unlabeled video")
+    _common(s1, epochs=10, batch=8)
+    _triplet_args(s1)
+    s2 = sub.add_parser("stage2", help="the visual encoder's ego-motion, through the frozen stage 1")
+    _common(s2, epochs=10, batch=8)
+    _triplet_args(s2)
+    s2.add_argument("--stage1", required=True, metavar="CKPT", help="stage 1's checkpoint (stage1.ckpt)")
+    bc = sub.add_parser("bc", help="CILRS and waypoint planner by behaviour cloning of the simulator's expert")
+    _common(bc, epochs=10, batch=16)
+    init = bc.add_mutually_exclusive_group(required=True)
+    init.add_argument("--encoder", metavar="CKPT",
+                      help="the pre-trained visual encoder: stage2.ckpt, or a released PPGeo encoder")
+    init.add_argument("--random-encoder", action="store_true",
+                      help="a randomly initialised encoder (the baseline pre-training is compared with)")
+    bc.add_argument("--freeze-encoder", action="store_true", help="train the heads only")
+    fr = sub.add_parser("frames", help="decode a video to 320x180 frames for stage 1 and 2")
+    fr.add_argument("--video", required=True, help="an MP4 (anything OpenCV reads)")
+    fr.add_argument("--out", required=True, metavar="DIR")
+    fr.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame (default 1)")
+    fr.add_argument("--limit", type=int, metavar="N", help="at most N frames")
+    ev = sub.add_parser("eval-geometry", help="stage 1's intrinsics, depth and ego-motion against ground truth")
+    ev.add_argument("--stage1", metavar="CKPT", help="stage 1's checkpoint (default: untrained networks)")
+    ev.add_argument("--data", required=True, metavar="DIR",
+                    help="the synthetic sequence or simulator episodes (with camera.json)")
+    ev.add_argument("--size", type=_size, default=(160, 320), metavar="HxW")
+    ev.add_argument("--interval", type=int, default=1, metavar="D")
+    ev.add_argument("--max-triplets", type=int, default=200, metavar="N", help="evenly spread (default 200)")
+    ev.add_argument("--out", metavar="FILE", help="write the report as JSON")
+    return p
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _sequences(dirs):
+    from .data import load_sequences
+    return [s for d in dirs for s in load_sequences(d)]
+
+
+def _meta(args, **extra) -> dict:
+    return {"data": [os.path.abspath(d) for d in args.data], "size": list(args.size),
+            "augment": not args.no_augment, **extra}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    import torch
+    from ppgeo_export.checkpoints import CheckpointError
+
+    from .data import DataError
+    from .engine import TrainConfig, TrainError, init_world, train
+
+    try:
+        if args.command == "frames":
+            from .data import frames_from_video
+            frames_from_video(args.video, args.out, args.every, args.limit, log=_log)
+            return 0
+        if args.command == "eval-geometry":
+            from .geometry import evaluate
+            evaluate(args, log=_log)
+            return 0
+        world = init_world(args.device)
+        torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world.size))
+        cfg = TrainConfig(stage=args.command, epochs=args.epochs, max_steps=args.max_steps,
+                          batch_size=args.batch_size, lr=args.lr, lr_cycle_steps=args.lr_cycle_steps,
+                          seed=args.seed, workers=args.workers, save_every=args.save_every,
+                          log_every_s=args.log_every)
+        torch.manual_seed(args.seed)
+        job, dataset, meta = _job(args)
+        if world.rank == 0:
+            _log(f"{args.command}: {len(dataset)} samples, {world.size} process(es) on {world.device}, "
+                 f"{torch.get_num_threads()} thread(s) each, global batch {args.batch_size}")
+        train(job, dataset, cfg, args.out, world, meta, log=_log)
+        if world.rank == 0:
+            _log(f"{args.command}: done; checkpoints in {args.out}")
+        return 0
+    except (DataError, TrainError, CheckpointError) as e:
+        _log(f"error: {e}")
+        return 1
+
+
+def _job(args):
+    from .data import ExpertSteps, Triplets
+    seqs = _sequences(args.data)
+    if args.command in ("stage1", "stage2"):
+        dataset = Triplets(seqs, args.size, args.interval, not args.no_augment, args.seed, args.min_speed)
+        meta = _meta(args, interval=args.interval, min_speed=args.min_speed)
+        if args.command == "stage1":
+            from .stage1 import Stage1
+            return Stage1(), dataset, meta
+        from .stage2 import Stage2
+        meta["stage1"] = os.path.abspath(args.stage1)
+        return Stage2(load_stage1(args.stage1)), dataset, meta
+    from .bc import Policy
+    dataset = ExpertSteps(seqs, args.size, not args.no_augment, args.seed)
+    encoder = None if args.random_encoder else load_encoder(args.encoder)
+    meta = _meta(args, encoder="random" if args.random_encoder else os.path.abspath(args.encoder),
+                 freeze_encoder=args.freeze_encoder)
+    return Policy(encoder, args.freeze_encoder), dataset, meta
+
+
+def load_stage1(path: str):
+    """A stage-1 module from any checkpoint holding DepthNet and PoseNet (through the export's loaders)."""
+    from ppgeo_export.checkpoints import CheckpointError, load_checkpoint, load_strict
+
+    from .stage1 import Stage1
+    ck = load_checkpoint(path)
+    if not {"depthnet", "posenet"} <= ck.parts.keys():
+        raise CheckpointError(f"{path} ({ck.kind}) does not hold both DepthNet and PoseNet")
+    model = Stage1()
+    load_strict(model, {**ck.parts["depthnet"], **ck.parts["posenet"]}, f"stage 1 from {path}")
+    return model.eval()
+
+
+def load_encoder(path: str):
+    """The visual encoder of a stage-2 checkpoint or a released PPGeo encoder."""
+    from ppgeo_export.checkpoints import CheckpointError, load_checkpoint, load_strict
+    from ppgeo_export.encoders import ResnetEncoder
+    ck = load_checkpoint(path)
+    if "motionnet" in ck.parts:
+        sd = {k[len("visual_encoder."):]: v for k, v in ck.parts["motionnet"].items()
+              if k.startswith("visual_encoder.")}
+    elif "visual_encoder" in ck.parts:
+        sd = ck.parts["visual_encoder"]
+    else:
+        raise CheckpointError(f"{path} ({ck.kind}) holds no visual encoder")
+    encoder = ResnetEncoder(34)
+    load_strict(encoder, sd, f"visual encoder from {path}")
+    return encoder
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,95 @@
+"""Stage 1: DepthNet and PoseNet (with the intrinsics heads) from photometric reprojection.
+
+For the triplet (-1, 0, +1), DepthNet predicts the disparity of frame 0 at four scales; PoseNet
+predicts, for the pairs [-1, 0] and [0, +1], the motion and the camera's intrinsics (averaged over
+the two pairs). Frames -1 and +1 are warped into frame 0 with each scale's depth upsampled to
+full resolution; the loss is the auto-masked per-pixel minimum of 0.85 SSIM + 0.15 L1, plus
+1e-3 / 2^s edge-aware smoothness, averaged over the scales (PPGeo's model.py).
+
+The module's attributes are PPGeo's `Monodepth`'s, so its state dict under `model.` is the
+Lightning checkpoint the export loads (`lightning-stage1`).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ppgeo_export.depth import DepthNet, disp_to_depth
+from ppgeo_export.pose import PoseNet
+
+from . import warp
+
+SCALES = (0, 1, 2, 3)
+SMOOTHNESS = 1e-3
+
+
+class Stage1(nn.Module):
+    def __init__(self):
+        super().__init__()
+        depth, pose = DepthNet(), PoseNet()
+        self.depth_encoder, self.depth_decoder = depth.depth_encoder, depth.depth_decoder
+        self.pose_encoder, self.pose_decoder = pose.pose_encoder, pose.pose_decoder
+        self.fl, self.offset = pose.fl, pose.offset
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """The stage-1 loss of a batch of triplets, and what to log."""
+        size = batch["cur"].shape[2:]
+        disps = self.depth_decoder(self.depth_encoder(batch["cur_aug"]))
+        K, T = self.intrinsics_and_motion(batch["prev_aug"], batch["cur_aug"], batch["next_aug"])
+        identity = identity_losses(batch)
+        total, photometric, kept = 0.0, None, None
+        for s in SCALES:
+            error, frac = photometric_terms(batch, identity, upsampled_depth(disps[s], size), K, T)
+            colour = batch["cur"] if s == 0 else F.interpolate(batch["cur"], disps[s].shape[2:], mode="area")
+            total = total + error.mean() + SMOOTHNESS * warp.smoothness(disps[s], colour) / 2 ** s
+            if s == 0:
+                photometric, kept = error.mean(), frac
+        return total / len(SCALES), {"photometric": photometric.detach(), "automask_kept": kept,
+                                     **intrinsics_fractions(K.detach(), size)}
+
+    def trainable(self) -> nn.Module:
+        return self
+
+    def checkpoints(self, meta: dict) -> dict:
+        """PPGeo's Lightning layout: the engine's state dict, the networks under `model.`."""
+        return {"stage1.ckpt": {"state_dict": {"model." + k: v for k, v in self.state_dict().items()},
+                                "ppgeo_train": meta}}
+
+    def pose(self, earlier: torch.Tensor, later: torch.Tensor):
+        """Motion of the pair and its intrinsics heads: axisangle, translation, focal, offset (B, ...)."""
+        bottleneck = self.pose_encoder(torch.cat([earlier, later], 1))[-1]
+        axisangle, translation = self.pose_decoder(bottleneck)
+        pooled = bottleneck.mean((2, 3))
+        return axisangle[:, 0], translation[:, 0], self.fl(pooled), self.offset(pooled)
+
+    def intrinsics_and_motion(self, prev, cur, nxt):
+        """K (B, 3, 3) averaged over both pairs, and T for frames -1 and +1 (target to source)."""
+        h, w = cur.shape[2:]
+        aa1, t1, f1, o1 = self.pose(prev, cur)
+        aa2, t2, f2, o2 = self.pose(cur, nxt)
+        K = (warp.intrinsics(f1, o1, h, w) + warp.intrinsics(f2, o2, h, w)) / 2
+        return K, {-1: warp.transformation_from_parameters(aa1, t1, invert=True),
+                   1: warp.transformation_from_parameters(aa2, t2)}
+
+
+def photometric_terms(batch: dict, identity: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, T: dict):
+    """Auto-masked reprojection loss (B, H, W) of frames -1 and +1 warped into frame 0."""
+    warped = [warp.warp(batch[name], depth, K, T[i]) for i, name in ((-1, "prev"), (1, "next"))]
+    return warp.automasked_min(batch["cur"], identity, warped)
+
+
+def identity_losses(batch: dict) -> torch.Tensor:
+    return warp.identity_losses(batch["cur"], [batch["prev"], batch["next"]])
+
+
+def upsampled_depth(disp: torch.Tensor, size) -> torch.Tensor:
+    return disp_to_depth(F.interpolate(disp, size, mode="bilinear", align_corners=False))
+
+
+def intrinsics_fractions(K: torch.Tensor, size) -> dict:
+    """The batch's mean intrinsics as fractions of the image size (the heads' own units),
+    comparable at any training size."""
+    h, w = size
+    return {"focal_x": K[:, 0, 0].mean() / w, "focal_y": K[:, 1, 1].mean() / h,
+            "offset_x": K[:, 0, 2].mean() / w, "offset_y": K[:, 1, 2].mean() / h}
