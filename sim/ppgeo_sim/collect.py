@@ -59,8 +59,8 @@ def collect(world, seeds, out: str, noise_prob: float = 0.05, noise_steps: int =
         if done.get("noise") != index["noise"]:
             raise ValueError(f"{out} holds episodes collected with other noise settings ({done.get('noise')}); "
                              f"give another --out")
-        index["episodes"] = done["episodes"]
-        frames, cpu_s = done.get("frames", 0), done.get("cpu_s", 0.0)
+        index = done
+        frames, cpu_s = index.get("frames", 0), index.get("cpu_s", 0.0)
         finished = {e["seed"] for e in index["episodes"]}
         if finished & set(seeds):
             log(f"collect: resuming {out}: seeds {sorted(finished & set(seeds))} are done")

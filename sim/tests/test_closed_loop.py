@@ -143,8 +143,9 @@ def test_lockstep_episodes_are_identical_and_every_frame_gets_one_control(tmp_pa
 
 def test_collect_writes_frames_labels_and_the_true_camera(world, tmp_path):
     """Two short expert episodes with steering noise: every step has its two frames and a label;
-    on perturbed steps the applied steer differs from the label, elsewhere it is the label; the
-    intrinsics in camera.json agree with panda3d's own projection of a point."""
+    on perturbed steps the applied steer differs from the label, elsewhere it is the label; a
+    second run resumes; the intrinsics in camera.json agree with panda3d's own projection of a
+    point."""
     from ppgeo_sim.collect import NOISE_FREE_STEPS, collect
     from PIL import Image
     world.cfg.max_steps = 30
@@ -166,6 +167,13 @@ def test_collect_writes_frames_labels_and_the_true_camera(world, tmp_path):
             assert not r["perturbed"] or r["step"] >= NOISE_FREE_STEPS
             perturbed += r["perturbed"]
     assert perturbed > 0
+    # The same command again resumes: the finished seeds are skipped, the index keeps them.
+    said = []
+    again = collect(world, [3, 4], str(tmp_path), noise_prob=0.5, noise_steps=3, noise_std=0.1, log=said.append)
+    assert again["episodes"] == index["episodes"] and again["frames"] == 60
+    assert any("seeds [3, 4] are done" in m for m in said)
+    with pytest.raises(ValueError, match="other noise settings"):
+        collect(world, [5], str(tmp_path), noise_prob=0.1, log=lambda m: None)
     cam = json.load(open(tmp_path / "camera.json"))["native"]
     from panda3d.core import Point2, Point3
     lens = world.vehicle.image_sensors["rgb_camera"].get_lens()

@@ -201,19 +201,10 @@ def train(job: nn.Module, dataset, cfg: TrainConfig, out: str, world: World, met
     total = cfg.epochs * steps_per_epoch
     stop = min(total, cfg.max_steps) if cfg.max_steps else total
 
-    step = 0
-    if os.path.isfile(state_path):
-        state = torch.load(state_path, map_location="cpu", weights_only=True)
-        if state["config"] != for_resume or state.get("samples") != len(dataset):
-            raise TrainError(f"{out} holds a run with another configuration or data "
-                             f"({state['config']}, {state.get('samples')} samples); give another --out "
-                             f"or delete {state_path} to start over")
-        trainable.load_state_dict(state["model"])
-        optimiser.load_state_dict(state["optimiser"])
-        schedule.load_state_dict(state["schedule"])
-        step = state["step"]
-        if is_main:
-            log(f"{cfg.stage}: resuming {out} at step {step}/{total}")
+    step = _resume(state_path, {"config": for_resume, "samples": len(dataset)},
+                   trainable, optimiser, schedule)
+    if step and is_main:
+        log(f"{cfg.stage}: resuming {out} at step {step}/{total}")
     if is_main:
         with open(config_path, "w") as f:
             json.dump(config, f, indent=1)
@@ -275,6 +266,21 @@ def train(job: nn.Module, dataset, cfg: TrainConfig, out: str, world: World, met
     if steps_timed == 0:  # resumed a finished run: its checkpoints are written again
         save()
     return last
+
+
+def _resume(state_path: str, key: dict, model: nn.Module, optimiser, schedule) -> int:
+    """Load state.pt where there is one, if it was written by the same run; the step it reached."""
+    if not os.path.isfile(state_path):
+        return 0
+    state = torch.load(state_path, map_location="cpu", weights_only=True)
+    if any(state.get(k) != v for k, v in key.items()):
+        raise TrainError(f"{os.path.dirname(state_path)} holds a run with another configuration or data "
+                         f"({state['config']}, {state.get('samples')} samples); give another --out "
+                         f"or delete {state_path} to start over")
+    model.load_state_dict(state["model"])
+    optimiser.load_state_dict(state["optimiser"])
+    schedule.load_state_dict(state["schedule"])
+    return state["step"]
 
 
 def _truncate_losses(path: str, step: int) -> None:
