@@ -53,7 +53,7 @@ class WaypointPlanner(nn.Module):
 
     def forward(self, feature: torch.Tensor):
         z = self.join(feature)
-        x = torch.zeros(feature.shape[0], 2, dtype=feature.dtype)
+        x = torch.zeros(feature.shape[0], 2, dtype=feature.dtype, device=feature.device)
         waypoints = []
         for _ in range(self.num_waypoints):
             z = self.decoder(x, z)

@@ -104,7 +104,7 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
         if not self.training:
             return super().forward(x)
         c = x.shape[1]
-        count = torch.tensor([x.numel() / c], dtype=x.dtype)
+        count = torch.tensor([x.numel() / c], dtype=x.dtype, device=x.device)
         stats = torch.cat([x.sum((0, 2, 3)), (x * x).sum((0, 2, 3)), count])
         if dist.is_initialized():
             stats = _SumOverRanks.apply(stats)
@@ -165,9 +165,9 @@ def _scalar(v) -> float:
 def _mean_over_ranks(values: dict, world: World) -> dict:
     if world.size == 1:
         return {k: _scalar(v) for k, v in values.items()}
-    t = torch.tensor([_scalar(v) for v in values.values()], dtype=torch.float64)
+    t = torch.tensor([_scalar(v) for v in values.values()], dtype=torch.float64, device=world.device)
     dist.all_reduce(t)
-    return {k: float(x) / world.size for k, x in zip(values, t)}
+    return {k: float(x) / world.size for k, x in zip(values, t.cpu())}
 
 
 def _to(batch: dict, device: torch.device) -> dict:

@@ -56,20 +56,20 @@ def transformation_from_parameters(axisangle: torch.Tensor, translation: torch.T
 
 
 def _eye4(like: torch.Tensor) -> torch.Tensor:
-    return torch.eye(4, dtype=like.dtype).repeat(like.shape[0], 1, 1)
+    return torch.eye(4, dtype=like.dtype, device=like.device).repeat(like.shape[0], 1, 1)
 
 
-def _pixel_grid(height: int, width: int, dtype) -> torch.Tensor:
-    ys, xs = torch.meshgrid(torch.arange(height, dtype=dtype), torch.arange(width, dtype=dtype),
-                            indexing="ij")
-    return torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(height * width, dtype=dtype)])
+def _pixel_grid(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
+    kw = {"dtype": like.dtype, "device": like.device}
+    ys, xs = torch.meshgrid(torch.arange(height, **kw), torch.arange(width, **kw), indexing="ij")
+    return torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(height * width, **kw)])
 
 
 def warp(source: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
     """The source frames (B, 3, H, W) synthesised in the target view from its depth (B, 1, H, W),
     K (B, 3, 3) and T (B, 4, 4), which maps target-camera points to source-camera points."""
     b, _, h, w = depth.shape
-    cam = depth.reshape(b, 1, -1) * (torch.linalg.inv(K) @ _pixel_grid(h, w, depth.dtype))
+    cam = depth.reshape(b, 1, -1) * (torch.linalg.inv(K) @ _pixel_grid(h, w, depth))
     points = torch.cat([cam, torch.ones_like(cam[:, :1])], 1)
     K4 = _eye4(K)
     K4[:, :3, :3] = K
@@ -85,7 +85,7 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     3x3 means run as one depthwise convolution (AvgPool2d(3, 1) is four times slower on a CPU)."""
     c = x.shape[1]
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    box = torch.full((5 * c, 1, 3, 3), 1 / 9, dtype=x.dtype)
+    box = torch.full((5 * c, 1, 3, 3), 1 / 9, dtype=x.dtype, device=x.device)
     mu_x, mu_y, xx, yy, xy = F.conv2d(torch.cat([x, y, x * x, y * y, x * y], 1), box, groups=5 * c).chunk(5, 1)
     sigma_x, sigma_y, sigma_xy = xx - mu_x ** 2, yy - mu_y ** 2, xy - mu_x * mu_y
     n = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
