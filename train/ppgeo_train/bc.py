@@ -19,6 +19,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ppgeo_export.checkpoints import CheckpointError, load_checkpoint, load_strict
 from ppgeo_export.encoders import ResnetEncoder
 from ppgeo_export.policy import SPEED_SCALE, CILRSHead, WaypointPlanner
 
@@ -70,3 +71,18 @@ class Policy(nn.Module):
         planner.update(self.planner.state_dict())
         return {"cilrs.ckpt": {"model": cilrs, "ppgeo_train": meta},
                 "planner.ckpt": {"state_dict": planner, "ppgeo_train": meta}}
+
+
+def load_encoder(path: str):
+    """The visual encoder of a stage-2 checkpoint or a released PPGeo encoder."""
+    ck = load_checkpoint(path)
+    if "motionnet" in ck.parts:
+        sd = {k[len("visual_encoder."):]: v for k, v in ck.parts["motionnet"].items()
+              if k.startswith("visual_encoder.")}
+    elif "visual_encoder" in ck.parts:
+        sd = ck.parts["visual_encoder"]
+    else:
+        raise CheckpointError(f"{path} ({ck.kind}) holds no visual encoder")
+    encoder = ResnetEncoder(34)
+    load_strict(encoder, sd, f"visual encoder from {path}")
+    return encoder

@@ -153,45 +153,16 @@ def _job(args):
         if args.command == "stage1":
             from .stage1 import Stage1
             return Stage1(), dataset, meta
+        from .stage1 import load_stage1
         from .stage2 import Stage2
         meta["stage1"] = os.path.abspath(args.stage1)
         return Stage2(load_stage1(args.stage1)), dataset, meta
-    from .bc import Policy
+    from .bc import Policy, load_encoder
     dataset = ExpertSteps(seqs, args.size, not args.no_augment, args.seed)
     encoder = None if args.random_encoder else load_encoder(args.encoder)
     meta = _meta(args, encoder="random" if args.random_encoder else os.path.abspath(args.encoder),
                  freeze_encoder=args.freeze_encoder)
     return Policy(encoder, args.freeze_encoder), dataset, meta
-
-
-def load_stage1(path: str):
-    """A stage-1 module from any checkpoint holding DepthNet and PoseNet (through the export's loaders)."""
-    from ppgeo_export.checkpoints import CheckpointError, load_checkpoint, load_strict
-
-    from .stage1 import Stage1
-    ck = load_checkpoint(path)
-    if not {"depthnet", "posenet"} <= ck.parts.keys():
-        raise CheckpointError(f"{path} ({ck.kind}) does not hold both DepthNet and PoseNet")
-    model = Stage1()
-    load_strict(model, {**ck.parts["depthnet"], **ck.parts["posenet"]}, f"stage 1 from {path}")
-    return model.eval()
-
-
-def load_encoder(path: str):
-    """The visual encoder of a stage-2 checkpoint or a released PPGeo encoder."""
-    from ppgeo_export.checkpoints import CheckpointError, load_checkpoint, load_strict
-    from ppgeo_export.encoders import ResnetEncoder
-    ck = load_checkpoint(path)
-    if "motionnet" in ck.parts:
-        sd = {k[len("visual_encoder."):]: v for k, v in ck.parts["motionnet"].items()
-              if k.startswith("visual_encoder.")}
-    elif "visual_encoder" in ck.parts:
-        sd = ck.parts["visual_encoder"]
-    else:
-        raise CheckpointError(f"{path} ({ck.kind}) holds no visual encoder")
-    encoder = ResnetEncoder(34)
-    load_strict(encoder, sd, f"visual encoder from {path}")
-    return encoder
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import glob
 import json
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -211,22 +212,24 @@ def command_one_hot(command: str) -> torch.Tensor:
     return torch.nn.functional.one_hot(torch.tensor(COMMANDS.index(name)), len(COMMANDS)).float()
 
 
+def ego_offset(a: dict, b: dict) -> tuple[float, float]:
+    """Where the car is at step b in its frame at step a: (forward, left) metres. MetaDrive's 2-D
+    map frame is mirrored (a growing heading turns right), so left of the car is (sin h, -cos h)."""
+    dx, dy = b["x"] - a["x"], b["y"] - a["y"]
+    c, s = math.cos(a["heading"]), math.sin(a["heading"])
+    return c * dx + s * dy, s * dx - c * dy
+
+
 def ego_waypoints(steps: list[dict], t: int, step_s: float) -> torch.Tensor | None:
     """The car's positions 0.5, 1.0, ... 3.0 s after step t in its frame at t (x forward,
-    y left, metres), None where the episode ends before. MetaDrive's 2-D map frame is mirrored
-    (a growing heading turns right), so left is the negative of the usual normal."""
+    y left, metres), None where the episode ends before."""
     per = WAYPOINT_DT_S / step_s
     if abs(per - round(per)) > 1e-6:
         raise DataError(f"the step interval {step_s} s does not divide the waypoint interval {WAYPOINT_DT_S} s")
     per = round(per)
     if t + per * NUM_WAYPOINTS >= len(steps):
         return None
-    x0, y0, h = steps[t]["x"], steps[t]["y"], steps[t]["heading"]
-    c, s = np.cos(h), np.sin(h)
-    out = []
-    for k in range(1, NUM_WAYPOINTS + 1):
-        dx, dy = steps[t + k * per]["x"] - x0, steps[t + k * per]["y"] - y0
-        out.append([c * dx + s * dy, s * dx - c * dy])
+    out = [ego_offset(steps[t], steps[t + k * per]) for k in range(1, NUM_WAYPOINTS + 1)]
     return torch.tensor(out, dtype=torch.float32)
 
 

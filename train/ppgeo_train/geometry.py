@@ -27,8 +27,8 @@ from ppgeo_export.preprocess import CROP_TOP
 from ppgeo_export.synthetic import load_sequence
 from ppgeo_export.untrained import calibrate_batchnorm
 
-from .data import Triplets, load_sequences
-from .stage1 import Stage1, upsampled_depth
+from .data import Triplets, ego_offset, load_sequences
+from .stage1 import Stage1, load_stage1, upsampled_depth
 
 
 def _yaw(angle: float) -> np.ndarray:
@@ -38,11 +38,8 @@ def _yaw(angle: float) -> np.ndarray:
 
 def sim_relative_pose(a: dict, b: dict) -> np.ndarray:
     """T mapping the camera's points at step a to its points at step b (camera axes x right,
-    y down, z forward), from the car's map poses. MetaDrive's 2-D map frame is mirrored: a growing
-    heading turns right, and left of the car is (sin h, -cos h)."""
-    dx, dy = b["x"] - a["x"], b["y"] - a["y"]
-    c, s = math.cos(a["heading"]), math.sin(a["heading"])
-    forward, left = c * dx + s * dy, s * dx - c * dy
+    y down, z forward), from the car's map poses (a growing heading turns right)."""
+    forward, left = ego_offset(a, b)
     pose_b_in_a = np.eye(4)
     pose_b_in_a[:3, :3] = _yaw(b["heading"] - a["heading"])
     pose_b_in_a[:3, 3] = [-left, 0.0, forward]
@@ -130,7 +127,6 @@ def untrained_stage1(root: str, size, interval: int, seed: int = 0) -> Stage1:
 
 def evaluate(args, log=print) -> dict:
     if args.stage1:
-        from .cli import load_stage1
         model, what = load_stage1(args.stage1), os.path.abspath(args.stage1)
     else:
         model, what = untrained_stage1(args.data, args.size, args.interval), "untrained"

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ppgeo_export.checkpoints import CheckpointError, load_checkpoint, load_strict
 from ppgeo_export.depth import DepthNet, disp_to_depth
 from ppgeo_export.pose import PoseNet
 
@@ -93,3 +94,13 @@ def intrinsics_fractions(K: torch.Tensor, size) -> dict:
     h, w = size
     return {"focal_x": K[:, 0, 0].mean() / w, "focal_y": K[:, 1, 1].mean() / h,
             "offset_x": K[:, 0, 2].mean() / w, "offset_y": K[:, 1, 2].mean() / h}
+
+
+def load_stage1(path: str):
+    """A stage-1 module from any checkpoint holding DepthNet and PoseNet (through the export's loaders)."""
+    ck = load_checkpoint(path)
+    if not {"depthnet", "posenet"} <= ck.parts.keys():
+        raise CheckpointError(f"{path} ({ck.kind}) does not hold both DepthNet and PoseNet")
+    model = Stage1()
+    load_strict(model, {**ck.parts["depthnet"], **ck.parts["posenet"]}, f"stage 1 from {path}")
+    return model.eval()

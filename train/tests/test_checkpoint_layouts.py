@@ -4,9 +4,8 @@ import torch
 
 from ppgeo_export.checkpoints import load_checkpoint
 from ppgeo_export.networks import build_networks
-from ppgeo_train.bc import Policy
-from ppgeo_train.cli import load_encoder, load_stage1
-from ppgeo_train.stage1 import Stage1
+from ppgeo_train.bc import Policy, load_encoder
+from ppgeo_train.stage1 import Stage1, load_stage1
 from ppgeo_train.stage2 import Stage2
 
 
