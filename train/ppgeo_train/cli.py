@@ -47,6 +47,9 @@ def _common(p: argparse.ArgumentParser, epochs: int, batch: int) -> None:
     p.add_argument("--workers", type=int, default=0, help="data-loading processes per rank (default 0)")
     p.add_argument("--threads", type=int, help="torch threads per process (default: cores / processes)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="default: cuda where present")
+    p.add_argument("--batchnorm-batches", type=int, default=50, metavar="N",
+                   help="global batches of clean inputs the final BatchNorm statistics are recomputed on "
+                        "(default 50; 0 keeps training's running averages)")
     p.add_argument("--save-every", type=int, default=100, metavar="N", help="write state.pt every N steps (default 100)")
     p.add_argument("--log-every", type=float, default=30.0, metavar="S", help="progress line every S seconds (default 30)")
 
@@ -129,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = TrainConfig(stage=args.command, epochs=args.epochs, max_steps=args.max_steps,
                           batch_size=args.batch_size, lr=args.lr, lr_cycle_steps=args.lr_cycle_steps,
                           seed=args.seed, workers=args.workers, save_every=args.save_every,
+                          batchnorm_batches=args.batchnorm_batches,
                           log_every_s=args.log_every)
         torch.manual_seed(args.seed)
         job, dataset, meta = _job(args)

@@ -13,7 +13,9 @@ learning rate from 1e-6 to the lr, rising over `lr_cycle_steps`.
 The output folder holds
   state.pt          everything needed to resume (weights, optimiser, schedule, step), written
                     every `save_every` steps and at the end, atomically
-  <stage>.ckpt      the checkpoint in the official layout, for `python -m ppgeo_export`
+  <stage>.ckpt      the checkpoint in the official layout, for `python -m ppgeo_export`; the
+                    last one's BatchNorm statistics are recomputed on clean inputs with the final
+                    weights (`recalibrate_batchnorm`), the ones eval mode deploys
   losses.jsonl      one line per step: loss, the stage's metrics, learning rate, seconds
   loss.png          the loss curve
   config.json       the run's configuration; a resume with a different one is refused
@@ -51,6 +53,7 @@ class TrainConfig:
     workers: int = 0                 # data-loading processes per rank
     save_every: int = 100
     log_every_s: float = 30.0
+    batchnorm_batches: int = 50      # global batches of clean inputs BatchNorm is recalibrated on
 
 
 # ---- distributed --------------------------------------------------------------------------------
@@ -112,10 +115,11 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
         mean = stats[:c] / n
         var = stats[c:2 * c] / n - mean * mean
         with torch.no_grad():
-            m = self.momentum
+            self.num_batches_tracked.add_(1)
+            # momentum None: the cumulative average over the batches seen, as BatchNorm2d's.
+            m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
             self.running_mean.mul_(1 - m).add_(m * mean.detach())
             self.running_var.mul_(1 - m).add_(m * var.detach() * n / (n - 1))
-            self.num_batches_tracked.add_(1)
         scale = self.weight * torch.rsqrt(var + self.eps)
         return x * scale[None, :, None, None] + (self.bias - mean * scale)[None, :, None, None]
 
@@ -143,6 +147,39 @@ def global_batches(n: int, batch: int, epoch: int, seed: int) -> list[list[int]]
 def rank_slice(batch: list[int], world: World) -> list[int]:
     per = len(batch) // world.size
     return batch[world.rank * per:(world.rank + 1) * per]
+
+
+def recalibrate_batchnorm(job: nn.Module, trainable: nn.Module, dataset, cfg: TrainConfig, world: World) -> int:
+    """Recompute the running statistics of `trainable`'s BatchNorm layers as their plain average
+    over the first `cfg.batchnorm_batches` global batches of epoch 0, with augmentation off; the
+    number of batches used.
+
+    Why: the deployed networks run in eval mode on clean camera frames, with these statistics.
+    Training leaves an exponential average (momentum 0.1) of statistics of augmented inputs under
+    weights that kept changing, and PoseNet's intrinsics heads read features normalised with them:
+    in eval mode they gave other intrinsics than in training mode. Recomputed with the final
+    weights on clean inputs, eval mode normalises as training mode did (PreciseBN)."""
+    job.train()  # a frozen part stays in eval mode: its statistics are not touched
+    layers = [m for m in trainable.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training]
+    batches = global_batches(len(dataset), cfg.batch_size, 0, cfg.seed)[:cfg.batchnorm_batches]
+    if not layers or not batches:
+        return 0
+    momenta = [m.momentum for m in layers]
+    for m in layers:
+        m.reset_running_stats()
+        m.momentum = None
+    augment, dataset.augment = dataset.augment, False
+    try:
+        loader = torch.utils.data.DataLoader(dataset, batch_sampler=[rank_slice(b, world) for b in batches],
+                                             num_workers=cfg.workers)
+        with torch.no_grad():
+            for batch in loader:
+                job(_to(batch, world.device))
+    finally:
+        dataset.augment = augment
+        for m, momentum in zip(layers, momenta):
+            m.momentum = momentum
+    return len(batches)
 
 
 # ---- the loop -----------------------------------------------------------------------------------
@@ -188,7 +225,8 @@ def train(job: nn.Module, dataset, cfg: TrainConfig, out: str, world: World, met
     config = {"train": asdict(cfg), "samples": len(dataset), **meta}
     # What a resumed run must share with the one it continues.
     for_resume = {**{k: v for k, v in config["train"].items()
-                     if k not in ("max_steps", "save_every", "log_every_s", "workers")}, **meta}
+                     if k not in ("max_steps", "save_every", "log_every_s", "workers", "batchnorm_batches")},
+                  **meta}
 
     torch.manual_seed(cfg.seed)
     trainable = synchronise_batchnorm(job.trainable(), world.device)
@@ -214,13 +252,25 @@ def train(job: nn.Module, dataset, cfg: TrainConfig, out: str, world: World, met
         model = nn.parallel.DistributedDataParallel(
             job, device_ids=[world.device.index] if world.device.type == "cuda" else None)
 
-    def save():
+    def save(last: bool = False):
+        if is_main:
+            _atomic_save({"model": trainable.state_dict(), "optimiser": optimiser.state_dict(),
+                          "schedule": schedule.state_dict(), "step": step, "config": for_resume,
+                          "samples": len(dataset)}, state_path)
+        # The last checkpoints carry BatchNorm statistics recomputed with the final weights (every
+        # rank takes part: the statistics are the global batch's); state.pt keeps training's.
+        batchnorm = "running averages of training"
+        if last and cfg.batchnorm_batches > 0:
+            t = time.monotonic()
+            n = recalibrate_batchnorm(job, trainable, dataset, cfg, world)
+            if n:
+                batchnorm = f"recalibrated on {n} clean batches"
+                if is_main:
+                    log(f"{cfg.stage}: BatchNorm statistics recalibrated on {n} clean batches "
+                        f"({time.monotonic() - t:.0f} s)")
         if not is_main:
             return
-        _atomic_save({"model": trainable.state_dict(), "optimiser": optimiser.state_dict(),
-                      "schedule": schedule.state_dict(), "step": step, "config": for_resume,
-                      "samples": len(dataset)}, state_path)
-        for name, obj in job.checkpoints({**meta, "step": step, "steps": total}).items():
+        for name, obj in job.checkpoints({**meta, "step": step, "steps": total, "batchnorm": batchnorm}).items():
             _atomic_save(obj, os.path.join(out, name))
         plot_losses(os.path.join(out, "losses.jsonl"), os.path.join(out, "loss.png"), cfg.stage)
 
@@ -257,14 +307,13 @@ def train(job: nn.Module, dataset, cfg: TrainConfig, out: str, world: World, met
                     log(f"{cfg.stage} step {step}/{stop} epoch {epoch + 1}/{cfg.epochs} loss {last['loss']:.4f} "
                         f"lr {lr:.1e} {per:.2f} s/step ETA {_duration(per * (stop - step))}")
                     t_log = now
-            if step % cfg.save_every == 0 or step == stop:
-                save()
             if step >= stop:
                 break
+            if step % cfg.save_every == 0:
+                save()
     if losses_file:
         losses_file.close()
-    if steps_timed == 0:  # resumed a finished run: its checkpoints are written again
-        save()
+    save(last=True)  # also for a resumed run that had finished: its checkpoints are written again
     return last
 
 

@@ -1,5 +1,6 @@
 """The training loop: a resumed run continues exactly; two processes (gloo) on a global batch
 train as one process does on it."""
+import copy
 import json
 import os
 import subprocess
@@ -12,7 +13,7 @@ from PIL import Image
 
 from ppgeo_export.untrained import smooth_images
 from ppgeo_train.data import Triplets, load_sequences
-from ppgeo_train.engine import TrainConfig, TrainError, World, train
+from ppgeo_train.engine import TrainConfig, TrainError, World, global_batches, train
 from ppgeo_train.stage1 import Stage1
 
 WORKER = os.path.join(os.path.dirname(__file__), "ddp_worker.py")
@@ -101,3 +102,51 @@ def test_two_gloo_processes_match_one_on_the_same_global_batch(frames, tmp_path)
     for k in one:
         if k.endswith(("running_mean", "running_var")):
             torch.testing.assert_close(r0[k], one[k], rtol=1e-3, atol=1e-5, msg=k)
+
+
+
+def _disparity(job, batch):
+    with torch.no_grad():
+        return job.depth_decoder(job.depth_encoder(batch["cur"]))[0]
+
+
+def _first_layer_input(encoder, images):
+    with torch.no_grad():
+        return encoder.encoder.conv1((images - encoder.mean) / encoder.std)
+
+
+@pytest.mark.parametrize("recalibrate", [True, False])
+def test_final_batchnorm_statistics_make_eval_mode_normalise_as_training(frames, tmp_path, recalibrate):
+    """Recalibrated on one clean batch, DepthNet in eval mode gives on that batch what training
+    mode gives (up to the unbiased variance BatchNorm keeps); training's running averages do not.
+    PoseNet runs twice per triplet: its statistics are the average over both pairs."""
+    torch.manual_seed(0)
+    job = Stage1()
+    data = Triplets(load_sequences(frames), (64, 128), augment=True, seed=0)
+    cfg = TrainConfig(stage="stage1", epochs=10, max_steps=4, batch_size=2, lr_cycle_steps=2, log_every_s=1e9,
+                      batchnorm_batches=1 if recalibrate else 0)
+    train(job, data, cfg, str(tmp_path), ONE, {"test": "batchnorm"}, log=lambda s: None)
+    data.augment = False
+    batch = torch.utils.data.default_collate([data[i] for i in global_batches(len(data), 2, 0, 0)[0]])
+    evaluated = _disparity(copy.deepcopy(job).eval(), batch)
+    trained = _disparity(copy.deepcopy(job).train(), batch)
+    err = float(((evaluated - trained).abs() / trained.abs()).max())
+    ck = torch.load(tmp_path / "stage1.ckpt", weights_only=True)
+    for k, v in job.state_dict().items():
+        assert torch.equal(ck["state_dict"]["model." + k], v), k
+    if not recalibrate:
+        assert err > 2e-3, err
+        assert ck["ppgeo_train"]["batchnorm"] == "running averages of training"
+        return
+    assert err < 5e-4, err
+    assert ck["ppgeo_train"]["batchnorm"] == "recalibrated on 1 clean batches"
+    # The statistics are the clean batch's own, computed here from the first layer's input.
+    x = _first_layer_input(job.depth_encoder, batch["cur"])
+    bn = job.depth_encoder.encoder.bn1
+    torch.testing.assert_close(bn.running_mean, x.mean((0, 2, 3)), rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(bn.running_var, x.var((0, 2, 3)), rtol=1e-4, atol=1e-6)
+    pairs = [_first_layer_input(job.pose_encoder, torch.cat([a, b], 1))
+             for a, b in ((batch["prev"], batch["cur"]), (batch["cur"], batch["next"]))]
+    bn = job.pose_encoder.encoder.bn1
+    torch.testing.assert_close(bn.running_mean, sum(p.mean((0, 2, 3)) for p in pairs) / 2, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(bn.running_var, sum(p.var((0, 2, 3)) for p in pairs) / 2, rtol=1e-4, atol=1e-6)
