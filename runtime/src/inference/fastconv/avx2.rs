@@ -1,6 +1,7 @@
-//! 256-bit packing and requantisation (AVX2 + FMA): im2col panels of up to 8 columns (one ymm per
-//! k), int8 quantisation of 8 values at once, and the i32 -> f32 pass after an int8 kernel. The
-//! arithmetic is the 512-bit one's lane for lane, so int8 outputs do not depend on the tier.
+//! 256-bit packing and requantisation (AVX2 + FMA): f32 im2col panels of up to 8 columns (one ymm
+//! per k), the int8 quantisation of the input and the int8 panels of every int8 kernel (8 or 16
+//! columns), and the i32 -> f32 pass after an int8 kernel. The requantisation is the 512-bit
+//! one's lane for lane, so int8 outputs do not depend on the tier.
 
 use std::arch::x86_64::*;
 
@@ -15,7 +16,7 @@ unsafe fn lanes(n: usize) -> __m256i {
 
 /// The panel's nr (<= 8) columns of im2col row `kk` (lanes past nr are zero).
 #[inline(always)]
-unsafe fn row(x: &Im2col, kk: usize, col: &[i32; 16], vcol: __m256i, contiguous: bool, mask: __m256i) -> __m256 {
+unsafe fn row(x: &Im2col<f32>, kk: usize, col: &[i32; 16], vcol: __m256i, contiguous: bool, mask: __m256i) -> __m256 {
     let base = x.src.as_ptr().add(*x.k_offsets.get_unchecked(kk) as usize);
     if contiguous {
         _mm256_maskload_ps(base.add(col[0] as usize), mask)
@@ -26,7 +27,7 @@ unsafe fn row(x: &Im2col, kk: usize, col: &[i32; 16], vcol: __m256i, contiguous:
 
 /// f32 panel (tract's PackedFormat f32, nr <= 8 wide): for each k, nr consecutive columns.
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn pack_f32(x: &Im2col, pi: usize, nr: usize, dst: *mut u8) {
+pub(super) unsafe fn pack_f32(x: &Im2col<f32>, pi: usize, nr: usize, dst: *mut u8) {
     debug_assert!(nr <= 8);
     let (col, contiguous) = x.column_offsets(pi, nr);
     let (vcol, mask) = (_mm256_loadu_si256(col.as_ptr() as *const _), lanes(nr));
@@ -36,40 +37,78 @@ pub(super) unsafe fn pack_f32(x: &Im2col, pi: usize, nr: usize, dst: *mut u8) {
     }
 }
 
-/// 8 activations to int8 in i32 lanes: round_half_even(x * inv_scale) clamped to [-127, 127]
-/// (the conversion rounds by MXCSR, which Rust leaves at round-to-nearest-even).
-#[inline]
+/// The input as int8 bytes: round_half_even(x * inv_scale) clamped to [-127, 127], 32 values at a
+/// time (the conversion rounds by MXCSR, which Rust leaves at round-to-nearest-even; the tail
+/// takes the same arithmetic in scalar code).
 #[target_feature(enable = "avx2,fma")]
-unsafe fn quantize_lanes(v: __m256, inv_scale: __m256) -> __m256i {
-    let (lo, hi) = (_mm256_set1_ps(-127.0), _mm256_set1_ps(127.0));
+pub(super) unsafe fn quantize(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
+    debug_assert!(dst.len() >= src.len());
+    let (vinv, lo, hi) = (_mm256_set1_ps(inv_scale), _mm256_set1_ps(-127.0), _mm256_set1_ps(127.0));
     // Clamp in float first: the conversion turns anything past i32 (and +inf) into i32::MIN.
-    let x = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(v, inv_scale), lo), hi);
-    _mm256_cvtps_epi32(x)
+    let q = |i: usize| {
+        let v = _mm256_loadu_ps(src.as_ptr().add(i));
+        _mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(v, vinv), lo), hi))
+    };
+    // The packs interleave the two 128-bit halves: this puts the 8 dwords back in order.
+    let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+    let mut i = 0;
+    while i + 32 <= src.len() {
+        let (a, b) = (_mm256_packs_epi32(q(i), q(i + 8)), _mm256_packs_epi32(q(i + 16), q(i + 24)));
+        let bytes = _mm256_permutevar8x32_epi32(_mm256_packs_epi16(a, b), order);
+        _mm256_storeu_si256(dst.as_mut_ptr().add(i) as *mut __m256i, bytes);
+        i += 32;
+    }
+    for (d, &v) in dst[i..].iter_mut().zip(&src[i..]) {
+        *d = (v * inv_scale).clamp(-127.0, 127.0).round_ties_even() as i8 as u8;
+    }
 }
 
-/// int8 panel (PackedI8K4(8)): per block of 4 k, 8 columns x (q[4kb..4kb+4, j]) as 4 bytes, K
-/// padded with zeros to `kp`.
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn pack_i8_k4(x: &Im2col, pi: usize, kp: usize, inv_scale: f32, dst: *mut u8) {
-    let (col, contiguous) = x.column_offsets(pi, 8);
-    let (vcol, all, byte) = (_mm256_loadu_si256(col.as_ptr() as *const _), lanes(8), _mm256_set1_epi32(0xFF));
-    let vinv = _mm256_set1_ps(inv_scale);
+/// int8 panel (PackedI8K4(nr), nr 8 or 16) from the quantised input: per block of 4 k, nr
+/// columns x (q[4kb..4kb+4, j]) as 4 bytes, K padded with zeros to `kp`. Each im2col row's nr
+/// bytes are one load where the panel's columns are a contiguous run, else one 4-byte gather per
+/// column (whose low byte is kept: the input has
+/// [`QUANTIZED_SLACK`](super::packing::QUANTIZED_SLACK) bytes past its end); four rows are then
+/// interleaved into columns of 4 bytes.
+#[target_feature(enable = "avx2")]
+pub(super) unsafe fn pack_i8_k4(x: &Im2col<u8>, pi: usize, nr: usize, kp: usize, dst: *mut u8) {
+    debug_assert!(nr == 8 || nr == 16);
+    let (col, contiguous) = x.column_offsets(pi, nr);
     let k = x.k_offsets.len();
-    let get = |kk: usize| {
-        if kk < k {
-            _mm256_and_si256(quantize_lanes(row(x, kk, &col, vcol, contiguous, all), vinv), byte)
-        } else {
-            _mm256_setzero_si256()
+    let src = x.src.as_ptr();
+    let byte = _mm256_set1_epi32(0xFF);
+    let vcol =
+        [_mm256_loadu_si256(col.as_ptr() as *const __m256i), _mm256_loadu_si256(col.as_ptr().add(8) as *const __m256i)];
+    // 8 gathered columns' bytes, in order, in the low 8 bytes.
+    let gather8 = |row: *const u8, half: usize| {
+        let g = _mm256_and_si256(_mm256_i32gather_epi32::<1>(row as *const i32, vcol[half]), byte);
+        let p = _mm256_packus_epi16(_mm256_packus_epi32(g, g), _mm256_setzero_si256());
+        _mm_unpacklo_epi32(_mm256_castsi256_si128(p), _mm256_extracti128_si256::<1>(p))
+    };
+    let row = |kk: usize| -> __m128i {
+        if kk >= k {
+            return _mm_setzero_si128();
+        }
+        let base = src.add(*x.k_offsets.get_unchecked(kk) as usize);
+        match (contiguous, nr) {
+            (true, 8) => _mm_loadl_epi64(base.add(col[0] as usize) as *const __m128i),
+            (true, _) => _mm_loadu_si128(base.add(col[0] as usize) as *const __m128i),
+            (false, 8) => gather8(base, 0),
+            (false, _) => _mm_unpacklo_epi64(gather8(base, 0), gather8(base, 1)),
         }
     };
-    let dst = dst as *mut __m256i;
+    let dst = dst as *mut __m128i;
     for kb in 0..kp / 4 {
-        // Column j's dword holds rows 4kb..4kb+4 as bytes 0..4 (little-endian).
-        let d = _mm256_or_si256(
-            _mm256_or_si256(get(4 * kb), _mm256_slli_epi32::<8>(get(4 * kb + 1))),
-            _mm256_or_si256(_mm256_slli_epi32::<16>(get(4 * kb + 2)), _mm256_slli_epi32::<24>(get(4 * kb + 3))),
-        );
-        _mm256_storeu_si256(dst.add(kb), d);
+        let (r0, r1, r2, r3) = (row(4 * kb), row(4 * kb + 1), row(4 * kb + 2), row(4 * kb + 3));
+        // (r0 r1) and (r2 r3) byte pairs per column, then the pairs' pairs: 4 bytes a column.
+        let (a, b) = (_mm_unpacklo_epi8(r0, r1), _mm_unpacklo_epi8(r2, r3));
+        let out = dst.add(kb * nr / 4);
+        _mm_storeu_si128(out, _mm_unpacklo_epi16(a, b));
+        _mm_storeu_si128(out.add(1), _mm_unpackhi_epi16(a, b));
+        if nr == 16 {
+            let (a, b) = (_mm_unpackhi_epi8(r0, r1), _mm_unpackhi_epi8(r2, r3));
+            _mm_storeu_si128(out.add(2), _mm_unpacklo_epi16(a, b));
+            _mm_storeu_si128(out.add(3), _mm_unpackhi_epi16(a, b));
+        }
     }
 }
 

@@ -1,5 +1,5 @@
-//! 512-bit packing and requantisation: im2col panels of up to 16 columns (one zmm per k), int8
-//! quantisation of 16 values at once, and the i32 -> f32 pass after an int8 kernel.
+//! 512-bit packing and requantisation: f32 and bf16 im2col panels of up to 16 columns (one zmm
+//! per k), and the i32 -> f32 pass after an int8 kernel (int8 panels are `avx2`'s at every width).
 
 use std::arch::x86_64::*;
 
@@ -7,7 +7,7 @@ use super::packing::Im2col;
 
 /// The panel's nr columns of im2col row `kk`, as 16 lanes (lanes past nr are zero).
 #[inline(always)]
-unsafe fn row(x: &Im2col, kk: usize, col: &[i32; 16], vcol: __m512i, contiguous: bool, mask: u16) -> __m512 {
+unsafe fn row(x: &Im2col<f32>, kk: usize, col: &[i32; 16], vcol: __m512i, contiguous: bool, mask: u16) -> __m512 {
     let base = x.src.as_ptr().add(*x.k_offsets.get_unchecked(kk) as usize);
     if contiguous {
         _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
@@ -26,7 +26,7 @@ fn lanes(nr: usize) -> u16 {
 
 /// f32 panel (tract's PackedFormat f32, nr <= 16 wide): for each k, nr consecutive columns.
 #[target_feature(enable = "avx512f")]
-pub(super) unsafe fn pack_f32(x: &Im2col, pi: usize, nr: usize, dst: *mut u8) {
+pub(super) unsafe fn pack_f32(x: &Im2col<f32>, pi: usize, nr: usize, dst: *mut u8) {
     let (col, contiguous) = x.column_offsets(pi, nr);
     let (vcol, mask) = (_mm512_loadu_si512(col.as_ptr() as *const _), lanes(nr));
     let dst = dst as *mut f32;
@@ -38,7 +38,7 @@ pub(super) unsafe fn pack_f32(x: &Im2col, pi: usize, nr: usize, dst: *mut u8) {
 /// bf16 panel (PackedBf16K2(16)): per pair of k, 16 columns x (bf16 B[2kb, j], bf16 B[2kb+1, j]),
 /// K padded with zeros to `kp`. Rounded to nearest even.
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-pub(super) unsafe fn pack_bf16_k2(x: &Im2col, pi: usize, kp: usize, dst: *mut u8) {
+pub(super) unsafe fn pack_bf16_k2(x: &Im2col<f32>, pi: usize, kp: usize, dst: *mut u8) {
     let (col, contiguous) = x.column_offsets(pi, 16);
     let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
     let k = x.k_offsets.len();
@@ -54,45 +54,6 @@ pub(super) unsafe fn pack_bf16_k2(x: &Im2col, pi: usize, kp: usize, dst: *mut u8
         // Low 16 bf16 = row 2kb, high 16 = row 2kb+1, then interleave.
         let cv: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(get(2 * kb + 1), get(2 * kb)));
         _mm512_storeu_si512(dst.add(kb) as *mut _, _mm512_permutexvar_epi16(vidx, cv));
-    }
-}
-
-/// 16 activations to int8, each in the low byte of its i32 lane: round_half_even(x * inv_scale)
-/// clamped to [-127, 127].
-#[inline]
-#[target_feature(enable = "avx512f")]
-unsafe fn quantize_lanes(v: __m512, inv_scale: __m512) -> __m512i {
-    let (lo, hi, byte) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0), _mm512_set1_epi32(0xFF));
-    // Clamp in float first: the conversion turns anything past i32 (and +inf) into i32::MIN.
-    // (NaN is not expected here: the network's own outputs are checked for it.)
-    let x = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(v, inv_scale), lo), hi);
-    let q = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
-    _mm512_and_si512(q, byte)
-}
-
-/// int8 panel (PackedI8K4(16)): per block of 4 k, 16 columns x (q[4kb..4kb+4, j]) as 4 bytes,
-/// K padded with zeros to `kp`.
-#[target_feature(enable = "avx512f,avx512bw")]
-pub(super) unsafe fn pack_i8_k4(x: &Im2col, pi: usize, kp: usize, inv_scale: f32, dst: *mut u8) {
-    let (col, contiguous) = x.column_offsets(pi, 16);
-    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
-    let vinv = _mm512_set1_ps(inv_scale);
-    let k = x.k_offsets.len();
-    let get = |kk: usize| {
-        if kk < k {
-            quantize_lanes(row(x, kk, &col, vcol, contiguous, 0xFFFF), vinv)
-        } else {
-            _mm512_setzero_si512()
-        }
-    };
-    let dst = dst as *mut __m512i;
-    for kb in 0..kp / 4 {
-        // Column j's dword holds rows 4kb..4kb+4 as bytes 0..4 (little-endian).
-        let d = _mm512_or_si512(
-            _mm512_or_si512(get(4 * kb), _mm512_slli_epi32::<8>(get(4 * kb + 1))),
-            _mm512_or_si512(_mm512_slli_epi32::<16>(get(4 * kb + 2)), _mm512_slli_epi32::<24>(get(4 * kb + 3))),
-        );
-        _mm512_storeu_si512(dst.add(kb) as *mut _, d);
     }
 }
 

@@ -6,7 +6,10 @@ use std::sync::{Arc, Barrier, Mutex};
 
 #[cfg(target_arch = "x86_64")]
 use super::maddubs;
-use super::packing::{b_panel_bytes, k_offsets, pack_panel, pack_weights, pad_input, padded_k, Im2col};
+use super::packing::{
+    b_panel_bytes, k_offsets, pack_panel, pack_panel_i8, pack_weights, pad_input, padded_k, quantize_input, Im2col,
+    QUANTIZED_SLACK,
+};
 use super::quant::{dequantize_row, quantize_weights};
 use super::table::{self, Engine, KernelChoice};
 use super::team::Team;
@@ -69,6 +72,8 @@ impl MMMInputValue for PanelView {
 struct Workspace {
     packed_b: Blob,
     padded: Vec<f32>,
+    /// int8: the padded input quantised, with the packer's slack.
+    quantized: Vec<u8>,
     /// Offset in the padded input of im2col row k's first element.
     k_offsets: Vec<u32>,
 }
@@ -189,6 +194,10 @@ impl ConvKernel {
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
         let k_offsets = k_offsets(cin, &g);
         let padded = if g.pad > 0 { vec![0.0; cin * hp * wp] } else { vec![] };
+        let quantized = match precision {
+            Precision::Int8 { .. } => vec![0; cin * hp * wp + QUANTIZED_SLACK],
+            Precision::Float(_) => vec![],
+        };
         Ok(ConvKernel {
             cin,
             cout,
@@ -202,7 +211,12 @@ impl ConvKernel {
             b_panel_bytes,
             bias: tensor1(bias),
             zero: tensor0(0f32),
-            work: Mutex::new(Workspace { packed_b: unsafe { Blob::new_for_size_and_align(0, 64) }, padded, k_offsets }),
+            work: Mutex::new(Workspace {
+                packed_b: unsafe { Blob::new_for_size_and_align(0, 64) },
+                padded,
+                quantized,
+                k_offsets,
+            }),
         })
     }
 
@@ -218,7 +232,7 @@ impl ConvKernel {
         let (ho, wo) = g.out_hw();
         let n = ho * wo;
         let mut guard = self.work.lock().unwrap_or_else(|p| p.into_inner());
-        let Workspace { packed_b, padded, k_offsets } = &mut *guard;
+        let Workspace { packed_b, padded, quantized, k_offsets } = &mut *guard;
         let wp = g.w + 2 * g.pad;
         let src: &[f32] = if g.pad == 0 {
             input
@@ -308,16 +322,24 @@ impl ConvKernel {
             }
             Ok(())
         };
-        let im2col = Im2col { src, k_offsets, n, wo, wp, stride: g.stride };
-        let inv_scale = match self.precision {
-            Precision::Int8 { act_scale } => 1.0 / act_scale,
-            Precision::Float(_) => 1.0,
-        };
+        if let Precision::Int8 { act_scale } = self.precision {
+            quantize_input(src, 1.0 / act_scale, quantized);
+        }
+        let floats = Im2col { src, k_offsets, n, wo, wp, stride: g.stride };
+        let bytes = Im2col { src: &quantized[..], k_offsets, n, wo, wp, stride: g.stride };
+        let int8 = matches!(self.precision, Precision::Int8 { .. });
         let pack = |pa: usize, pb: usize, b_base: usize| {
             for pi in pa..pb {
                 let dst = (b_base + (pi - pa) * self.b_panel_bytes) as *mut u8;
-                // SAFETY: dst has b_panel_bytes for this panel; the offsets were computed for src.
-                unsafe { pack_panel(&self.choice, nr, &im2col, inv_scale, pi, dst) }
+                // SAFETY: dst has b_panel_bytes for this panel; the offsets were computed for the
+                // padded input, which the quantised one mirrors byte for value (plus its slack).
+                unsafe {
+                    if int8 {
+                        pack_panel_i8(&self.choice, nr, &bytes, pi, dst)
+                    } else {
+                        pack_panel(&self.choice, nr, &floats, pi, dst)
+                    }
+                }
             }
         };
         let work = |ti: usize| -> TractResult<()> {

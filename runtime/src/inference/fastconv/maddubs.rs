@@ -88,23 +88,35 @@ pub(super) unsafe fn matmul(
 ) {
     debug_assert!(m0.is_multiple_of(MR));
     let nr = width.nr();
-    for p in m0 / MR..m1.div_ceil(MR) {
-        let rows = (m1 - p * MR).min(MR);
-        let a_panel = a.panel(p);
-        let c_rows = c.add((p * MR - m0) * ldc);
-        for j in 0..cols.div_ceil(nr) {
-            let bp = b.add(j * b_panel_bytes);
-            let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
-            let signed = has_negative(bp, a.kp * nr);
-            match (width, signed) {
-                (Width::Avx2, true) => tile_avx2::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
-                (Width::Avx2, false) => tile_avx2::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
-                (Width::Avx512, true) => tile_avx512::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
-                (Width::Avx512, false) => tile_avx512::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+    let panels = cols.div_ceil(nr);
+    // Each B panel's sign is read once per block of panels, not once per row panel: the check
+    // reads the whole panel, and a 64-channel convolution has 8 row panels.
+    let mut signed = [false; SIGN_BLOCK];
+    for j0 in (0..panels).step_by(SIGN_BLOCK) {
+        let j1 = (j0 + SIGN_BLOCK).min(panels);
+        for j in j0..j1 {
+            signed[j - j0] = has_negative(b.add(j * b_panel_bytes), a.kp * nr);
+        }
+        for p in m0 / MR..m1.div_ceil(MR) {
+            let rows = (m1 - p * MR).min(MR);
+            let a_panel = a.panel(p);
+            let c_rows = c.add((p * MR - m0) * ldc);
+            for j in j0..j1 {
+                let bp = b.add(j * b_panel_bytes);
+                let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
+                match (width, signed[j - j0]) {
+                    (Width::Avx2, true) => tile_avx2::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                    (Width::Avx2, false) => tile_avx2::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                    (Width::Avx512, true) => tile_avx512::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                    (Width::Avx512, false) => tile_avx512::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                }
             }
         }
     }
 }
+
+/// B panels whose signs [`matmul`] checks together (a small stack array).
+const SIGN_BLOCK: usize = 64;
 
 /// Whether any of the `len` bytes at `p` (a multiple of 32) is negative: the sign check of a B
 /// panel at either width (every CPU with AVX-512 BW has AVX2, and the check is a small part of a

@@ -94,10 +94,11 @@ pub(super) fn pad_input(input: &[f32], padded: &mut [f32], cin: usize, g: &Geome
     }
 }
 
-/// Where one run's im2col panels come from: the padded input, the offset of each im2col row k,
-/// and the output geometry that maps a column to its input position.
-pub(super) struct Im2col<'a> {
-    pub src: &'a [f32],
+/// Where one run's im2col panels come from: the padded input (f32, or int8 bytes quantised once),
+/// the offset of each im2col row k, and the output geometry that maps a column to its input
+/// position.
+pub(super) struct Im2col<'a, T> {
+    pub src: &'a [T],
     pub k_offsets: &'a [u32],
     pub n: usize,
     pub wo: usize,
@@ -105,7 +106,7 @@ pub(super) struct Im2col<'a> {
     pub stride: usize,
 }
 
-impl Im2col<'_> {
+impl<T> Im2col<'_, T> {
     /// Per-column source offsets of panel `pi` (nr columns) in the padded input (columns past `n`
     /// repeat the last one: read, never stored), and whether the panel's columns are one
     /// contiguous run.
@@ -123,12 +124,11 @@ impl Im2col<'_> {
     }
 }
 
-/// Writes B panel `pi` (nr columns over the full K) at `dst` in `choice`'s layout; int8 values
-/// are quantised with `inv_scale`.
+/// Writes float B panel `pi` (nr columns over the full K) at `dst` in `choice`'s layout.
 ///
 /// # Safety
 /// `dst` has the panel's bytes (`b_panel_bytes`), and the offsets were computed for `src`.
-pub(super) unsafe fn pack_panel(choice: &KernelChoice, nr: usize, x: &Im2col, inv_scale: f32, pi: usize, dst: *mut u8) {
+pub(super) unsafe fn pack_panel(choice: &KernelChoice, nr: usize, x: &Im2col<f32>, pi: usize, dst: *mut u8) {
     #[cfg(target_arch = "x86_64")]
     {
         use super::{avx2, avx512};
@@ -137,13 +137,43 @@ pub(super) unsafe fn pack_panel(choice: &KernelChoice, nr: usize, x: &Im2col, in
             (BLayout::F32, Simd::Avx512) => avx512::pack_f32(x, pi, nr, dst),
             (BLayout::F32, Simd::Avx2) => avx2::pack_f32(x, pi, nr, dst),
             (BLayout::Bf16K2, Simd::Avx512) => avx512::pack_bf16_k2(x, pi, kp, dst),
-            (BLayout::I8K4, Simd::Avx512) => avx512::pack_i8_k4(x, pi, kp, inv_scale, dst),
-            (BLayout::I8K4, Simd::Avx2) => avx2::pack_i8_k4(x, pi, kp, inv_scale, dst),
-            (b, s) => unreachable!("no {s:?} packing for {b:?}: the kernel table names only written ones"),
+            (b, s) => unreachable!("no {s:?} float packing for {b:?}: the kernel table names only written ones"),
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("no kernels of ours on this architecture: {choice:?} {nr} {inv_scale} {pi} {dst:?} {}", x.n)
+    unreachable!("no kernels of ours on this architecture: {choice:?} {nr} {pi} {dst:?} {}", x.n)
+}
+
+/// Bytes of slack the quantised input needs past its end: the int8 packer's 4-byte gathers read
+/// up to 3 bytes past the last value they keep.
+pub(super) const QUANTIZED_SLACK: usize = 4;
+
+/// The padded input quantised for the int8 kernels, once per run: round_half_even(x * inv_scale)
+/// clamped to [-127, 127], as bytes. Each input value feeds kh*kw im2col rows, so quantising the
+/// input rather than the im2col elements does a ninth of the work on a 3x3 convolution, and the
+/// packer then moves bytes, not floats.
+pub(super) fn quantize_input(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
+    assert!(dst.len() >= src.len() + QUANTIZED_SLACK, "quantised input buffer too short");
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the int8 kernels of the table all need AVX2 and FMA.
+    unsafe {
+        super::avx2::quantize(src, inv_scale, dst)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no kernels of ours on this architecture: {inv_scale}")
+}
+
+/// Writes int8 B panel `pi` (PackedI8K4(nr)) at `dst` from the quantised input.
+///
+/// # Safety
+/// `dst` has the panel's bytes (`b_panel_bytes`), the offsets were computed for `src`, and `src`
+/// has [`QUANTIZED_SLACK`] bytes past the input.
+pub(super) unsafe fn pack_panel_i8(choice: &KernelChoice, nr: usize, x: &Im2col<u8>, pi: usize, dst: *mut u8) {
+    debug_assert_eq!(choice.b, BLayout::I8K4);
+    #[cfg(target_arch = "x86_64")]
+    super::avx2::pack_i8_k4(x, pi, nr, padded_k(choice, x.k_offsets.len()), dst);
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no kernels of ours on this architecture: {choice:?} {nr} {pi} {dst:?} {}", x.n)
 }
 
 #[cfg(test)]
@@ -167,6 +197,75 @@ mod tests {
             let got = k.run(&x).unwrap();
             for (a, e) in f32s(&got).iter().zip(&want) {
                 assert!((a - e).abs() <= 1e-5, "{a} vs {e}");
+            }
+        }
+    }
+
+    /// Every int8 panel, at both widths, against im2col written out naively from the quantised
+    /// input: contiguous panels, panels over two or more output rows, stride 2, partial last
+    /// panels (output widths 5, 10, 11, 12, 40), K not a multiple of 4.
+    #[test]
+    fn int8_panels_hold_the_quantised_im2col() {
+        use super::{k_offsets, pack_panel_i8, quantize_input, Im2col, QUANTIZED_SLACK};
+        use crate::fastconv::table::{BLayout, Engine, KernelChoice, Simd};
+        use crate::fastconv::Geometry;
+        if !crate::inference::isa::avx2() {
+            eprintln!("SKIPPED: int8 packing: this CPU (within PPGEO_ISA) has no AVX2");
+            return;
+        }
+        let choice = KernelChoice {
+            name: "test",
+            engine: Engine::Tract,
+            packing: 0,
+            b: BLayout::I8K4,
+            simd: Simd::Avx2,
+            k_tile: 1,
+        };
+        let mut seed = 3u32;
+        for (cin, h, w, kh, stride, pad) in [
+            (3, 9, 40, 3, 1, 1),
+            (2, 7, 20, 3, 2, 1),
+            (5, 6, 10, 1, 1, 0),
+            (3, 11, 24, 7, 2, 3),
+            (1, 4, 5, 3, 1, 1),
+            (2, 5, 12, 2, 1, 0),
+        ] {
+            let g = Geometry { h, w, kh, kw: kh, stride, pad, batched: true, reflect: false };
+            let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+            let x: Vec<f32> = (0..cin * hp * wp)
+                .map(|_| {
+                    seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+                    (seed >> 8) as f32 / (1 << 24) as f32 * 4.0 - 2.0
+                })
+                .collect();
+            let inv_scale = 70.0;
+            let mut q = vec![0u8; x.len() + QUANTIZED_SLACK];
+            quantize_input(&x, inv_scale, &mut q);
+            for (v, &b) in x.iter().zip(&q) {
+                assert_eq!(b as i8, (v * inv_scale).round_ties_even().clamp(-127.0, 127.0) as i8);
+            }
+            let offsets = k_offsets(cin, &g);
+            let (ho, wo) = g.out_hw();
+            let (n, k) = (ho * wo, offsets.len());
+            let kp = k.div_ceil(4) * 4;
+            let im2col = Im2col { src: &q[..], k_offsets: &offsets, n, wo, wp, stride };
+            for nr in [8, 16] {
+                for pi in 0..n.div_ceil(nr) {
+                    let mut got = vec![0xAAu8; kp * nr];
+                    unsafe { pack_panel_i8(&choice, nr, &im2col, pi, got.as_mut_ptr()) };
+                    for kb in 0..kp / 4 {
+                        for j in 0..nr.min(n - pi * nr) {
+                            let c = pi * nr + j;
+                            let at = (c / wo) * stride * wp + (c % wo) * stride;
+                            for i in 0..4 {
+                                let kk = 4 * kb + i;
+                                let want = if kk < k { q[offsets[kk] as usize + at] } else { 0 };
+                                let pos = (kb * nr + j) * 4 + i;
+                                assert_eq!(got[pos], want, "{g:?} nr {nr} panel {pi} column {j} k {kk}");
+                            }
+                        }
+                    }
+                }
             }
         }
     }
