@@ -59,7 +59,10 @@ pub(super) unsafe fn quantize(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
         i += 32;
     }
     for (d, &v) in dst[i..].iter_mut().zip(&src[i..]) {
-        *d = (v * inv_scale).clamp(-127.0, 127.0).round_ties_even() as i8 as u8;
+        // max then min, as the vector code: a NaN becomes -127 in both (f32::clamp keeps it).
+        #[allow(clippy::manual_clamp)]
+        let x = (v * inv_scale).max(-127.0).min(127.0);
+        *d = x.round_ties_even() as i8 as u8;
     }
 }
 
