@@ -111,7 +111,6 @@ def test_two_gloo_processes_match_one_on_the_same_global_batch(frames, tmp_path)
             assert ratio <= 1e-2, f"{k}: {ratio:.2%}"
 
 
-
 def _disparity(job, batch):
     with torch.no_grad():
         return job.depth_decoder(job.depth_encoder(batch["cur"]))[0]

@@ -257,8 +257,8 @@ impl ConvKernel {
         let out = unsafe { Tensor::uninitialized::<f32>(&[self.cout, n])? };
         let barrier = Barrier::new(t);
         let k_offsets: &[u32] = k_offsets;
+        let int8 = matches!(self.precision, Precision::Int8 { .. });
         let matmul = |ti: usize, m0: usize, m1: usize, n0: usize, n1: usize, b_base: usize| -> TractResult<()> {
-            let int8 = matches!(self.precision, Precision::Int8 { .. });
             // SAFETY: [m0, m1) x [n0, n1) lies inside `out` ([cout, n] row-major), and each thread
             // writes a disjoint block of it.
             unsafe {
@@ -327,7 +327,6 @@ impl ConvKernel {
         }
         let floats = Im2col { src, k_offsets, n, wo, wp, stride: g.stride };
         let bytes = Im2col { src: &quantized[..], k_offsets, n, wo, wp, stride: g.stride };
-        let int8 = matches!(self.precision, Precision::Int8 { .. });
         let pack = |pa: usize, pb: usize, b_base: usize| {
             for pi in pa..pb {
                 let dst = (b_base + (pi - pa) * self.b_panel_bytes) as *mut u8;
