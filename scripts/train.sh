@@ -17,14 +17,15 @@ case "$recipe" in
     smoke)
         episodes=2; ep_steps=60; heldout=1; size=(--size 64x128); interval=1
         s1=(--max-steps 6 --batch-size 2); s2=(--max-steps 6 --batch-size 2); bc=(--max-steps 6 --batch-size 4)
-        eval_episodes=1; eval_steps=20; eval_rate=2 ;;
+        eval_episodes=1; eval_steps=20; eval_rate=5 ;;
     cpu)
         episodes=12; ep_steps=300; heldout=2; size=(); interval=3
         s1=(--size 128x256 --epochs 1 --batch-size 4 --lr-cycle-steps 400)
         s2=(--epochs 1 --batch-size 4 --max-steps 600 --lr-cycle-steps 300)
         bc=(--epochs 2 --batch-size 8 --lr-cycle-steps 400)
-        # lockstep waits for a tick that ran on time: at 2 Hz one fits beside the renderer on 2 cores
-        eval_episodes=10; eval_steps=300; eval_rate=2 ;;
+        # lockstep waits for a tick that ran on time; the renderer is idle meanwhile, so the daemon
+        # has both cores: at 5 Hz an fp32 or int8 tick fits on a 2-core Xeon or EPYC
+        eval_episodes=10; eval_steps=300; eval_rate=5 ;;
     gpu)
         episodes=200; ep_steps=600; heldout=5; size=(); interval=3
         s1=(--epochs 20 --batch-size 32 --workers 4); s2=(--epochs 20 --batch-size 32 --workers 4)
@@ -62,26 +63,30 @@ log "[4/7] behaviour cloning: CILRS + planner on the PPGeo encoder, and on a ran
 
 log "[5/7] export (fp32 and int8, calibrated on held-out camera frames)"
 calib="$(ls -d "$out"/data-heldout/episode_*/native | head -1)"
-for init in ppgeo random; do
+for init in ppgeo random untrained; do
     if [[ -f "$out/models-$init/manifest.json" ]]; then continue; fi
-    "$PY" -m ppgeo_export --out "$out/models-$init" -c "$out/stage2/stage2.ckpt" \
-        -c "$out/bc-$init/cilrs.ckpt" -c "$out/bc-$init/planner.ckpt" --calibration-frames "$calib"
+    weights=(--untrained --seed 0)
+    [[ $init != untrained ]] && weights=(-c "$out/stage2/stage2.ckpt" -c "$out/bc-$init/cilrs.ckpt" -c "$out/bc-$init/planner.ckpt")
+    "$PY" -m ppgeo_export --out "$out/models-$init" "${weights[@]}" --calibration-frames "$calib"
 done
 
 log "[6/7] intrinsics from the trained PoseNet: ppgeo calib estimate on held-out frames"
 "$PPGEO" --models "$out/models-ppgeo" calib estimate --frames "$(dirname "$calib")/ppgeo" \
     --out "$out/calib-estimate.toml"
 
-log "[7/7] closed loop on $eval_episodes held-out maps (seeds from 1000): torch, ppgeo-rt fp32 and int8"
-for init in ppgeo random; do
-    ck=(--checkpoint "$out/stage2/stage2.ckpt" --checkpoint "$out/bc-$init/cilrs.ckpt"
-        --checkpoint "$out/bc-$init/planner.ckpt")
-    for conv in auto fp32; do
+log "[7/7] closed loop on $eval_episodes held-out maps (seeds from 1000): torch, ppgeo-rt int8 (auto) and fp32"
+# Lockstep: the results do not depend on the machine's speed, and ppgeo-rt's outputs do not depend on
+# its thread count, so the daemon takes both cores while the simulator waits for its control.
+for conv in auto fp32; do
+    for init in ppgeo random untrained; do
+        ck=()
+        [[ $init != untrained ]] && ck=(--checkpoint "$out/stage2/stage2.ckpt" --checkpoint "$out/bc-$init/cilrs.ckpt"
+                                        --checkpoint "$out/bc-$init/planner.ckpt")
         drivers=(--driver daemon); [[ $conv == auto ]] && drivers+=(--driver torch)
         [[ -f "$out/eval-$init-$conv/summary.json" ]] && continue
-        "$SIM_PY" -m ppgeo_sim eval "${drivers[@]}" --conv "$conv" --rate-hz "$eval_rate" --models "$out/models-$init" \
-            "${ck[@]}" --episodes "$eval_episodes" --seed-start 1000 --max-steps "$eval_steps" \
-            --out "$out/eval-$init-$conv" >/dev/null
+        "$SIM_PY" -m ppgeo_sim eval "${drivers[@]}" --conv "$conv" --rate-hz "$eval_rate" --threads 2 \
+            --models "$out/models-$init" "${ck[@]}" --episodes "$eval_episodes" --seed-start 1000 \
+            --max-steps "$eval_steps" --out "$out/eval-$init-$conv" >/dev/null
     done
 done
 "$PY" - "$out" <<'EOF'
@@ -92,7 +97,7 @@ for which in ("untrained", "trained"):
     print(f"stage 1 {which}: fx {g['fx']:.1f} fy {g['fy']:.1f} cx {g['cx']:.1f} cy {g['cy']:.1f} (true "
           f"{g['true']['fx']:.1f} {g['true']['fy']:.1f} {g['true']['cx']:.1f} {g['true']['cy']:.1f}); rotation "
           f"{g['rotation_error_deg']:.3f} deg, translation direction {g['translation_direction_error_deg']:.2f} deg")
-for init in ("ppgeo", "random"):
+for init in ("ppgeo", "random", "untrained"):
     for conv in ("auto", "fp32"):
         s = json.load(open(os.path.join(out, f"eval-{init}-{conv}", "summary.json")))
         for driver, v in s.items():
