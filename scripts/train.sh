@@ -9,6 +9,10 @@
 # the full recipe (torchrun over every GPU), smoke: every step at toy size (a quarter of an hour). Run it again after an interruption:
 # finished steps are skipped and a training stage resumes from its state.pt. Progress on stderr.
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
+
+# One function, so that bash has read the whole script before it runs a step: editing this file
+# while a run goes on does not change that run.
+main() {
 cd "$REPO"
 recipe="${1:-cpu}"
 out="${2:-runs/train-$recipe}"
@@ -97,11 +101,14 @@ for which in ("untrained", "trained"):
     print(f"stage 1 {which}: fx {g['fx']:.1f} fy {g['fy']:.1f} cx {g['cx']:.1f} cy {g['cy']:.1f} (true "
           f"{g['true']['fx']:.1f} {g['true']['fy']:.1f} {g['true']['cx']:.1f} {g['true']['cy']:.1f}); rotation "
           f"{g['rotation_error_deg']:.3f} deg, translation direction {g['translation_direction_error_deg']:.2f} deg")
-for init in ("ppgeo", "random", "untrained"):
-    for conv in ("auto", "fp32"):
-        s = json.load(open(os.path.join(out, f"eval-{init}-{conv}", "summary.json")))
-        for driver, v in s.items():
-            print(f"{init:6s} {driver:28s} route completion {v['route_completion_mean']:.3f} "
-                  f"+- {v['route_completion_std']:.3f} over {v['episodes']} episodes, {v['outcomes']}")
 EOF
-log "done: $out"
+evals=()
+for init in ppgeo random untrained; do
+    for conv in auto fp32; do evals+=(--eval "$init=$out/eval-$init-$conv"); done
+done
+"$SIM_PY" -m ppgeo_sim compare "${evals[@]}" --title "closed loop, $eval_episodes held-out maps, $recipe recipe" \
+    --out "$out"
+log "done: $out (closed_loop.md, closed_loop.png)"
+}
+
+main "$@"

@@ -2,6 +2,7 @@
 
   eval     drive seeded episodes with one or more drivers; metrics, logs, table and pictures
   collect  the IDM expert drives (with injected steering noise); a dataset for training
+  compare  one table and plot over several eval folders (policies x drivers, paired with torch)
 """
 import argparse
 import json
@@ -115,6 +116,24 @@ def cmd_collect(a) -> int:
     return 0
 
 
+def cmd_compare(a) -> int:
+    evals = []
+    for item in a.eval:
+        label, sep, folder = item.partition("=")
+        if not sep or not label:
+            raise ValueError(f"--eval {item!r}: expected POLICY=FOLDER")
+        if not os.path.isfile(os.path.join(folder, "episodes.jsonl")):
+            raise FileNotFoundError(f"--eval {item!r}: no episodes.jsonl in {folder}: run ppgeo_sim eval --out {folder}")
+        evals.append((label, folder))
+    md, rows = report.compare(evals)
+    out = report.ensure_dir(a.out)
+    with open(os.path.join(out, "closed_loop.md"), "w") as f:
+        f.write(md)
+    report.plot_compare(os.path.join(out, "closed_loop.png"), rows, a.title)
+    print(md, end="")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m ppgeo_sim", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -146,11 +165,16 @@ def main(argv=None) -> int:
                    help="chance per step to start a steering perturbation (default 0.05)")
     c.add_argument("--noise-steps", type=int, default=5, help="steps a perturbation lasts (default 5)")
     c.add_argument("--noise-std", type=float, default=0.2, help="perturbation steer, standard deviation (default 0.2)")
+    m = sub.add_parser("compare", help="one table and plot over several eval folders")
+    m.add_argument("--eval", action="append", required=True, metavar="POLICY=FOLDER",
+                   help="an eval run's output folder and the policy's name in the table (repeatable)")
+    m.add_argument("--title", default="closed loop, held-out maps", help="the plot's title")
+    m.add_argument("--out", required=True, help="folder for closed_loop.md and closed_loop.png")
     a = p.parse_args(argv)
     if a.cmd == "eval":
         a.driver = a.driver or ["daemon"]
     try:
-        return {"eval": cmd_eval, "collect": cmd_collect}[a.cmd](a)
+        return {"eval": cmd_eval, "collect": cmd_collect, "compare": cmd_compare}[a.cmd](a)
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # noqa: BLE001 - one clear line for the user, not a traceback

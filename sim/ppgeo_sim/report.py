@@ -108,3 +108,64 @@ def plot_strip(path: str, strip, title: str, cols: int = 4) -> None:
 def ensure_dir(path: str) -> str:
     os.makedirs(path, exist_ok=True)
     return path
+
+
+def read_jsonl(path: str) -> list:
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def compare(evals) -> tuple:
+    """One table over several evaluation folders: evals is [(policy label, folder)], each folder
+    an `eval` run's output. Drivers other than torch are paired with the torch reference of the
+    same policy on the same seeds: the difference of their route completion, in percentage points.
+    Returns (markdown, rows) where rows are (policy, driver, [route completion per episode])."""
+    torch_rc = {}       # policy -> {seed: route completion}
+    groups = []         # (policy, driver label, episode rows), in the order given
+    for policy, folder in evals:
+        by_driver = {}
+        for r in read_jsonl(os.path.join(folder, "episodes.jsonl")):
+            by_driver.setdefault(r["driver"], []).append(r)
+            if r["driver"] == "torch":
+                torch_rc.setdefault(policy, {})[r["seed"]] = r["route_completion"]
+        groups += [(policy, d, rs) for d, rs in by_driver.items()]
+    order = {"torch": 0}
+    groups.sort(key=lambda g: ([p for p, _ in evals].index(g[0]), order.get(g[1], 1), g[1]))
+    lines = ["| policy | driver | episodes | route completion (mean ± sd) | vs torch, points (mean ± sd) | "
+             "outcomes | distance m | speed m/s | abs lateral m | abs steer - expert |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = []
+    for policy, driver, rs in groups:
+        s = summary(rs)
+        ref = torch_rc.get(policy, {})
+        paired = [100.0 * (r["route_completion"] - ref[r["seed"]]) for r in rs if r["seed"] in ref]
+        vs = "-" if driver == "torch" or not paired else f"{round(float(np.mean(paired)), 1) + 0.0:+.1f} ± {np.std(paired):.1f}"
+        oc = ", ".join(f"{k} {v}" for k, v in sorted(s["outcomes"].items()))
+        lines.append(f"| {policy} | {driver} | {s['episodes']} | {s['route_completion_mean']:.3f} ± "
+                     f"{s['route_completion_std']:.3f} | {vs} | {oc} | {s['distance_m_mean']} | "
+                     f"{s['mean_speed_mps']} | {s['mean_abs_lateral_m']} | {s['mean_abs_steer_vs_expert']} |")
+        rows.append((policy, driver, [r["route_completion"] for r in rs]))
+    return "\n".join(lines) + "\n", rows
+
+
+def plot_compare(path: str, rows, title: str) -> None:
+    """Route completion per policy and driver: a bar at the mean, a dot per episode."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.9 * len(rows) + 1.5), 4.5), dpi=90)
+    colours = {}
+    for i, (policy, driver, rc) in enumerate(rows):
+        first = policy not in colours
+        c = colours.setdefault(policy, f"C{len(colours)}")
+        ax.bar(i, np.mean(rc) if rc else 0.0, color=c, alpha=0.45, label=policy if first else None)
+        jitter = np.linspace(-0.25, 0.25, len(rc)) if len(rc) > 1 else np.zeros(len(rc))
+        ax.plot(i + jitter, rc, "o", color=c, ms=4)
+    ax.set_xticks(range(len(rows)), [f"{p}\n{d}" for p, d, _ in rows], fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("route completion")
+    ax.set_title(title, fontsize=10)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
