@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # PPGeo from the simulator's camera to a policy ppgeo-rt deploys (docs/training.md):
 #   expert episodes -> stage 1 -> stage 2 -> behaviour cloning (PPGeo-pretrained encoder, and a
-#   randomly initialised one at the same budget) -> export (fp32, int8) -> closed loop on held-out maps
+#   randomly initialised one at the same budget) -> export (fp32, int8) -> int8 accuracy on the trained
+#   weights -> closed loop on held-out maps
 #
 #   bash scripts/train.sh [cpu|gpu|smoke] [OUT]      (default: cpu into runs/train-<recipe>)
 #
@@ -45,11 +46,11 @@ build_rust
 mkdir -p "$out"
 data="$out/data"
 
-log "[1/7] expert episodes: $episodes maps from seed 0 (training), $heldout from seed 1000 (held out)"
+log "[1/8] expert episodes: $episodes maps from seed 0 (training), $heldout from seed 1000 (held out)"
 "$SIM_PY" -m ppgeo_sim collect --episodes "$episodes" --max-steps "$ep_steps" --out "$data"
 "$SIM_PY" -m ppgeo_sim collect --episodes "$heldout" --seed-start 1000 --max-steps "$ep_steps" --out "$out/data-heldout"
 
-log "[2/7] stage 1: DepthNet + PoseNet with the intrinsics heads"
+log "[2/8] stage 1: DepthNet + PoseNet with the intrinsics heads"
 "${train[@]}" stage1 --data "$data" --out "$out/stage1" --interval "$interval" "${s1[@]}" "${size[@]}"
 for which in untrained trained; do
     ck=(); [[ $which == trained ]] && ck=(--stage1 "$out/stage1/stage1.ckpt")
@@ -57,15 +58,15 @@ for which in untrained trained; do
         --out "$out/geometry-$which.json" >/dev/null
 done
 
-log "[3/7] stage 2: the visual encoder's ego-motion through the frozen stage 1"
+log "[3/8] stage 2: the visual encoder's ego-motion through the frozen stage 1"
 "${train[@]}" stage2 --data "$data" --stage1 "$out/stage1/stage1.ckpt" --out "$out/stage2" \
     --interval "$interval" "${s2[@]}" "${size[@]}"
 
-log "[4/7] behaviour cloning: CILRS + planner on the PPGeo encoder, and on a random one"
+log "[4/8] behaviour cloning: CILRS + planner on the PPGeo encoder, and on a random one"
 "${train[@]}" bc --data "$data" --encoder "$out/stage2/stage2.ckpt" --out "$out/bc-ppgeo" "${bc[@]}" "${size[@]}"
 "${train[@]}" bc --data "$data" --random-encoder --out "$out/bc-random" "${bc[@]}" "${size[@]}"
 
-log "[5/7] export (fp32 and int8, calibrated on held-out camera frames)"
+log "[5/8] export (fp32 and int8, calibrated on held-out camera frames)"
 calib="$(ls -d "$out"/data-heldout/episode_*/native | head -1)"
 for init in ppgeo random untrained; do
     if [[ -f "$out/models-$init/manifest.json" ]]; then continue; fi
@@ -74,11 +75,20 @@ for init in ppgeo random untrained; do
     "$PY" -m ppgeo_export --out "$out/models-$init" "${weights[@]}" --calibration-frames "$calib"
 done
 
-log "[6/7] intrinsics from the trained PoseNet: ppgeo calib estimate on held-out frames"
+log "[6/8] intrinsics from the trained PoseNet: ppgeo calib estimate on held-out frames"
 "$PPGEO" --models "$out/models-ppgeo" calib estimate --frames "$(dirname "$calib")/ppgeo" \
     --out "$out/calib-estimate.toml"
 
-log "[7/7] closed loop on $eval_episodes held-out maps (seeds from 1000): torch, ppgeo-rt int8 (auto) and fp32"
+log "[7/8] each reduced-precision path against fp32 on the trained weights (ppgeo-bench accuracy)"
+# The frames: the held-out episode the int8 calibration did not see (the bench skips the calibration's).
+frames="$(ls -d "$out"/data-heldout/episode_*/native | tail -1)"
+for init in ppgeo random; do
+    [[ -f "$out/bench-$init/report.json" ]] && continue
+    "$PPGEO_BENCH" --networks-only --short --models "$out/models-$init" --accuracy-frames "$frames" \
+        --out "$out/bench-$init" >/dev/null
+done
+
+log "[8/8] closed loop on $eval_episodes held-out maps (seeds from 1000): torch, ppgeo-rt int8 (auto) and fp32"
 # Lockstep: the results do not depend on the machine's speed, and ppgeo-rt's outputs do not depend on
 # its thread count, so the daemon takes both cores while the simulator waits for its control.
 for conv in auto fp32; do
