@@ -55,46 +55,50 @@ def cmd_eval(a) -> int:
     from .episode import run_episode
     out = report.ensure_dir(a.out)
     seeds = seeds_of(a)
-    world = make_world(a)
     episodes_rows, step_rows, summaries = [], [], {}
     maps, driven = {}, {}   # the pictured seeds: their lanes and route, and every driver's episode
     total = len(seeds) * len(a.driver)
     done, t_start = 0, time.monotonic()
-    try:
-        for name in a.driver:
-            workdir = os.path.join(out, f"{name}-{a.mode}-{a.conv}" if name == "daemon" else name)
-            driver = drivers.make(name, a, workdir, a.width, a.height)
-            label = getattr(driver, "label", name)
-            rows, latencies = [], []
-            try:
-                for seed in seeds:
-                    t0 = time.monotonic()
-                    ep = run_episode(world, driver, seed, strip_every=a.strip_every if seed in seeds[:a.plots] else 0)
-                    row = dict(ep.metrics(), driver=label)
-                    timing = {"wall_s": round(time.monotonic() - t0, 2)}
-                    if name == "daemon":
-                        latencies += driver.latencies_ms()
-                        timing.update(driver.episode_timing())
-                    row["timing"] = timing
-                    rows.append(row)
-                    step_rows += [dict(vars(s), seed=seed, driver=label) for s in ep.steps]
-                    if seed in seeds[:a.plots]:
-                        if seed not in maps:
-                            maps[seed] = (world.lanes_polylines(), world.route_polylines())
-                        driven.setdefault(seed, []).append((label, ep))
-                        report.plot_strip(os.path.join(out, f"strip_{label}_seed{seed}.png"), ep.strip,
-                                          f"seed {seed}: {label}, steer as published (+ right)")
-                    done += 1
-                    eta = (time.monotonic() - t_start) / done * (total - done)
-                    log(f"{label} seed {seed}: {row['outcome']}, route {row['route_completion']:.0%}, "
-                        f"{row['steps']} steps in {timing['wall_s']} s  [{done}/{total}, ETA {eta:.0f} s]")
-            finally:
-                driver.close()
-            summaries[label] = dict(report.summary(rows),
-                                    latency_ms=report.percentiles(latencies) if name == "daemon" else None)
-            episodes_rows += rows
-    finally:
-        world.close()
+    for name in a.driver:
+        workdir = os.path.join(out, f"{name}-{a.mode}-{a.conv}" if name == "daemon" else name)
+        driver = drivers.make(name, a, workdir, a.width, a.height)
+        label = getattr(driver, "label", name)
+        rows, latencies = [], []
+        try:
+            for seed in seeds:
+                # A fresh MetaDrive per episode: a reset keeps some of the physics' state from
+                # the episode before (the same map then drives differently after step 20 or
+                # so), and a driver's episode must not depend on what ran before it.
+                world = make_world(a)
+                t0 = time.monotonic()
+                try:
+                    ep = run_episode(world, driver, seed,
+                                     strip_every=a.strip_every if seed in seeds[:a.plots] else 0)
+                    if seed in seeds[:a.plots] and seed not in maps:
+                        maps[seed] = (world.lanes_polylines(), world.route_polylines())
+                finally:
+                    world.close()
+                row = dict(ep.metrics(), driver=label)
+                timing = {"wall_s": round(time.monotonic() - t0, 2)}
+                if name == "daemon":
+                    latencies += driver.latencies_ms()
+                    timing.update(driver.episode_timing())
+                row["timing"] = timing
+                rows.append(row)
+                step_rows += [dict(vars(s), seed=seed, driver=label) for s in ep.steps]
+                if seed in seeds[:a.plots]:
+                    driven.setdefault(seed, []).append((label, ep))
+                    report.plot_strip(os.path.join(out, f"strip_{label}_seed{seed}.png"), ep.strip,
+                                      f"seed {seed}: {label}, steer as published (+ right)")
+                done += 1
+                eta = (time.monotonic() - t_start) / done * (total - done)
+                log(f"{label} seed {seed}: {row['outcome']}, route {row['route_completion']:.0%}, "
+                    f"{row['steps']} steps in {timing['wall_s']} s  [{done}/{total}, ETA {eta:.0f} s]")
+        finally:
+            driver.close()
+        summaries[label] = dict(report.summary(rows),
+                                latency_ms=report.percentiles(latencies) if name == "daemon" else None)
+        episodes_rows += rows
     for seed, eps in driven.items():
         report.plot_path(os.path.join(out, f"path_seed{seed}.png"), *maps[seed], eps, f"map seed {seed}")
     report.write_jsonl(os.path.join(out, "episodes.jsonl"), episodes_rows)

@@ -183,3 +183,16 @@ def test_collect_writes_frames_labels_and_the_true_camera(world, tmp_path):
     v = cam["cy"] + cam["fy"] * 0.8 / 10.0
     assert u == pytest.approx((film.x + 1) / 2 * cam["width"], abs=0.01)
     assert v == pytest.approx((1 - film.y) / 2 * cam["height"], abs=0.01)
+
+
+def test_an_episode_does_not_depend_on_the_episodes_before_it(tmp_path):
+    """The expert drives map 1000, then 1003, then 1000 again in one eval: the two episodes on
+    map 1000 are identical step for step (a MetaDrive reset alone keeps physics state from the
+    episode before: they would part after about 20 steps)."""
+    steps, episodes = run_cli(tmp_path, "--driver", "expert", "--seeds", "1000,1003,1000", "--max-steps", "60",
+                              "--plots", "0")
+    runs = [[s for s in steps if s["seed"] == 1000][i * 60:(i + 1) * 60] for i in range(2)]
+    assert [e["steps"] for e in episodes] == [60, 60, 60]
+    assert runs[0][30]["speed_mps"] > 3.0  # the car is moving: the physics has something to repeat
+    assert runs[0] == runs[1]
+
