@@ -53,6 +53,7 @@ log "[1/8] expert episodes: $episodes maps from seed 0 (training), $heldout from
 log "[2/8] stage 1: DepthNet + PoseNet with the intrinsics heads"
 "${train[@]}" stage1 --data "$data" --out "$out/stage1" --interval "$interval" "${s1[@]}" "${size[@]}"
 for which in untrained trained; do
+    [[ -f "$out/geometry-$which.json" ]] && continue
     ck=(); [[ $which == trained ]] && ck=(--stage1 "$out/stage1/stage1.ckpt")
     "$PY" -m ppgeo_train eval-geometry --data "$out/data-heldout" --interval "$interval" "${ck[@]}" "${size[@]}" \
         --out "$out/geometry-$which.json" >/dev/null
