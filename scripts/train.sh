@@ -89,21 +89,23 @@ for init in ppgeo random; do
         --out "$out/bench-$init" >/dev/null
 done
 
-log "[8/8] closed loop on $eval_episodes held-out maps (seeds from 1000): torch, ppgeo-rt int8 and fp32"
+log "[8/8] closed loop on $eval_episodes held-out maps (seeds from 1000): torch, then ppgeo-rt fp32 and int8"
 # Lockstep: the results do not depend on the machine's speed, and ppgeo-rt's outputs do not depend on
 # its thread count, so the daemon takes both cores while the simulator waits for its control.
+# The torch references of every policy come first: they answer whether pre-training beat random
+# initialisation before the deployment paths are judged against them.
 # int8 is named: "auto" takes it only where the export found it within the accuracy bound, and
 # falls back to fp32 otherwise; the closed loop shows what int8 does to the driving either way.
-for conv in int8 fp32; do
+for path in torch fp32 int8; do
     for init in ppgeo random untrained; do
+        [[ -f "$out/eval-$init-$path/summary.json" ]] && continue
         ck=()
         [[ $init != untrained ]] && ck=(--checkpoint "$out/stage2/stage2.ckpt" --checkpoint "$out/bc-$init/cilrs.ckpt"
                                         --checkpoint "$out/bc-$init/planner.ckpt")
-        drivers=(--driver daemon); [[ $conv == int8 ]] && drivers+=(--driver torch)
-        [[ -f "$out/eval-$init-$conv/summary.json" ]] && continue
-        "$SIM_PY" -m ppgeo_sim eval "${drivers[@]}" --conv "$conv" --rate-hz "$eval_rate" --threads 2 \
-            --models "$out/models-$init" "${ck[@]}" --episodes "$eval_episodes" --seed-start 1000 \
-            --max-steps "$eval_steps" --out "$out/eval-$init-$conv" >/dev/null
+        driver=(--driver daemon --conv "$path" --rate-hz "$eval_rate" --threads 2)
+        [[ $path == torch ]] && driver=(--driver torch)
+        "$SIM_PY" -m ppgeo_sim eval "${driver[@]}" --models "$out/models-$init" "${ck[@]}" \
+            --episodes "$eval_episodes" --seed-start 1000 --max-steps "$eval_steps" --out "$out/eval-$init-$path" >/dev/null
     done
 done
 "$PY" - "$out" <<'EOF'
@@ -117,7 +119,7 @@ for which in ("untrained", "trained"):
 EOF
 evals=()
 for init in ppgeo random untrained; do
-    for conv in int8 fp32; do evals+=(--eval "$init=$out/eval-$init-$conv"); done
+    for path in torch fp32 int8; do evals+=(--eval "$init=$out/eval-$init-$path"); done
 done
 "$SIM_PY" -m ppgeo_sim compare "${evals[@]}" --title "closed loop, $eval_episodes held-out maps, $recipe recipe" \
     --out "$out"
