@@ -119,6 +119,7 @@ def compare(evals) -> tuple:
     """One table over several evaluation folders: evals is [(policy label, folder)], each folder
     an `eval` run's output. Drivers other than torch are paired with the torch reference of the
     same policy on the same seeds: the difference of their route completion, in percentage points.
+    A second table sets every other policy against the first, driver by driver, on the same seeds.
     Returns (markdown, rows) where rows are (policy, driver, [route completion per episode])."""
     torch_rc = {}       # policy -> {seed: route completion}
     groups = []         # (policy, driver label, episode rows), in the order given
@@ -145,7 +146,30 @@ def compare(evals) -> tuple:
                      f"{s['route_completion_std']:.3f} | {vs} | {oc} | {s['distance_m_mean']} | "
                      f"{s['mean_speed_mps']} | {s['mean_abs_lateral_m']} | {s['mean_abs_steer_vs_expert']} |")
         rows.append((policy, driver, [r["route_completion"] for r in rs]))
-    return "\n".join(lines) + "\n", rows
+    return "\n".join(lines) + "\n" + _against_first_policy(groups, evals[0][0]), rows
+
+
+def _against_first_policy(groups, first: str) -> str:
+    """Every other policy against the first one, driver by driver, paired by seed: whether, say,
+    pre-training beat random initialisation on the same maps, with the spread over them. Empty
+    when only one policy was given."""
+    rc = {(p, d): {r["seed"]: r["route_completion"] for r in rs} for p, d, rs in groups}
+    lines = []
+    for policy, driver, _ in groups:
+        if policy == first or (first, driver) not in rc:
+            continue
+        ref, own = rc[(first, driver)], rc[(policy, driver)]
+        diff = [100.0 * (own[s] - ref[s]) for s in sorted(own) if s in ref]
+        if not diff:
+            continue
+        better, worse = sum(d > 0 for d in diff), sum(d < 0 for d in diff)
+        lines.append(f"| {policy} | {driver} | {len(diff)} | {round(float(np.mean(diff)), 1) + 0.0:+.1f} ± "
+                     f"{np.std(diff):.1f} | {better} / {worse} / {len(diff) - better - worse} |")
+    if not lines:
+        return ""
+    return (f"\nAgainst {first}, the same driver on the same maps (route completion, points):\n\n"
+            f"| policy | driver | maps | vs {first}, points (mean ± sd) | maps better / worse / equal |\n"
+            "|---|---|---|---|---|\n" + "\n".join(lines) + "\n")
 
 
 def plot_compare(path: str, rows, title: str) -> None:

@@ -29,5 +29,20 @@ def test_compare_pairs_each_driver_with_torch_on_the_same_seeds(tmp_path):
     # fp32 from another folder, seeds in another order: paired by seed, 0 on both
     assert "| +0.0 ± 0.0 |" in lines["daemon-lockstep-fp32"]
     assert "| 0.400 ± 0.000 | - |" in lines["torch"]
+    assert "Against" not in md  # one policy: nothing to set against it
     report.plot_compare(str(tmp_path / "c.png"), rows, "t")
     assert os.path.getsize(tmp_path / "c.png") > 1000
+
+
+def test_compare_sets_each_policy_against_the_first_on_the_same_maps(tmp_path):
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    _episodes(a, [("torch", 1000, 0.50), ("torch", 1001, 0.30), ("torch", 1002, 0.20)])
+    # seed 1003 has no counterpart in the first policy: left out of the pairing
+    _episodes(b, [("torch", 1002, 0.20), ("torch", 1001, 0.10), ("torch", 1000, 0.60), ("torch", 1003, 0.9),
+                  ("daemon-lockstep-fp32", 1000, 0.1)])
+    md, _ = report.compare([("ppgeo", a), ("random", b)])
+    against = md.split("Against ppgeo")[1]
+    # +10, -20, 0 points: mean -3.3, population sd 12.5; one map better, one worse, one equal
+    assert "| random | torch | 3 | -3.3 ± 12.5 | 1 / 1 / 1 |" in against
+    # the fp32 daemon has no ppgeo counterpart: no line for it
+    assert "daemon-lockstep-fp32" not in against
