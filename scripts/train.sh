@@ -92,21 +92,22 @@ done
 log "[8/8] closed loop on $eval_episodes held-out maps (seeds from 1000): torch, then ppgeo-rt fp32 and int8"
 # Lockstep: the results do not depend on the machine's speed, and ppgeo-rt's outputs do not depend on
 # its thread count, so the daemon takes both cores while the simulator waits for its control.
-# The torch references of every policy come first: they answer whether pre-training beat random
-# initialisation before the deployment paths are judged against them.
+# Most telling first: the torch references of the two trained policies (did pre-training beat
+# random initialisation?), then ppgeo-rt fp32 and int8 on them, then the untrained policy, which
+# mostly stands still until the timeout and so costs the most.
 # int8 is named: "auto" takes it only where the export found it within the accuracy bound, and
 # falls back to fp32 otherwise; the closed loop shows what int8 does to the driving either way.
-for path in torch fp32 int8; do
-    for init in ppgeo random untrained; do
-        [[ -f "$out/eval-$init-$path/summary.json" ]] && continue
-        ck=()
-        [[ $init != untrained ]] && ck=(--checkpoint "$out/stage2/stage2.ckpt" --checkpoint "$out/bc-$init/cilrs.ckpt"
-                                        --checkpoint "$out/bc-$init/planner.ckpt")
-        driver=(--driver daemon --conv "$path" --rate-hz "$eval_rate" --threads 2)
-        [[ $path == torch ]] && driver=(--driver torch)
-        "$SIM_PY" -m ppgeo_sim eval "${driver[@]}" --models "$out/models-$init" "${ck[@]}" \
-            --episodes "$eval_episodes" --seed-start 1000 --max-steps "$eval_steps" --out "$out/eval-$init-$path" >/dev/null
-    done
+for cell in ppgeo:torch random:torch ppgeo:fp32 random:fp32 ppgeo:int8 random:int8 \
+            untrained:torch untrained:fp32 untrained:int8; do
+    init="${cell%:*}" path="${cell#*:}"
+    [[ -f "$out/eval-$init-$path/summary.json" ]] && continue
+    ck=()
+    [[ $init != untrained ]] && ck=(--checkpoint "$out/stage2/stage2.ckpt" --checkpoint "$out/bc-$init/cilrs.ckpt"
+                                    --checkpoint "$out/bc-$init/planner.ckpt")
+    driver=(--driver daemon --conv "$path" --rate-hz "$eval_rate" --threads 2)
+    [[ $path == torch ]] && driver=(--driver torch)
+    "$SIM_PY" -m ppgeo_sim eval "${driver[@]}" --models "$out/models-$init" "${ck[@]}" \
+        --episodes "$eval_episodes" --seed-start 1000 --max-steps "$eval_steps" --out "$out/eval-$init-$path" >/dev/null
 done
 "$PY" - "$out" <<'EOF'
 import json, os, sys
