@@ -19,8 +19,10 @@ The output folder holds
   losses.jsonl      one line per step: loss, the stage's metrics, learning rate, seconds
   loss.png          the loss curve
   config.json       the run's configuration; a resume with a different one is refused
+  done.json         written after the last checkpoints: the step they are of and what they hold
 Running the same command again resumes from state.pt, and the run continues exactly as if it had
-not stopped: sample order and augmentation depend only on (seed, epoch, index).
+not stopped: sample order and augmentation depend only on (seed, epoch, index). Run again once it
+has finished, it leaves the checkpoints as they are (delete done.json to write them again).
 """
 from __future__ import annotations
 
@@ -241,6 +243,14 @@ def train(job: nn.Module, dataset, cfg: TrainConfig, out: str, world: World, met
 
     step = _resume(state_path, {"config": for_resume, "samples": len(dataset)},
                    trainable, optimiser, schedule)
+    done_path = os.path.join(out, "done.json")
+    done = {"step": stop, "batchnorm_batches": cfg.batchnorm_batches}
+    if step >= stop and _finished(done_path, done, out):
+        if is_main:
+            log(f"{cfg.stage}: {out} finished at step {step}; its checkpoints stand "
+                f"(delete {done_path} to write them again)")
+        rows = read_losses(os.path.join(out, "losses.jsonl"))
+        return {k: v for k, v in rows[-1].items() if k not in ("step", "epoch", "lr", "s")} if rows else {}
     if step and is_main:
         log(f"{cfg.stage}: resuming {out} at step {step}/{total}")
     if is_main:
@@ -270,9 +280,16 @@ def train(job: nn.Module, dataset, cfg: TrainConfig, out: str, world: World, met
                         f"({time.monotonic() - t:.0f} s)")
         if not is_main:
             return
-        for name, obj in job.checkpoints({**meta, "step": step, "steps": total, "batchnorm": batchnorm}).items():
+        if last and os.path.exists(done_path):
+            os.remove(done_path)
+        written = job.checkpoints({**meta, "step": step, "steps": total, "batchnorm": batchnorm})
+        for name, obj in written.items():
             _atomic_save(obj, os.path.join(out, name))
         plot_losses(os.path.join(out, "losses.jsonl"), os.path.join(out, "loss.png"), cfg.stage)
+        if last:
+            with open(done_path + ".tmp", "w") as f:
+                json.dump({**done, "step": step, "checkpoints": sorted(written)}, f)
+            os.replace(done_path + ".tmp", done_path)
 
     model.train()
     t0, t_log, steps_timed, last = time.monotonic(), time.monotonic(), 0, {}
@@ -330,6 +347,17 @@ def _resume(state_path: str, key: dict, model: nn.Module, optimiser, schedule) -
     optimiser.load_state_dict(state["optimiser"])
     schedule.load_state_dict(state["schedule"])
     return state["step"]
+
+
+def _finished(done_path: str, done: dict, out: str) -> bool:
+    """Whether done.json says the last checkpoints of this run, at this step, are all written."""
+    try:
+        with open(done_path) as f:
+            recorded = json.load(f)
+    except (OSError, ValueError):
+        return False
+    names = recorded.pop("checkpoints", None)
+    return recorded == done and bool(names) and all(os.path.isfile(os.path.join(out, n)) for n in names)
 
 
 def _truncate_losses(path: str, step: int) -> None:

@@ -58,6 +58,27 @@ def test_resume_continues_bit_identically(frames, tmp_path):
     assert os.path.isfile(tmp_path / "resumed" / "loss.png")
 
 
+def test_a_finished_run_run_again_leaves_its_checkpoints(frames, tmp_path):
+    out = tmp_path / "run"
+    _run(frames, out, 3)
+    ckpt = out / "stage1.ckpt"
+    before = (ckpt.read_bytes(), ckpt.stat().st_mtime_ns)
+    said = []
+    torch.manual_seed(0)
+    data = Triplets(load_sequences(frames), (64, 128), augment=True, seed=0)
+    cfg = TrainConfig(stage="stage1", epochs=10, max_steps=3, batch_size=2, lr_cycle_steps=2, log_every_s=1e9)
+    last = train(Stage1(), data, cfg, str(out), ONE, {"test": "resume"}, log=said.append)
+    assert any("finished at step 3" in s for s in said), said
+    assert (ckpt.read_bytes(), ckpt.stat().st_mtime_ns) == before
+    assert last["loss"] == _losses(out)[-1]["loss"]
+    # without done.json the same command writes them again, with the same bytes
+    os.remove(out / "done.json")
+    _run(frames, out, 3)
+    assert ckpt.stat().st_mtime_ns != before[1]
+    assert ckpt.read_bytes() == before[0]
+    assert json.loads((out / "done.json").read_text())["step"] == 3
+
+
 def test_resume_with_another_configuration_is_refused(frames, tmp_path):
     _run(frames, tmp_path / "run", 1)
     torch.manual_seed(0)
