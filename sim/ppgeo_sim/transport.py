@@ -66,14 +66,20 @@ class Camera:
         self._pub.delete()
 
 
+# The daemon's failsafe reasons that come from wall time alone: in lockstep, simulated time stands
+# still while the sim renders, steps or loads a map, so these are artefacts of the pause.
+TIME_FAILSAFES = frozenset({"deadline_overrun", "camera_stale", "vehicle_state_stale"})
+
+
 class Bus:
     """A zenoh peer of the daemon on loopback: vehicle state out; control and health in.
 
     Controls are kept by the camera frame they were computed from: `control_for(seq)` is the
     first control that names frame `seq` (the daemon re-runs its newest frame every tick) and is
-    not a deadline overrun's failsafe. An overrun says how busy the machine was, not what the
-    policy does with the frame: lockstep takes the tick that ran on time, real time applies
-    whatever came last (`latest_control`)."""
+    not a failsafe of time: a deadline overrun, or a camera or vehicle state that went stale while
+    the sim rendered or loaded a map. Those say how busy the machine was, not what the policy does
+    with the frame: lockstep takes the next tick, which ran on time on fresh inputs; real time
+    applies whatever came last (`latest_control`)."""
 
     def __init__(self, prefix: str, endpoint: str):
         import zenoh
@@ -96,7 +102,7 @@ class Bus:
         now = monotonic_ns()
         with self._cv:
             seq = msg.get("frame_seq")
-            on_time = msg.get("reason") != "deadline_overrun"
+            on_time = msg.get("reason") not in TIME_FAILSAFES
             if seq is not None and on_time and seq not in self._controls:
                 self._controls[seq] = (msg, now)
             self.latest_control = (msg, now)
