@@ -121,14 +121,13 @@ def compare(evals) -> tuple:
     same policy on the same seeds: the difference of their route completion, in percentage points.
     A second table sets every other policy against the first, driver by driver, on the same seeds.
     Returns (markdown, rows) where rows are (policy, driver, [route completion per episode])."""
-    torch_rc = {}       # policy -> {seed: route completion}
     groups = []         # (policy, driver label, episode rows), in the order given
+    rc = {}             # (policy, driver label) -> {seed: route completion}, over every folder
     for policy, folder in evals:
         by_driver = {}
         for r in read_jsonl(os.path.join(folder, "episodes.jsonl")):
             by_driver.setdefault(r["driver"], []).append(r)
-            if r["driver"] == "torch":
-                torch_rc.setdefault(policy, {})[r["seed"]] = r["route_completion"]
+            rc.setdefault((policy, r["driver"]), {})[r["seed"]] = r["route_completion"]
         groups += [(policy, d, rs) for d, rs in by_driver.items()]
     order = {"torch": 0}
     groups.sort(key=lambda g: ([p for p, _ in evals].index(g[0]), order.get(g[1], 1), g[1]))
@@ -138,22 +137,27 @@ def compare(evals) -> tuple:
     rows = []
     for policy, driver, rs in groups:
         s = summary(rs)
-        ref = torch_rc.get(policy, {})
+        ref = rc.get((policy, "torch"), {})
         paired = [100.0 * (r["route_completion"] - ref[r["seed"]]) for r in rs if r["seed"] in ref]
-        vs = "-" if driver == "torch" or not paired else f"{round(float(np.mean(paired)), 1) + 0.0:+.1f} ± {np.std(paired):.1f}"
+        vs = "-" if driver == "torch" or not paired else _points(paired)
         oc = ", ".join(f"{k} {v}" for k, v in sorted(s["outcomes"].items()))
         lines.append(f"| {policy} | {driver} | {s['episodes']} | {s['route_completion_mean']:.3f} ± "
                      f"{s['route_completion_std']:.3f} | {vs} | {oc} | {s['distance_m_mean']} | "
                      f"{s['mean_speed_mps']} | {s['mean_abs_lateral_m']} | {s['mean_abs_steer_vs_expert']} |")
         rows.append((policy, driver, [r["route_completion"] for r in rs]))
-    return "\n".join(lines) + "\n" + _against_first_policy(groups, evals[0][0]), rows
+    return "\n".join(lines) + "\n" + _against_first_policy(groups, rc, evals[0][0]), rows
 
 
-def _against_first_policy(groups, first: str) -> str:
-    """Every other policy against the first one, driver by driver, paired by seed: whether, say,
-    pre-training beat random initialisation on the same maps, with the spread over them. Empty
-    when only one policy was given."""
-    rc = {(p, d): {r["seed"]: r["route_completion"] for r in rs} for p, d, rs in groups}
+def _points(diff) -> str:
+    """Mean ± sd of differences in percentage points, as the tables print them (never "-0.0")."""
+    return f"{round(float(np.mean(diff)), 1) + 0.0:+.1f} ± {np.std(diff):.1f}"
+
+
+def _against_first_policy(groups, rc, first: str) -> str:
+    """Every other policy against the first one, driver by driver, paired by seed (`rc`: compare's
+    route completion per policy, driver and seed): whether, say, pre-training beat random
+    initialisation on the same maps, with the spread over them. Empty when only one policy was
+    given."""
     lines = []
     for policy, driver, _ in groups:
         if policy == first or (first, driver) not in rc:
@@ -163,8 +167,8 @@ def _against_first_policy(groups, first: str) -> str:
         if not diff:
             continue
         better, worse = sum(d > 0 for d in diff), sum(d < 0 for d in diff)
-        lines.append(f"| {policy} | {driver} | {len(diff)} | {round(float(np.mean(diff)), 1) + 0.0:+.1f} ± "
-                     f"{np.std(diff):.1f} | {better} / {worse} / {len(diff) - better - worse} |")
+        lines.append(f"| {policy} | {driver} | {len(diff)} | {_points(diff)} | "
+                     f"{better} / {worse} / {len(diff) - better - worse} |")
     if not lines:
         return ""
     return (f"\nAgainst {first}, the same driver on the same maps (route completion, points):\n\n"

@@ -1,17 +1,11 @@
 """Which of the daemon's controls lockstep takes for a frame, over a real zenoh session on loopback."""
 import json
-import socket
 import time
 
 import zenoh
 
+from ppgeo_sim.drivers import _free_port
 from ppgeo_sim.transport import Bus
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_lockstep_passes_over_failsafes_of_time_and_keeps_the_others():
