@@ -21,8 +21,12 @@ def _configure_panda3d():
     from panda3d.core import loadPrcFileData
     import metadrive.engine.core.engine_core  # noqa: F401  (its class body loads its own settings first)
     import metadrive.engine.core.our_pbr as our_pbr
+    # No model cache: panda3d keeps loaded models and (driver-compressed) textures in
+    # ~/.cache/panda3d, and a frame rendered from an older cache differed from a fresh one by up to
+    # 20 levels, so an episode depended on what had run on the machine before.
     for line in ("load-display p3headlessgl", "framebuffer-multisample 0", "multisamples 0",
-                 "audio-library-name null", "notify-level warning", "notify-level-device fatal"):
+                 "audio-library-name null", "notify-level warning", "notify-level-device fatal",
+                 "model-cache-dir", "model-cache-textures 0"):
         loadPrcFileData("", line)
     if not getattr(our_pbr.OurPipeline, "_ppgeo_no_msaa", False):
         init = our_pbr.OurPipeline.__init__
@@ -78,6 +82,9 @@ class World:
             traffic_density=cfg.traffic_density, horizon=None,
             decision_repeat=cfg.decision_repeat, physics_world_step_size=PHYSICS_DT_S,
             out_of_route_done=False,
+            # Textures as their files hold them: no lossy compression by the GL driver (which,
+            # without the cache, would be redone at every start and takes longer than the load).
+            disable_model_compression=True,
         ))
         self._outputs_pruned = False
         self.step_s = cfg.decision_repeat * PHYSICS_DT_S

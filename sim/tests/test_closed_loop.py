@@ -196,3 +196,32 @@ def test_an_episode_does_not_depend_on_the_episodes_before_it(tmp_path):
     assert runs[0][30]["speed_mps"] > 3.0  # the car is moving: the physics has something to repeat
     assert runs[0] == runs[1]
 
+
+
+RENDER_FIRST_FRAMES = """
+import hashlib
+from ppgeo_sim.world import World, WorldConfig
+w = World(WorldConfig(max_steps=5))
+obs = w.reset(100)
+digests = [hashlib.sha256(obs.frame_bgr.tobytes()).hexdigest()]
+for _ in range(2):
+    obs, _ = w.step([0.0, 0.5])
+    digests.append(hashlib.sha256(obs.frame_bgr.tobytes()).hexdigest())
+w.close()
+print(" ".join(digests))
+"""
+
+
+def test_rendering_neither_reads_nor_writes_a_model_cache(tmp_path):
+    """panda3d caches models and driver-compressed textures under $XDG_CACHE_HOME/panda3d, and a
+    frame rendered from an older cache differed from a fresh one: the world must not use one.
+    Two fresh processes on one cache folder render the same first frames and leave it empty."""
+    env = dict(CLEAN_ENV, PYTHONPATH=SIM, XDG_CACHE_HOME=str(tmp_path))
+    runs = [subprocess.run([sys.executable, "-c", RENDER_FIRST_FRAMES], env=env, capture_output=True, text=True,
+                           timeout=300) for _ in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-3000:]
+    digests = [r.stdout.split()[-3:] for r in runs]
+    assert digests[0] == digests[1]
+    cache = tmp_path / "panda3d"
+    assert not cache.exists() or list(cache.iterdir()) == [], "panda3d wrote a model cache"
