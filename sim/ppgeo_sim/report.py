@@ -189,7 +189,8 @@ def plot_compare(path: str, rows, title: str) -> None:
         ax.bar(i, np.mean(rc) if rc else 0.0, color=c, alpha=0.45, label=policy if first else None)
         jitter = np.linspace(-0.25, 0.25, len(rc)) if len(rc) > 1 else np.zeros(len(rc))
         ax.plot(i + jitter, rc, "o", color=c, ms=4)
-    ax.set_xticks(range(len(rows)), [f"{p}\n{d}" for p, d, _ in rows], fontsize=8)
+    # "daemon-lockstep-fp32" a word a line: side by side, the labels would run into each other.
+    ax.set_xticks(range(len(rows)), [f"{p}\n" + d.replace("-", "\n") for p, d, _ in rows], fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("route completion")
     ax.set_title(title, fontsize=10)
