@@ -197,7 +197,6 @@ def test_an_episode_does_not_depend_on_the_episodes_before_it(tmp_path):
     assert runs[0] == runs[1]
 
 
-
 RENDER_FIRST_FRAMES = """
 import hashlib
 from ppgeo_sim.world import World, WorldConfig
