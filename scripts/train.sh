@@ -7,7 +7,7 @@
 #   bash scripts/train.sh [cpu|gpu|smoke] [OUT]      (default: cpu into runs/train-<recipe>)
 #
 # cpu: sized for a 2-core machine (training about two hours, the closed loop about one more), gpu:
-# the full recipe (torchrun over every GPU), smoke: every step at toy size (a quarter of an hour). Run it again after an interruption:
+# the full recipe (torchrun over every GPU), smoke: every step at toy size (under ten minutes). Run it again after an interruption:
 # finished steps are skipped and a training stage resumes from its state.pt. Progress on stderr.
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 
