@@ -38,13 +38,17 @@ def odd_size_frame() -> tuple[str, np.ndarray]:
     return "odd_333x197", img.astype(np.uint8)
 
 
-def load_frames(directory: str, limit: int = 4) -> list[tuple[str, np.ndarray]]:
+def load_frames(directory: str, limit: int = 4, spread: bool = False) -> list[tuple[str, np.ndarray]]:
+    """Up to `limit` frames of `directory` in name order: the first ones, or with `spread` every
+    n-th, n = count // limit, so that a long recording is sampled from end to end."""
     from PIL import Image
     if not os.path.isdir(directory):
         raise ExportError(f"--frames: {directory} is not a directory")
     names = sorted(f for f in os.listdir(directory) if f.lower().endswith((".jpg", ".jpeg", ".png")))
     if not names:
         raise ExportError(f"--frames: no .jpg/.jpeg/.png files in {directory}")
+    if spread:
+        names = names[::max(1, len(names) // limit)]
     out = []
     for f in names[:limit]:
         with Image.open(os.path.join(directory, f)) as im:
@@ -53,11 +57,11 @@ def load_frames(directory: str, limit: int = 4) -> list[tuple[str, np.ndarray]]:
 
 
 def load_calibration_frames(directory: str, count: int) -> tuple[list, list]:
-    """(calibration, held out): every other frame of `directory` in name order, up to `count`
-    each. The held-out frames judge the int8 copies against fp32."""
+    """(calibration, held out): `2 * count` frames spread over `directory` in name order, taken in
+    turn, `count` each. The held-out frames judge the int8 copies against fp32."""
     if count < 2:
         raise ExportError(f"--calibration-count {count}: at least 2 frames are needed (PoseNet takes pairs)")
-    frames = load_frames(directory, limit=2 * count)
+    frames = load_frames(directory, limit=2 * count, spread=True)
     if len(frames) < 4:
         raise ExportError(f"--calibration-frames: {directory} has fewer than 4 frames "
                           "(half calibrate, half are held out to check the accuracy)")

@@ -2,11 +2,15 @@
 
 For every fp32 file with convolutions, onnxruntime's static quantiser (MinMax over the calibration
 frames) writes a QDQ copy, `<stem>.int8.onnx`: symmetric int8 activations per tensor, symmetric
-int8 weights per output channel, only the convolutions quantised. That copy is the int8 reference
-the reference of the runtime's own int8 arithmetic. The activation scale that copy uses at each
-convolution's input is read back from it and recorded in the manifest, so that ppgeo-rt's own int8
-path quantises exactly where and how onnxruntime does (weights are re-quantised per channel at
-load, from the fp32 file, by the same symmetric rule).
+int8 weights per output channel, only the convolutions' inputs quantised, as the runtime does
+(qdq.py). That copy is the reference of the runtime's own int8 arithmetic. The activation scale it
+uses at each convolution's input is read back from it and recorded in the manifest, so that
+ppgeo-rt's own int8 path quantises exactly where and how onnxruntime does (weights are
+re-quantised per channel at load, from the fp32 file, by the same symmetric rule).
+
+Where every convolution in int8 would be too far from fp32, the export keeps the most harmful ones
+in float (float_convs.py): both copies leave them out, they get no scale, and the runtime computes
+them in float too.
 
 A second QDQ copy, `<stem>.u8s8.onnx`, calibrated on the same frames, has asymmetric uint8
 activations (s8 weights per channel as before): the layout onnxruntime's x86 kernels run fastest,
@@ -22,10 +26,10 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
-from . import preprocess
+from . import float_convs, preprocess, qdq
 from .accuracy import BOUND, within_bound
 from .checkpoints import sha256_file
-from .ort import ort_session
+from .judge import JUDGED, Judge
 
 SCHEME = ("onnxruntime quantize_static, QDQ, MinMax calibration; activations int8 symmetric per "
           "tensor, weights int8 symmetric per output channel; Conv only")
@@ -55,9 +59,16 @@ class _Reader:
 
 
 def quantize(fp32_path: str, int8_path: str, inputs: list[dict[str, np.ndarray]],
-             u8_activations: bool = False) -> dict[str, float] | None:
-    """Write the QDQ copy of `fp32_path` calibrated on `inputs`; return {conv node: input scale}
-    for the symmetric scheme (None for u8 activations, whose zero points are not ours)."""
+             u8_activations: bool = False, exclude: list[str] = ()) -> dict[str, float] | None:
+    """Write the QDQ copy of `fp32_path` calibrated on `inputs`, the Conv nodes `exclude` left in
+    float; return {conv node: input scale} for the symmetric scheme (None for u8 activations, whose
+    zero points are not ours).
+
+    The symmetric copy is the reference of the runtime's arithmetic, so it quantises where the
+    runtime does: each convolution's input and weights, not its output (the runtime dequantises the
+    i32 sums to f32, adds the bias and applies the ReLU in float), and nothing but convolutions
+    reads the quantised input (`qdq.conv_inputs_only`). The u8s8 copy keeps onnxruntime's default
+    layout, the one its fastest kernels fuse."""
     import logging
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     # Its advice to pre-process (shape inference) concerns dynamic shapes; ours are static.
@@ -73,11 +84,17 @@ def quantize(fp32_path: str, int8_path: str, inputs: list[dict[str, np.ndarray]]
                             op_types_to_quantize=["Conv"], per_channel=True,
                             activation_type=QuantType.QUInt8 if u8_activations else QuantType.QInt8,
                             weight_type=QuantType.QInt8,
-                            calibrate_method=CalibrationMethod.MinMax,
-                            extra_options={"ActivationSymmetric": not u8_activations, "WeightSymmetric": True})
+                            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=list(exclude),
+                            extra_options={"ActivationSymmetric": not u8_activations, "WeightSymmetric": True,
+                                           "OpTypesToExcludeOutputQuantization": [] if u8_activations else ["Conv"]})
         finally:
             os.chdir(cwd)
-    return None if u8_activations else conv_input_scales(int8_path)
+    if u8_activations:
+        return None
+    m = onnx.load(int8_path)
+    qdq.conv_inputs_only(m)
+    onnx.save(m, int8_path)
+    return conv_input_scales(int8_path)
 
 
 def conv_input_scales(int8_path: str) -> dict[str, float]:
@@ -102,55 +119,41 @@ def conv_input_scales(int8_path: str) -> dict[str, float]:
 
 def calibrate_int8(out_dir: str, files: dict, frames: list[tuple[str, np.ndarray]], log=print) -> None:
     """Add each conv network's int8 calibration to its manifest entry, and its onnxruntime QDQ
-    copies as file entries of their own (precision int8, and u8s8 for the bench's peer)."""
+    copies as file entries of their own (precision int8, and u8s8 for the bench's peer). Where
+    every convolution in int8 would be too far from fp32 on these frames, the ones to keep in float
+    are chosen first (float_convs), and both copies leave them in float."""
     for file in list(files):
         inputs = calibration_inputs(file, frames)
         if inputs is None:
             continue
         t = time.monotonic()
+        fp32 = os.path.join(out_dir, file)
         ref = file[:-len(".onnx")] + ".int8.onnx"
-        scales = quantize(os.path.join(out_dir, file), os.path.join(out_dir, ref), inputs)
+        scales = quantize(fp32, os.path.join(out_dir, ref), inputs)
+        choice = float_convs.choose(os.path.join(out_dir, ref), fp32, Judge(out_dir, file, frames), log=log)
+        exclude = choice["float_convolutions"]
+        if exclude:
+            scales = quantize(fp32, os.path.join(out_dir, ref), inputs, exclude=exclude)
         files[file]["int8"] = {"reference": ref, "scheme": SCHEME,
-                               "calibration_frames": [n for n, _ in frames], "activation_scales": scales}
+                               "calibration_frames": [n for n, _ in frames], "activation_scales": scales,
+                               "float_convolutions": exclude, "selection": choice}
         u8s8 = file[:-len(".onnx")] + ".u8s8.onnx"
-        quantize(os.path.join(out_dir, file), os.path.join(out_dir, u8s8), inputs, u8_activations=True)
+        quantize(fp32, os.path.join(out_dir, u8s8), inputs, u8_activations=True, exclude=exclude)
         for copy, precision, scheme in ((ref, "int8", SCHEME), (u8s8, "u8s8", SCHEME_U8S8)):
             files[copy] = {**{k: files[file][k] for k in ("inputs", "outputs", "weights")},
                            "sha256": sha256_file(os.path.join(out_dir, copy)),
                            "bytes": os.path.getsize(os.path.join(out_dir, copy)),
                            "precision": precision, "scheme": scheme, "quantized_from": file}
-        log(f"int8: {file} -> {ref} and {u8s8}, {len(scales)} convolutions calibrated on {len(frames)} frames "
-            f"({time.monotonic() - t:.1f} s)")
+        log(f"int8: {file} -> {ref} and {u8s8}, {len(scales)} convolutions calibrated on {len(frames)} frames"
+            + (f", {len(exclude)} kept in float" if exclude else "") + f" ({time.monotonic() - t:.1f} s)")
 
 
 def evaluate(out_dir: str, frames: list[tuple[str, np.ndarray]]) -> dict:
     """onnxruntime int8 copies against fp32 on `frames` (frames the calibration did not see):
     the policy's control and waypoints with the int8 encoder, DepthNet's median relative depth
     error, PoseNet's motion. The runtime's "auto" picks int8 only if this is within BOUND."""
-    s = {f: ort_session(os.path.join(out_dir, f))
-         for f in ("encoder.onnx", "encoder.int8.onnx", "cilrs.onnx", "planner.onnx",
-                   "depth.onnx", "depth.int8.onnx", "pose.onnx", "pose.int8.onnx")}
-    worst = {"control": 0.0, "waypoints_m": 0.0, "depth_median_rel": 0.0, "motion": 0.0}
-    xs = [preprocess.to_tensor(rgb) for _, rgb in frames]
-    for i, x in enumerate(xs):
-        command = np.zeros((1, 4), np.float32)
-        command[0, i % 4] = 1.0
-        speed = np.array([[5.0]], np.float32)
-        outs = []
-        for enc in ("encoder.onnx", "encoder.int8.onnx"):
-            feature, _ = s[enc].run(None, {"image": x})
-            control = s["cilrs.onnx"].run(["control"], {"feature": feature, "speed": speed, "command": command})[0]
-            waypoints = s["planner.onnx"].run(None, {"feature": feature})[0]
-            outs.append((control, waypoints))
-        worst["control"] = max(worst["control"], float(np.abs(outs[0][0] - outs[1][0]).max()))
-        worst["waypoints_m"] = max(worst["waypoints_m"], float(np.abs(outs[0][1] - outs[1][1]).max()))
-        d32 = s["depth.onnx"].run(["depth"], {"image": x})[0]
-        d8 = s["depth.int8.onnx"].run(["depth"], {"image": x})[0]
-        worst["depth_median_rel"] = max(worst["depth_median_rel"], float(np.median(np.abs(d8 - d32) / d32)))
-        pair = {"image_pair": np.concatenate([xs[i - 1] if i else x, x], axis=1)}
-        m32 = s["pose.onnx"].run(["axisangle", "translation"], pair)
-        m8 = s["pose.int8.onnx"].run(["axisangle", "translation"], pair)
-        worst["motion"] = max(worst["motion"], *(float(np.abs(a - b).max()) for a, b in zip(m32, m8)))
-    within = within_bound(worst)
+    worst = {}
+    for file in JUDGED:
+        worst.update(Judge(out_dir, file, frames).worst(os.path.join(out_dir, file[:-len(".onnx")] + ".int8.onnx")))
     return {"frames": [n for n, _ in frames], "reference": "onnxruntime int8 copies vs fp32",
-            "bound": dict(BOUND), "worst": worst, "within_bound": within}
+            "bound": dict(BOUND), "worst": worst, "within_bound": within_bound(worst)}

@@ -11,7 +11,7 @@ import pytest
 from ppgeo_export import quantize
 from ppgeo_export.accuracy import BOUND
 from ppgeo_export.checkpoints import sha256_file
-from ppgeo_export.frames import load_calibration_frames, load_frames
+from ppgeo_export.frames import load_calibration_frames
 from ppgeo_export.quantize import calibrate_int8
 
 from conftest import frames_dir
@@ -53,8 +53,10 @@ def test_calibration_and_held_out_frames_are_disjoint():
     calibration, held_out = load_calibration_frames(d, 4)
     assert len(calibration) == 4 and len(held_out) == 4
     assert not {n for n, _ in calibration} & {n for n, _ in held_out}
-    every = [n for n, _ in load_frames(d, limit=8)]
-    assert [n for n, _ in calibration] == every[::2]
+    # Spread over the folder: every n-th image in name order, n = count // (2 x 4), taken in turn.
+    names = sorted(os.path.splitext(f)[0] for f in os.listdir(d) if f.lower().endswith((".jpg", ".png")))
+    picked = names[::max(1, len(names) // 8)][:8]
+    assert [n for n, _ in calibration] == picked[::2] and [n for n, _ in held_out] == picked[1::2]
 
 
 def test_int8_copies_are_recorded_with_their_precision(calibrated):
@@ -67,10 +69,16 @@ def test_int8_copies_are_recorded_with_their_precision(calibrated):
         assert e["sha256"] == sha256_file(os.path.join(out, ref))
         assert files[f]["precision"] == "fp32"
         assert files[f]["int8"]["calibration_frames"] == [n for n, _ in calibration]
-        # Really quantised: int8 weights and QLinear-able Q/DQ pairs around every convolution.
+        # Really quantised: every convolution reads a dequantised input and int8 weights (these
+        # untrained weights are inside the margin, so none is kept in float).
+        assert files[f]["int8"]["float_convolutions"] == []
         m = onnx.load(os.path.join(out, ref))
-        ops = [n.op_type for n in m.graph.node]
-        assert ops.count("QuantizeLinear") >= ops.count("Conv") > 0
+        producer = {o: n for n in m.graph.node for o in n.output}
+        convs = [n for n in m.graph.node if n.op_type == "Conv"]
+        assert convs
+        for n in convs:
+            assert producer[n.input[0]].op_type == "DequantizeLinear", n.name
+            assert producer[n.input[1]].op_type == "DequantizeLinear", n.name
         assert any(t.data_type == onnx.TensorProto.INT8 for t in m.graph.initializer)
     assert "int8" not in files["cilrs.onnx"] and "int8" not in files["planner.onnx"]
 

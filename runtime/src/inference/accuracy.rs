@@ -45,28 +45,35 @@ impl Accuracy {
     }
 }
 
-/// Network inputs of the golden frames in `m`'s folder and of the images (jpg/png) in `camera`,
-/// minus any frame the manifest's int8 calibration used. Returns (name, input) in a fixed order.
+/// Network inputs to judge reduced precision on, (name, input) in a fixed order: the images
+/// (jpg/png) in `camera` minus any frame the manifest's int8 calibration used, or without a camera
+/// folder the golden frames in `m`'s folder.
+///
+/// The bound is a promise about the camera's own frames: int8's activation scales are calibrated on
+/// them, and an image unlike them (the golden set's synthetic checkerboard and gradient) can clip
+/// where no camera frame does. The golden frames stand in where no camera frames are given.
 pub fn evaluation_frames(m: &Manifest, camera: Option<&Path>) -> Result<Vec<(String, Vec<f32>)>> {
     let mut pre = Preprocessor::new(&m.preprocessing);
-    let index = Index::load(&m.dir)?;
+    let mut out = vec![];
+    let Some(dir) = camera else {
+        let index = Index::load(&m.dir)?;
+        for fx in &index.fixtures {
+            let rgb = index.read_frame(&fx.frame)?;
+            let f = FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8)?;
+            let mut t = vec![0f32; pre.output_len()];
+            // The golden set holds one frame of an unusable size on purpose: it has no input.
+            if pre.run(&f, &mut t).is_ok() {
+                out.push((fx.name.clone(), t));
+            }
+        }
+        return Ok(out);
+    };
     let calibration: Vec<&str> = m
         .files
         .values()
         .filter_map(|e| e.int8.as_ref())
         .flat_map(|c| c.calibration_frames.iter().map(String::as_str))
         .collect();
-    let mut out = vec![];
-    for fx in &index.fixtures {
-        let rgb = index.read_frame(&fx.frame)?;
-        let f = FrameView::new(&rgb, fx.frame.width, fx.frame.height, fx.frame.width * 3, PixelFormat::Rgb8)?;
-        let mut t = vec![0f32; pre.output_len()];
-        // The golden set holds one frame of an unusable size on purpose: it has no input.
-        if pre.run(&f, &mut t).is_ok() {
-            out.push((fx.name.clone(), t));
-        }
-    }
-    let Some(dir) = camera else { return Ok(out) };
     let files = crate::replay::image_files(dir)
         .map_err(|e| Error::Io { path: dir.to_path_buf(), source: std::io::Error::other(e) })?;
     for p in files {
