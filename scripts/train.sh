@@ -22,7 +22,7 @@ case "$recipe" in
     smoke)
         episodes=2; ep_steps=60; heldout=1; size=(--size 64x128); interval=1
         s1=(--max-steps 6 --batch-size 2); s2=(--max-steps 6 --batch-size 2); bc=(--max-steps 6 --batch-size 4)
-        eval_episodes=1; eval_steps=20; eval_rate=5 ;;
+        eval_episodes=1; eval_steps=20; eval_rate=5; calib_count=4 ;;
     cpu)
         episodes=12; ep_steps=300; heldout=2; size=(); interval=3
         s1=(--size 128x256 --epochs 1 --batch-size 4 --lr-cycle-steps 400)
@@ -30,12 +30,12 @@ case "$recipe" in
         bc=(--epochs 2 --batch-size 8 --lr-cycle-steps 400)
         # lockstep waits for a tick that ran on time; the renderer is idle meanwhile, so the daemon
         # has both cores: at 5 Hz an fp32 or int8 tick fits on a 2-core Xeon or EPYC
-        eval_episodes=10; eval_steps=300; eval_rate=5 ;;
+        eval_episodes=10; eval_steps=300; eval_rate=5; calib_count=48 ;;
     gpu)
         episodes=200; ep_steps=600; heldout=5; size=(); interval=3
         s1=(--epochs 20 --batch-size 32 --workers 4); s2=(--epochs 20 --batch-size 32 --workers 4)
         bc=(--epochs 20 --batch-size 64 --workers 4)
-        eval_episodes=10; eval_steps=600; eval_rate=10
+        eval_episodes=10; eval_steps=600; eval_rate=10; calib_count=64
         train=(torchrun --standalone --nproc_per_node "$(nvidia-smi -L | wc -l)" -m ppgeo_train) ;;
     *)
         echo "usage: bash scripts/train.sh [cpu|gpu|smoke] [OUT]" >&2; exit 2 ;;
@@ -67,17 +67,30 @@ log "[4/8] behaviour cloning: CILRS + planner on the PPGeo encoder, and on a ran
 "${train[@]}" bc --data "$data" --encoder "$out/stage2/stage2.ckpt" --out "$out/bc-ppgeo" "${bc[@]}" "${size[@]}"
 "${train[@]}" bc --data "$data" --random-encoder --out "$out/bc-random" "${bc[@]}" "${size[@]}"
 
-log "[5/8] export (fp32 and int8, calibrated on held-out camera frames)"
-calib="$(ls -d "$out"/data-heldout/episode_*/native | head -1)"
+log "[5/8] export (fp32 and int8: calibrated on the training episodes, checked on a held-out map)"
+# int8's scales are measured on frames spread over every training episode (one folder of links,
+# named by episode), and checked on the first held-out map: the check then sees a map the
+# calibration did not. The bench judges again on the second held-out map (step 7).
+calib="$out/calibration-frames"
+if [[ ! -d $calib ]]; then
+    mkdir -p "$calib.tmp"
+    for ep in "$data"/episode_*/native; do
+        e="$(basename "$(dirname "$ep")")"
+        for f in "$ep"/*; do ln -s "$(realpath "$f")" "$calib.tmp/${e}_$(basename "$f")"; done
+    done
+    mv "$calib.tmp" "$calib"
+fi
+check="$(ls -d "$out"/data-heldout/episode_*/native | head -1)"
 for init in ppgeo random untrained; do
     if [[ -f "$out/models-$init/manifest.json" ]]; then continue; fi
     weights=(--untrained --seed 0)
     [[ $init != untrained ]] && weights=(-c "$out/stage2/stage2.ckpt" -c "$out/bc-$init/cilrs.ckpt" -c "$out/bc-$init/planner.ckpt")
-    "$PY" -m ppgeo_export --out "$out/models-$init" "${weights[@]}" --calibration-frames "$calib"
+    "$PY" -m ppgeo_export --out "$out/models-$init" "${weights[@]}" --calibration-frames "$calib" \
+        --calibration-count "$calib_count" --check-frames "$check"
 done
 
 log "[6/8] intrinsics from the trained PoseNet: ppgeo calib estimate on held-out frames"
-"$PPGEO" --models "$out/models-ppgeo" calib estimate --frames "$(dirname "$calib")/ppgeo" \
+"$PPGEO" --models "$out/models-ppgeo" calib estimate --frames "$(dirname "$check")/ppgeo" \
     --out "$out/calib-estimate.toml"
 
 log "[7/8] each reduced-precision path against fp32 on the trained weights (ppgeo-bench accuracy)"

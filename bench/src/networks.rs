@@ -315,8 +315,8 @@ pub fn accuracy_table(rows: &[(String, Accuracy)], b: &Bound) -> Table {
             })
             .collect(),
         note: format!(
-            "bound: control {}, waypoints {} m, depth {} median relative; frames = golden + --accuracy-frames \
-                       images the int8 calibration did not see",
+            "bound: control {}, waypoints {} m, depth {} median relative; frames = the --accuracy-frames \
+                       images the int8 calibration did not see (without them, the golden frames)",
             b.control, b.waypoints_m, b.depth_median_rel
         ),
     }

@@ -34,7 +34,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="real camera frames (jpg/png) to calibrate int8 on: writes <net>.int8.onnx "
                         "(onnxruntime QDQ) and the activation scales into the manifest")
     p.add_argument("--calibration-count", type=int, default=8, metavar="N",
-                   help="calibrate on every other frame of DIR, N frames (default 8)")
+                   help="calibrate on N frames spread over DIR, and check int8 on N others (default 8)")
+    p.add_argument("--check-frames", metavar="DIR",
+                   help="check int8 against fp32 on up to 2N frames spread over DIR instead (another "
+                        "recording than the calibration's: a fairer test of frames int8 has not seen)")
     p.add_argument("--trust-checkpoints", action="store_true",
                    help="allow full unpickling of checkpoints that are not weights-only")
     p.add_argument("--quiet", "-q", action="store_true", help="only print errors")
@@ -42,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.untrained and args.checkpoint:
         p.error("--untrained and --checkpoint exclude each other")
+    if args.check_frames and not args.calibration_frames:
+        p.error("--check-frames needs --calibration-frames")
     if not args.untrained and not args.checkpoint:
         p.error("give --checkpoint [KIND:]PATH (repeatable), or --untrained for seeded random weights")
 
@@ -58,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         for ck in cks:
             log(f"checkpoint {ck.path}: {ck.kind} -> {', '.join(sorted(ck.parts))}")
         export_all(args.out, cks, seed=args.seed, frames_dir=args.frames,
-                   calibration_dir=args.calibration_frames, calibration_count=args.calibration_count, log=log)
+                   calibration_dir=args.calibration_frames, calibration_count=args.calibration_count,
+                   check_dir=args.check_frames, log=log)
     except (CheckpointError, ExportError) as e:
         log(f"error: {e}")
         return 1

@@ -28,10 +28,14 @@ __all__ = ["ExportError", "export_all"]
 
 def export_all(out_dir: str, checkpoints: list[Checkpoint], seed: int = 0,
                frames_dir: str | None = None, height: int = INPUT_HEIGHT, width: int = INPUT_WIDTH,
-               calibration_dir: str | None = None, calibration_count: int = 8, log=print) -> dict:
+               calibration_dir: str | None = None, calibration_count: int = 8, check_dir: str | None = None,
+               log=print) -> dict:
     if (height, width) != (INPUT_HEIGHT, INPUT_WIDTH):
         raise ExportError(f"input {width}x{height} is not supported: PPGeo networks take "
                           f"{INPUT_WIDTH}x{INPUT_HEIGHT} (the preprocessing crop is fixed)")
+    if check_dir and (not calibration_dir or os.path.realpath(check_dir) == os.path.realpath(calibration_dir)):
+        raise ExportError(f"--check-frames {check_dir}: give it with --calibration-frames, and another "
+                          "recording than the calibration's")
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.monotonic()
@@ -59,6 +63,8 @@ def export_all(out_dir: str, checkpoints: list[Checkpoint], seed: int = 0,
     int8 = None
     if calibration_dir:
         calibration, held_out = load_calibration_frames(calibration_dir, calibration_count)
+        if check_dir:
+            held_out = load_frames(check_dir, limit=2 * calibration_count, spread=True)
         quantize.calibrate_int8(out_dir, files, calibration, log=log)
         int8 = quantize.evaluate(out_dir, held_out)
         w = int8["worst"]

@@ -20,3 +20,12 @@ def test_no_weights_named_is_a_usage_error():
 def test_missing_checkpoint_fails_cleanly(tmp_path):
     r = run("--out", str(tmp_path / "m"), "--checkpoint", str(tmp_path / "missing.ckpt"))
     assert r.returncode == 1 and "not found" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_check_frames_need_a_calibration_of_their_own(tmp_path):
+    r = run("--out", str(tmp_path / "m"), "--untrained", "--check-frames", str(tmp_path))
+    assert r.returncode == 2 and "--check-frames needs --calibration-frames" in r.stderr
+    r = run("--out", str(tmp_path / "m"), "--untrained", "--calibration-frames", str(tmp_path),
+            "--check-frames", str(tmp_path))
+    assert r.returncode == 1 and "another recording" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "m").exists()
