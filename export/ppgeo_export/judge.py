@@ -3,10 +3,10 @@ accuracy bound speaks of.
 
 A `Judge` runs the fp32 file once per frame and keeps its outputs; `worst(copy)` runs a candidate
 int8 copy (a path or serialised ONNX) on the same frames and returns the worst difference per
-quantity. The encoder is judged through the policy heads (fp32 CILRS and planner: the control and
-the waypoints), DepthNet by its median relative depth error, PoseNet by its motion (reported, not
-bounded). The held-out check of the export and the choice of the convolutions int8 keeps in float
-both judge through here.
+quantity. The encoder is judged through the policy heads (fp32 CILRS and planner: the control
+under each of the four commands, and the waypoints), DepthNet by its median relative depth error,
+PoseNet by its motion (reported, not bounded). The held-out check of the export and the choice of
+the convolutions int8 keeps in float both judge through here.
 """
 from __future__ import annotations
 
@@ -51,14 +51,14 @@ class Judge:
 
     def _outputs(self, sess) -> list[tuple[np.ndarray, ...]]:
         out = []
-        for i, x in enumerate(self.inputs):
+        for x in self.inputs:
             if self.file == "encoder.onnx":
-                # The policy under each command in turn, at a fixed speed.
-                command = np.zeros((1, 4), np.float32)
-                command[0, i % 4] = 1.0
+                # The control under every command (a route may give any of them here), at a fixed
+                # speed: each command has its own branch, and they differ in how much int8 moves them.
                 feature = sess.run(["feature"], x)[0]
-                control = self.heads["cilrs.onnx"].run(
-                    ["control"], {"feature": feature, "speed": np.array([[5.0]], np.float32), "command": command})[0]
+                control = np.stack([self.heads["cilrs.onnx"].run(["control"], {
+                    "feature": feature, "speed": np.array([[5.0]], np.float32), "command": command})[0]
+                    for command in np.eye(4, dtype=np.float32)[:, None, :]])
                 out.append((control, self.heads["planner.onnx"].run(None, {"feature": feature})[0]))
             elif self.file == "depth.onnx":
                 out.append((sess.run(["depth"], x)[0],))
