@@ -59,8 +59,10 @@ def choose(qdq_path: str, fp32_path: str, judge: Judge, log=print) -> dict:
     log(f"int8: {judge.file}: every convolution in int8 uses {share_of_bound(every):.0%} of the bound on "
         f"{len(judge.inputs)} calibration frames; measuring each of {len(convs)} alone")
     alone = {}
-    for k, c in enumerate(convs):
+    for k, c in enumerate(convs, 1):
         alone[c] = share_of_bound(judge.worst(with_float_convs(qdq, fp32, set(convs) - {c})))
+        if k % 12 == 0 or k == len(convs):
+            log(f"int8: {judge.file}: {k}/{len(convs)} measured ({time.monotonic() - t:.0f} s)")
     # Most harmful first; the name breaks ties, so the order is the same on every run.
     order = sorted(convs, key=lambda c: (-alone[c], c))
     chosen, worst = [], every

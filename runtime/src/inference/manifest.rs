@@ -106,6 +106,10 @@ pub struct Int8Calibration {
     /// Names of the frames the scales were measured on (held out of accuracy checks).
     pub calibration_frames: Vec<String>,
     pub activation_scales: BTreeMap<String, f32>,
+    /// Convolutions the export kept in float because int8 there would leave the accuracy bound
+    /// (they have no scale, so the int8 path computes them in float).
+    #[serde(default)]
+    pub float_convolutions: Vec<String>,
 }
 
 fn fp32() -> String {

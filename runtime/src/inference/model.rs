@@ -99,6 +99,15 @@ impl Network {
         }
         let lowered = lower_convolutions(&mut typed, conv, threads.0, scales.unwrap_or(&Default::default()))
             .map_err(|e| Error::tract(file, e))?;
+        if let (ConvPath::Int8, Some(c)) = (conv, &entry.int8) {
+            if !c.float_convolutions.is_empty() {
+                log::info!(
+                    "{file}: int8 with {} of its convolutions in float, as the export chose to stay within the \
+                     accuracy bound (manifest: int8.float_convolutions)",
+                    c.float_convolutions.len()
+                );
+            }
+        }
         if conv != ConvPath::Tract && lowered == 0 {
             log::debug!("{file}: no convolution lowered for {conv:?} (CPU without the kernels, or none eligible)");
         }
