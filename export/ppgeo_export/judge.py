@@ -13,22 +13,14 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import onnxruntime
 
 from . import preprocess
 from .accuracy import BOUND
+from .ort import ort_session
 
 #: The networks the export quantises, and the quantities each is judged by.
 JUDGED = {"encoder.onnx": ("control", "waypoints_m"), "depth.onnx": ("depth_median_rel",),
           "pose.onnx": ("motion",)}
-
-
-def session(model) -> onnxruntime.InferenceSession:
-    """A single-threaded CPU session on a path or serialised model: the same result on every run."""
-    opts = onnxruntime.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.log_severity_level = 3
-    return onnxruntime.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
 
 
 class Judge:
@@ -46,8 +38,8 @@ class Judge:
         else:
             self.inputs = [{"image": x} for x in xs]
         if file == "encoder.onnx":
-            self.heads = {h: session(os.path.join(out_dir, h)) for h in ("cilrs.onnx", "planner.onnx")}
-        self.reference = self._outputs(session(os.path.join(out_dir, file)))
+            self.heads = {h: ort_session(os.path.join(out_dir, h)) for h in ("cilrs.onnx", "planner.onnx")}
+        self.reference = self._outputs(ort_session(os.path.join(out_dir, file)))
 
     def _outputs(self, sess) -> list[tuple[np.ndarray, ...]]:
         out = []
@@ -69,7 +61,7 @@ class Judge:
     def worst(self, model) -> dict[str, float]:
         """The worst difference of the int8 copy `model` (path or bytes) from fp32, per quantity."""
         worst = dict.fromkeys(self.quantities, 0.0)
-        for ref, got in zip(self.reference, self._outputs(session(model))):
+        for ref, got in zip(self.reference, self._outputs(ort_session(model))):
             if self.file == "encoder.onnx":
                 worst["control"] = max(worst["control"], float(np.abs(ref[0] - got[0]).max()))
                 worst["waypoints_m"] = max(worst["waypoints_m"], float(np.abs(ref[1] - got[1]).max()))

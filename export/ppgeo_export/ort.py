@@ -5,12 +5,13 @@ import numpy as np
 import onnxruntime
 
 
-def ort_session(path: str) -> onnxruntime.InferenceSession:
-    """A single-threaded CPU session (deterministic, and quiet below errors)."""
+def ort_session(model) -> onnxruntime.InferenceSession:
+    """A single-threaded CPU session on a path or a serialised model (deterministic, and quiet
+    below errors)."""
     opts = onnxruntime.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.log_severity_level = 3
-    return onnxruntime.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+    return onnxruntime.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
 
 
 def run_ort(sess: onnxruntime.InferenceSession, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -11,7 +11,8 @@ import pytest
 
 from ppgeo_export import float_convs, qdq, quantize
 from ppgeo_export.frames import load_calibration_frames
-from ppgeo_export.judge import Judge, session, share_of_bound
+from ppgeo_export.judge import Judge, share_of_bound
+from ppgeo_export.ort import ort_session as session
 
 from conftest import frames_dir
 
