@@ -46,15 +46,15 @@ def with_float_convs(qdq: onnx.ModelProto, fp32: onnx.ModelProto, names) -> byte
     names = set(names)
     m = onnx.ModelProto()
     m.CopyFrom(qdq)
-    float_convs = {n.name: n for n in fp32.graph.node if n.op_type == "Conv"}
+    fp32_convs = {n.name: n for n in fp32.graph.node if n.op_type == "Conv"}
     inits = {t.name: t for t in fp32.graph.initializer}
-    missing = names - set(float_convs)
+    missing = names - set(fp32_convs)
     if missing:
         raise ValueError(f"no such Conv in the fp32 model: {sorted(missing)}")
     for n in m.graph.node:
         if n.op_type != "Conv" or n.name not in names:
             continue
-        src = float_convs[n.name]
+        src = fp32_convs[n.name]
         new_inputs = [src.input[0]]  # the float activation: the QDQ copy quantises it, it is still there
         for t in src.input[1:]:
             # Under a fresh name: the QDQ copy reuses some original names for its dequantised tensors.
