@@ -1,7 +1,7 @@
 //! Where one network's time goes: each node of its optimised plan, timed over a few runs on the
 //! golden inputs, slowest first. For performance work on the convolution paths.
 //!
-//!     cargo run --release -p ppgeo-runtime --example profile -- models pose.onnx int8 [threads]
+//!     cargo run --release -p ppgeo-runtime --example profile -- models pose.onnx int8 [threads [runs]]
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -14,7 +14,7 @@ use tract_onnx::prelude::tvec;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let [_, models, file, conv, rest @ ..] = &args[..] else {
-        return Err("usage: profile MODELS_DIR FILE CONV(tract|fp32|bf16|int8) [THREADS]".into());
+        return Err("usage: profile MODELS_DIR FILE CONV(tract|fp32|bf16|int8) [THREADS [RUNS]]".into());
     };
     let conv = ConvPath::from_name(conv).ok_or("CONV is one of tract, fp32, bf16, int8")?;
     let threads = Threads(rest.first().map(|t| t.parse()).transpose()?.unwrap_or(1));
@@ -32,7 +32,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "image" => image(3),
         other => return Err(format!("{file}: input {other} is not an image").into()),
     };
-    let runs = 5;
+    let runs: usize = rest.get(1).map(|r| r.parse()).transpose()?.unwrap_or(5);
     let mut total: BTreeMap<(usize, String, String), f64> = BTreeMap::new();
     net.profile(tvec![input.clone()])?; // warm-up
     for _ in 0..runs {

@@ -32,8 +32,15 @@ pub(super) unsafe fn pack_f32(x: &Im2col<f32>, pi: usize, nr: usize, dst: *mut u
     let (col, contiguous) = x.column_offsets(pi, nr);
     let (vcol, mask) = (_mm256_loadu_si256(col.as_ptr() as *const _), lanes(nr));
     let dst = dst as *mut f32;
-    for kk in 0..x.k_offsets.len() {
-        _mm256_maskstore_ps(dst.add(kk * nr), mask, row(x, kk, &col, vcol, contiguous, mask));
+    // A full 8-lane store per row: the lanes past nr land on the next row's first values, which
+    // its own store then writes. Only the last row, whose spill would cross into memory another
+    // thread may be packing, is masked (AVX2's masked store is microcoded and slow on AMD cores).
+    let k = x.k_offsets.len();
+    for kk in 0..k.saturating_sub(1) {
+        _mm256_storeu_ps(dst.add(kk * nr), row(x, kk, &col, vcol, contiguous, mask));
+    }
+    if k > 0 {
+        _mm256_maskstore_ps(dst.add((k - 1) * nr), mask, row(x, k - 1, &col, vcol, contiguous, mask));
     }
 }
 
@@ -119,15 +126,22 @@ pub(super) unsafe fn pack_i8_k4(x: &Im2col<u8>, pi: usize, nr: usize, kp: usize,
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
     let (vs, vb, zero) = (_mm256_set1_ps(scale), _mm256_set1_ps(bias), _mm256_setzero_ps());
-    let mut i = 0;
-    while i < len {
-        let m = lanes(len - i);
-        let acc = _mm256_maskload_epi32(p.add(i) as *const i32, m);
-        let mut y = _mm256_fmadd_ps(_mm256_cvtepi32_ps(acc), vs, vb);
+    let f = |acc: __m256i| {
+        let y = _mm256_fmadd_ps(_mm256_cvtepi32_ps(acc), vs, vb);
         if relu {
-            y = _mm256_max_ps(y, zero);
+            _mm256_max_ps(y, zero)
+        } else {
+            y
         }
-        _mm256_maskstore_ps(p.add(i), m, y);
+    };
+    let mut i = 0;
+    while i + 8 <= len {
+        _mm256_storeu_ps(p.add(i), f(_mm256_loadu_si256(p.add(i) as *const __m256i)));
         i += 8;
+    }
+    if i < len {
+        // The tail masked: the row's neighbour past `len` may be another thread's.
+        let m = lanes(len - i);
+        _mm256_maskstore_ps(p.add(i), m, f(_mm256_maskload_epi32(p.add(i) as *const i32, m)));
     }
 }

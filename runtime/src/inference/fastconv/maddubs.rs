@@ -159,9 +159,14 @@ unsafe fn tile_avx2<const SIGNED: bool>(
             *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(_mm256_maddubs_epi16(ub, sv), ones));
         }
     }
+    // A masked store only for a partial tile: AVX2's is microcoded and slow on AMD cores.
     let mask = lanes8(cols);
     for (r, acc) in acc.iter().enumerate().take(rows) {
-        _mm256_maskstore_epi32(c.add(r * ldc), mask, *acc);
+        if cols >= 8 {
+            _mm256_storeu_si256(c.add(r * ldc) as *mut __m256i, *acc);
+        } else {
+            _mm256_maskstore_epi32(c.add(r * ldc), mask, *acc);
+        }
     }
 }
 
