@@ -28,11 +28,11 @@ const CHUNK_BYTES: usize = 256 * 1024;
 /// A window over packed panels (pointer + panel stride): lets a thread give the kernel panels
 /// i0..i1 of A or B without copying, and lets us write B's panels ourselves.
 #[derive(Clone, Debug, Hash, PartialEq, Eq)]
-struct PanelView {
-    base: usize,
-    panel_bytes: usize,
-    mn: usize,
-    fact: PackedExoticFact,
+pub(super) struct PanelView {
+    pub(super) base: usize,
+    pub(super) panel_bytes: usize,
+    pub(super) mn: usize,
+    pub(super) fact: PackedExoticFact,
 }
 
 impl fmt::Display for PanelView {

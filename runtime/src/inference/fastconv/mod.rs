@@ -28,6 +28,8 @@
 //! - `maddubs`: our int8 kernel for x86 CPUs without an 8-bit dot product
 //! - `avx512`, `avx2`: the SIMD of packing and requantisation at each vector width
 //! - `kernel`: one convolution's packed weights and its run, split over the team
+//! - `winograd`: the fp32 path's 3x3 stride-1 convolutions as Winograd F(2x2, 3x3), where the
+//!   kernel table asks for it
 //! - `quant`: int8 quantisation (weights per channel, activations per tensor) and requantisation
 //! - `op`: [`FastConv`], the tract op standing in for a lowered convolution
 //! - [`team`]: the worker threads a network's convolutions are split over
@@ -45,6 +47,7 @@ mod quant;
 mod rewrite;
 mod table;
 pub mod team;
+mod winograd;
 
 #[cfg(test)]
 mod proptest;

@@ -4,31 +4,56 @@ use std::fmt;
 use std::sync::Arc;
 
 use super::kernel::ConvKernel;
+use super::winograd::Winograd;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
+/// How a convolution is lowered.
+pub(super) enum Lowered {
+    /// im2col into the kernel's panels (every path).
+    Im2col(Box<ConvKernel>),
+    /// Winograd F(2x2, 3x3) (fp32, 3x3 stride 1, where the kernel table says so).
+    Winograd(Box<Winograd>),
+}
+
+impl Lowered {
+    fn run(&self, input: &[f32]) -> TractResult<Tensor> {
+        match self {
+            Lowered::Im2col(k) => k.run(input),
+            Lowered::Winograd(k) => k.run(input),
+        }
+    }
+
+    fn out_shape(&self) -> TVec<usize> {
+        match self {
+            Lowered::Im2col(k) => k.g.out_shape(k.cout),
+            Lowered::Winograd(k) => k.g.out_shape(k.cout),
+        }
+    }
+}
+
 /// The tract op standing in for a lowered convolution (+ ReLU).
 #[derive(Clone)]
 pub struct FastConv {
-    pub(super) kernel: Arc<ConvKernel>,
+    pub(super) kernel: Arc<Lowered>,
 }
 
 impl fmt::Debug for FastConv {
     fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
-        let k = &self.kernel;
+        let (arithmetic, cin, cout, g, relu) = match &*self.kernel {
+            Lowered::Im2col(k) => (format!("{:?}", k.precision), k.cin, k.cout, k.g, k.relu),
+            Lowered::Winograd(k) => ("Float(Fp32) Winograd F(2x2,3x3)".to_string(), k.cin, k.cout, k.g, k.relu),
+        };
         write!(
             f,
-            "FastConv({:?}, {}->{} {}x{}/{} pad {}{}{})",
-            k.precision,
-            k.cin,
-            k.cout,
-            k.g.kh,
-            k.g.kw,
-            k.g.stride,
-            k.g.pad,
-            if k.g.reflect { " reflect" } else { "" },
-            if k.relu { " +relu" } else { "" }
+            "FastConv({arithmetic}, {cin}->{cout} {}x{}/{} pad {}{}{})",
+            g.kh,
+            g.kw,
+            g.stride,
+            g.pad,
+            if g.reflect { " reflect" } else { "" },
+            if relu { " +relu" } else { "" }
         )
     }
 }
@@ -64,7 +89,7 @@ impl EvalOp for FastConv {
 
 impl TypedOp for FastConv {
     fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        Ok(tvec!(f32::fact(self.kernel.g.out_shape(self.kernel.cout))))
+        Ok(tvec!(f32::fact(self.kernel.out_shape())))
     }
 
     as_op!();

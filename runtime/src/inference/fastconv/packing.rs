@@ -220,6 +220,7 @@ mod tests {
             b: BLayout::I8K4,
             simd: Simd::Avx2,
             k_tile: 1,
+            winograd: false,
         };
         let mut seed = 3u32;
         for (cin, h, w, kh, stride, pad) in [

@@ -4,9 +4,10 @@
 use std::sync::Arc;
 
 use super::kernel::{ConvKernel, Precision};
-use super::op::FastConv;
+use super::op::{FastConv, Lowered};
 use super::table;
 use super::team::Team;
+use super::winograd::{self, Winograd};
 use super::{ActivationScales, ConvPath, Geometry};
 
 use tract_onnx::prelude::*;
@@ -68,17 +69,31 @@ pub fn lower_convolutions(
         };
         let choice = table::choose(precision.path())
             .ok_or_else(|| TractError::msg(format!("no {} kernel on this CPU", precision.path().name())))?;
-        let kernel = ConvKernel::new(
-            choice,
-            w.try_as_plain_ram()?.as_slice::<f32>()?,
-            &bias,
-            cin,
-            cout,
-            geometry,
-            relu.is_some(),
-            precision,
-            team.clone(),
-        )?;
+        let w = w.try_as_plain_ram()?.as_slice::<f32>()?;
+        let kernel = if precision == Precision::Float(ConvPath::Fp32) && choice.winograd && winograd::pays(&geometry) {
+            Lowered::Winograd(Box::new(Winograd::new(
+                choice,
+                w,
+                &bias,
+                cin,
+                cout,
+                geometry,
+                relu.is_some(),
+                team.clone(),
+            )?))
+        } else {
+            Lowered::Im2col(Box::new(ConvKernel::new(
+                choice,
+                w,
+                &bias,
+                cin,
+                cout,
+                geometry,
+                relu.is_some(),
+                precision,
+                team.clone(),
+            )?))
+        };
         let out_node = relu.unwrap_or(id);
         let mut patch = TypedModelPatch::default();
         let x = patch.tap_model(model, input)?;

@@ -54,16 +54,33 @@ pub(super) struct KernelChoice {
     /// B panels hold K padded to a multiple of this, with zeros (the AMX tiles read 64 int8 or
     /// 32 bf16 values of K at once; the other kernels take their packer's own padding: 1).
     pub k_tile: usize,
+    /// fp32: 3x3 stride-1 convolutions run as Winograd F(2x2, 3x3) on this kernel (`winograd`):
+    /// where the kernel already runs near the core's sgemm rate and only fewer multiplies pay.
+    pub winograd: bool,
 }
 
 const fn entry(name: &'static str, packing: usize, b: BLayout, simd: Simd, k_tile: usize) -> KernelChoice {
-    KernelChoice { name, engine: Engine::Tract, packing, b, simd, k_tile }
+    KernelChoice { name, engine: Engine::Tract, packing, b, simd, k_tile, winograd: false }
+}
+
+impl KernelChoice {
+    const fn with_winograd(self) -> Self {
+        KernelChoice { winograd: true, ..self }
+    }
 }
 
 /// Our VPMADDUBSW kernel at `width`, on the packer's K4 panels of that width.
 #[cfg(target_arch = "x86_64")]
 const fn maddubs(name: &'static str, width: Width, simd: Simd) -> KernelChoice {
-    KernelChoice { name, engine: Engine::Maddubs(width), packing: 0, b: BLayout::I8K4, simd, k_tile: 1 }
+    KernelChoice {
+        name,
+        engine: Engine::Maddubs(width),
+        packing: 0,
+        b: BLayout::I8K4,
+        simd,
+        k_tile: 1,
+        winograd: false,
+    }
 }
 
 /// The kernels of `path`, best first, each with the ISA query that allows it.
@@ -77,7 +94,7 @@ fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
         ConvPath::Tract => vec![],
         ConvPath::Fp32 => vec![
             (isa::avx512, entry("avx512_mmm_f32_16x12", 0, F32, Avx512, 1)),
-            (isa::avx2, entry("fma_mmm_f32_16x6", 0, F32, Avx2, 1)),
+            (isa::avx2, entry("fma_mmm_f32_16x6", 0, F32, Avx2, 1).with_winograd()),
         ],
         ConvPath::Bf16 => vec![(isa::amx_bf16, entry("avx512amx_mmm_f32_16x16", 1, Bf16K2, Avx512, 32))],
         ConvPath::Int8 => vec![
