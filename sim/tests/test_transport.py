@@ -31,7 +31,11 @@ def test_lockstep_passes_over_failsafes_of_time_and_keeps_the_others():
         send(2, "none", 0.5)
         assert bus.control_for(1, 5.0)[0]["brake"] == 0.25
         assert bus.control_for(2, 5.0)[0]["reason"] == "policy_output_invalid"
-        # real time applies whatever came last
+        # real time applies whatever came last (control_for(2) returns on frame 2's first
+        # control: the last one may still be on its way)
+        deadline = time.monotonic() + 5.0
+        while bus.latest_control[0]["brake"] != 0.5 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert bus.latest_control[0]["brake"] == 0.5
     finally:
         bus.close()
