@@ -6,8 +6,8 @@
 //! transformed weights (U = G g Gt, per output channel and input channel) with V over the input
 //! channels, then the inverse transform (Y = At M A). That is 16 multiplies per input channel for
 //! 4 outputs instead of 36: 2.25x fewer, at the cost of the transforms and of rounding in a
-//! different order (within 1e-5 relative of im2col on the networks; parity.rs holds it to
-//! onnxruntime).
+//! different order (on the untrained networks, control 1.2e-7 and waypoints 9e-8 m from tract's
+//! own convolutions; parity.rs holds it to onnxruntime).
 //!
 //! The 16 products run on the fp32 path's tract-linalg kernel, the transformed weights packed
 //! once at load with its A packer, the transformed input written straight into its B panels, in
