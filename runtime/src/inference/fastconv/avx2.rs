@@ -145,3 +145,77 @@ pub(super) unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f
         _mm256_maskstore_ps(p.add(i), m, f(_mm256_maskload_epi32(p.add(i) as *const i32, m)));
     }
 }
+
+/// Deinterleaves 16 floats (two vectors) into their even and odd positions.
+#[inline(always)]
+unsafe fn even_odd(a: __m256, b: __m256) -> (__m256, __m256) {
+    // Per 128-bit half: a0 a2 b0 b2 | a4 a6 b4 b6, then the 64-bit quarters back in order.
+    let e = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+    let o = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+    (
+        _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(e))),
+        _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(o))),
+    )
+}
+
+/// Winograd F(2x2, 3x3), the columns' part of Bt d B for one row `t` of Bt d (2 tw + 2 values):
+/// v0 = t[2x] - t[2x+2], v1 = t[2x+1] + t[2x+2], v2 = t[2x+2] - t[2x+1], v3 = t[2x+1] - t[2x+3]
+/// for tiles x in blocks of 8; returns how many tiles it wrote (the rest is the caller's, with the
+/// same operations).
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn winograd_columns(t: &[f32], v: [&mut [f32]; 4]) -> usize {
+    let tw = v[0].len();
+    debug_assert!(t.len() >= 2 * tw + 2 && v.iter().all(|r| r.len() == tw));
+    let p = t.as_ptr();
+    let mut x = 0;
+    while x + 8 <= tw {
+        let (e, o) = even_odd(_mm256_loadu_ps(p.add(2 * x)), _mm256_loadu_ps(p.add(2 * x + 8)));
+        let (e2, o2) = even_odd(_mm256_loadu_ps(p.add(2 * x + 2)), _mm256_loadu_ps(p.add(2 * x + 10)));
+        _mm256_storeu_ps(v[0].as_mut_ptr().add(x), _mm256_sub_ps(e, e2));
+        _mm256_storeu_ps(v[1].as_mut_ptr().add(x), _mm256_add_ps(o, e2));
+        _mm256_storeu_ps(v[2].as_mut_ptr().add(x), _mm256_sub_ps(e2, o));
+        _mm256_storeu_ps(v[3].as_mut_ptr().add(x), _mm256_sub_ps(o, o2));
+        x += 8;
+    }
+    x
+}
+
+/// Winograd F(2x2, 3x3), one output row of At M A for tiles in blocks of 8: `m` is the rows a0..a3,
+/// b0..b3, c0..c3 of M (tw values each), s_j = a_j + b_j + c_j (or, `SECOND`, a_j - b_j - c_j),
+/// then line[2x] = s0 + s1 + s2 + bias and line[2x+1] = s1 - s2 - s3 + bias, ReLU if asked: the
+/// scalar code's operations in its order. Returns how many tiles it wrote.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn winograd_output<const SECOND: bool, const RELU: bool>(
+    m: [&[f32]; 12],
+    bias: f32,
+    line: &mut [f32],
+) -> usize {
+    let tw = line.len() / 2;
+    debug_assert!(m.iter().all(|r| r.len() == tw));
+    let (vb, zero) = (_mm256_set1_ps(bias), _mm256_setzero_ps());
+    let mut x = 0;
+    while x + 8 <= tw {
+        let l = |i: usize| _mm256_loadu_ps(m[i].as_ptr().add(x));
+        let s = |j: usize| {
+            if SECOND {
+                _mm256_sub_ps(_mm256_sub_ps(l(j), l(4 + j)), l(8 + j))
+            } else {
+                _mm256_add_ps(_mm256_add_ps(l(j), l(4 + j)), l(8 + j))
+            }
+        };
+        let (s0, s1, s2, s3) = (s(0), s(1), s(2), s(3));
+        let mut y0 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(s0, s1), s2), vb);
+        let mut y1 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(s1, s2), s3), vb);
+        if RELU {
+            // max(y, 0) gives 0 for a NaN, as f32::max does.
+            (y0, y1) = (_mm256_max_ps(y0, zero), _mm256_max_ps(y1, zero));
+        }
+        // Interleave: y0[0] y1[0] y0[1] y1[1] ...
+        let (lo, hi) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));
+        let out = line.as_mut_ptr().add(2 * x);
+        _mm256_storeu_ps(out, _mm256_permute2f128_ps::<0x20>(lo, hi));
+        _mm256_storeu_ps(out.add(8), _mm256_permute2f128_ps::<0x31>(lo, hi));
+        x += 8;
+    }
+    x
+}

@@ -30,8 +30,8 @@ use tract_onnx::tract_core::internal::*;
 /// Transformed input and products per chunk and thread: about half of a Zen 3 core's L2.
 const CHUNK_BYTES: usize = 256 * 1024;
 
-/// Transformed input and products of a whole part that are still taken as one chunk.
-const ALL_AT_ONCE_BYTES: usize = 4 * 1024 * 1024;
+/// Transformed weights up to this size are taken to stay in L2 from one chunk to the next.
+const L2_WEIGHT_BYTES: usize = 1024 * 1024;
 
 /// Fewest output tiles for which the lowering pays: its weights are 16/9 of the direct ones and
 /// each is used once per tile, so on a small output (ResNet's last stage: 15 tiles of 512x512
@@ -156,10 +156,12 @@ impl Winograd {
         let tiles = (ho.div_ceil(2), wo.div_ceil(2));
         let parts = team.as_ref().map_or(1, |t| t.size());
         let row_bytes = 16 * tiles.1 * (cin + cout) * 4;
-        // One chunk per part where the whole output fits ALL_AT_ONCE_BYTES: every chunk reads
-        // all 16 transformed weight matrices again.
+        // Chunks of about CHUNK_BYTES while the transformed weights stay in L2 across chunks;
+        // where they do not (from 1 MB: ResNet's third stage and beyond), every chunk would read
+        // them again from L3, and each part takes its tiles in one chunk.
         let rows_per_part = tiles.0.div_ceil(parts);
-        let chunk_rows = if rows_per_part * row_bytes <= ALL_AT_ONCE_BYTES {
+        let weight_bytes = 16 * cin * cout * 4;
+        let chunk_rows = if weight_bytes > L2_WEIGHT_BYTES {
             rows_per_part
         } else {
             (CHUNK_BYTES / row_bytes).clamp(1, rows_per_part)
@@ -292,7 +294,7 @@ impl Winograd {
                     for xi in 0..16 {
                         let src = vals.as_ptr().add(xi * tw + k);
                         let dst = v.add((xi * panels + p) * panel_floats + c * nr + lane);
-                        std::ptr::copy_nonoverlapping(src, dst, run);
+                        copy_run(src, dst, run, nr);
                     }
                     (i, k) = (i + run, k + run);
                 }
@@ -347,6 +349,22 @@ impl Winograd {
     }
 }
 
+/// Copies `run` (<= nr) floats: a whole panel row as one fixed-size move for the kernels' widths
+/// (a variable-length copy is a call to memmove, a tenth of the encoder's time at 6 floats).
+#[inline(always)]
+unsafe fn copy_run(src: *const f32, dst: *mut f32, run: usize, nr: usize) {
+    match (run == nr, nr) {
+        (true, 6) => *(dst as *mut [f32; 6]) = *(src as *const [f32; 6]),
+        (true, 12) => *(dst as *mut [f32; 12]) = *(src as *const [f32; 12]),
+        (true, 16) => *(dst as *mut [f32; 16]) = *(src as *const [f32; 16]),
+        _ => {
+            for q in 0..run {
+                *dst.add(q) = *src.add(q);
+            }
+        }
+    }
+}
+
 /// Bt d B of the tile row's patches (rows `d0..d3` of the padded input, 2 tw + 2 wide): into
 /// `vals`, 16 rows of tw, row xi = 4 i + j holding position (i, j) of every tile. `t`: 4 rows of
 /// 2 tw + 2, work space. (Bt = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1].) Plain loops over
@@ -368,7 +386,16 @@ fn input_rows(d0: &[f32], d1: &[f32], d2: &[f32], d3: &[f32], t: &mut [f32], val
         let (v1, rest) = rest.split_at_mut(tw);
         let (v2, rest) = rest.split_at_mut(tw);
         let v3 = &mut rest[..tw];
-        for tx in 0..tw {
+        #[cfg(target_arch = "x86_64")]
+        let done = if crate::inference::isa::avx2() {
+            // SAFETY: the CPU has AVX2; t holds 2 tw + 2 values, each v tw.
+            unsafe { super::avx2::winograd_columns(t, [&mut *v0, &mut *v1, &mut *v2, &mut *v3]) }
+        } else {
+            0
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = 0;
+        for tx in done..tw {
             let (a, b, c, d) = (t[2 * tx], t[2 * tx + 1], t[2 * tx + 2], t[2 * tx + 3]);
             v0[tx] = a - c;
             v1[tx] = b + c;
@@ -389,7 +416,18 @@ fn output_row<const SECOND: bool, const RELU: bool>(m: &[&[f32]; 16], bias: f32,
     let (a0, a1, a2, a3) = (r(a), r(a + 1), r(a + 2), r(a + 3));
     let (b0, b1, b2, b3) = (r(b), r(b + 1), r(b + 2), r(b + 3));
     let (c0, c1, c2, c3) = (r(c), r(c + 1), r(c + 2), r(c + 3));
-    for (tx, out) in line.chunks_exact_mut(2).enumerate() {
+    #[cfg(target_arch = "x86_64")]
+    let done = if crate::inference::isa::avx2() {
+        // SAFETY: the CPU has AVX2; every row holds tw values, line 2 tw.
+        unsafe {
+            super::avx2::winograd_output::<SECOND, RELU>([a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3], bias, line)
+        }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    for (tx, out) in line.chunks_exact_mut(2).enumerate().skip(done) {
         let s = |a: &[f32], b: &[f32], c: &[f32]| if SECOND { a[tx] - b[tx] - c[tx] } else { a[tx] + b[tx] + c[tx] };
         let (s0, s1, s2, s3) = (s(a0, b0, c0), s(a1, b1, c1), s(a2, b2, c2), s(a3, b3, c3));
         let (y0, y1) = (s0 + s1 + s2 + bias, s1 - s2 - s3 + bias);
