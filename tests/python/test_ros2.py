@@ -95,6 +95,13 @@ def run(tmp_path_factory, typestore):
                     time.sleep(0.2)
             while time.monotonic() < deadline and sum(1 for m in js if m["type"] == "control" and not m["failsafe"]) < 12:
                 time.sleep(0.1)
+            # The ROS twins of those ticks may still be on their way: wait for as many diagnostics.
+            diagnostics = f"{DOMAIN}/{TOPICS['diagnostics'].strip('/')}/"
+            while time.monotonic() < deadline:
+                with lock:
+                    if sum(1 for k, *_ in ros if k.startswith(diagnostics)) >= 12:
+                        break
+                time.sleep(0.1)
             tokens = [str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**") if r.ok]
             zid = str(session.info.peers_zid()[0]) if session.info.peers_zid() else None
             del subs
