@@ -84,8 +84,8 @@ struct PackedU {
 struct ChunkBuffers {
     v: Blob,
     m: Tensor,
-    /// 8 rows of tw + 1 (the patches' rows, even and odd columns), then 16 of tw (one value per
-    /// tile and transformed position), then 2 * tw (an output row).
+    /// 4 rows of 2 tw + 2 (Bt d over a tile row's patch rows), then 16 of tw (one value per tile
+    /// and transformed position), then 2 tw (an output row).
     rows: Vec<f32>,
 }
 
@@ -176,7 +176,7 @@ impl Winograd {
                 Ok(Mutex::new(ChunkBuffers {
                     v,
                     m: Tensor::zero::<f32>(&[16 * cout, chunk_tiles])?,
-                    rows: vec![0.0; 8 * (tiles.1 + 1) + 18 * tiles.1],
+                    rows: vec![0.0; 4 * (2 * tiles.1 + 2) + 18 * tiles.1],
                 }))
             })
             .collect::<TractResult<Vec<_>>>()?;
@@ -271,8 +271,7 @@ impl Winograd {
         let panels = nt.div_ceil(nr);
         let hq = 2 * self.tiles.0 + 2;
         let ChunkBuffers { v, m, rows } = buffers;
-        let (patch, rest) = rows.split_at_mut(8 * (tw + 1));
-        let patch = &mut patch[..4 * (2 * tw + 2)];
+        let (patch, rest) = rows.split_at_mut(4 * (2 * tw + 2));
         let (vals, line) = rest.split_at_mut(16 * tw);
         // The transformed input: position xi's panel p at v + (xi * panels + p) * b_panel_bytes,
         // each [cin][nr] f32.
