@@ -12,7 +12,7 @@ use super::packing::{
 };
 use super::quant::{dequantize_row, quantize_weights};
 use super::table::{self, Engine, KernelChoice};
-use super::team::Team;
+use super::team::{run_parts, Team};
 use super::{ConvPath, Geometry};
 
 use tract_linalg::mmm::{
@@ -237,7 +237,7 @@ impl ConvKernel {
         let src: &[f32] = if g.pad == 0 {
             input
         } else {
-            pad_input(input, padded, self.cin, &g);
+            pad_input(input, padded, self.cin, &g, (g.h + 2 * g.pad, wp));
             padded
         };
         let (mr, nr) = self.matmul.mr_nr();
@@ -364,21 +364,7 @@ impl ConvKernel {
                 Ok(())
             }
         };
-        match &self.team {
-            Some(team) if t > 1 => {
-                let failure: Mutex<Option<TractError>> = Mutex::new(None);
-                let finished = team.run(t, &|ti| {
-                    if let Err(e) = work(ti) {
-                        failure.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
-                    }
-                });
-                if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
-                    return Err(e);
-                }
-                ensure!(finished, "a convolution worker panicked");
-            }
-            _ => work(0)?,
-        }
+        run_parts(self.team.as_deref(), t, &work)?;
         out.into_shape(&g.out_shape(self.cout))
     }
 }

@@ -68,15 +68,16 @@ pub(super) fn k_offsets(cin: usize, g: &Geometry) -> Vec<u32> {
         .collect()
 }
 
-/// Writes `input` ([cin, h, w]) into the interior of `padded` ([cin, h + 2 pad, w + 2 pad]).
-/// A zero border stays zero from allocation; only the interior is rewritten. A reflected border
-/// is rewritten too: columns from the row's own interior, then rows from rows.
-pub(super) fn pad_input(input: &[f32], padded: &mut [f32], cin: usize, g: &Geometry) {
-    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+/// Writes `input` ([cin, h, w]) into `padded` ([cin, hp, wp], hp >= h + 2 pad, wp >= w + 2 pad)
+/// at (pad, pad). A zero border stays zero from allocation; only the interior is rewritten, and
+/// rows and columns past h + 2 pad, w + 2 pad are never written. A reflected border is rewritten
+/// too: columns from the row's own interior, then rows from rows.
+pub(super) fn pad_input(input: &[f32], padded: &mut [f32], cin: usize, g: &Geometry, (hp, wp): (usize, usize)) {
+    debug_assert!(hp >= g.h + 2 * g.pad && wp >= g.w + 2 * g.pad);
     let p = g.pad;
     for (c, plane) in padded.chunks_exact_mut(hp * wp).enumerate().take(cin) {
         for y in 0..g.h {
-            let row = &mut plane[(y + p) * wp..][..wp];
+            let row = &mut plane[(y + p) * wp..][..g.w + 2 * p];
             row[p..p + g.w].copy_from_slice(&input[(c * g.h + y) * g.w..][..g.w]);
             if g.reflect {
                 for j in 0..p {

@@ -186,6 +186,33 @@ impl Drop for Team {
     }
 }
 
+/// Runs `work(0)` .. `work(parts - 1)` over `team` (on this thread alone without one, or for one
+/// part) and returns the first error a part reported; a part that panicked is an error too.
+pub(super) fn run_parts(
+    team: Option<&Team>,
+    parts: usize,
+    work: &(dyn Fn(usize) -> tract_onnx::prelude::TractResult<()> + Sync),
+) -> tract_onnx::prelude::TractResult<()> {
+    let team = match team {
+        Some(team) if parts > 1 => team,
+        _ => return work(0),
+    };
+    let failure = Mutex::new(None);
+    let finished = team.run(parts, &|part| {
+        if let Err(e) = work(part) {
+            failure.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
+        }
+    });
+    if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        return Err(e);
+    }
+    if finished {
+        Ok(())
+    } else {
+        Err(tract_onnx::prelude::TractError::msg("a convolution worker panicked"))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -18,9 +18,9 @@
 use std::sync::{Arc, Mutex};
 
 use super::kernel::PanelView;
-use super::packing::{b_panel_bytes, pack_weights};
+use super::packing::{b_panel_bytes, pack_weights, pad_input};
 use super::table::{self, KernelChoice};
-use super::team::Team;
+use super::team::{run_parts, Team};
 use super::Geometry;
 
 use tract_linalg::mmm::{AsInputValue, FusedSpec, MMMInputValue, MatMatMul, PackedExoticFact, ScratchSpace};
@@ -48,6 +48,13 @@ fn fits(g: &Geometry) -> bool {
 pub(super) fn pays(g: &Geometry) -> bool {
     let (ho, wo) = g.out_hw();
     fits(g) && ho.div_ceil(2) * wo.div_ceil(2) >= MIN_TILES
+}
+
+/// The padded input's plane for `tiles` (rows, columns): (rows, columns), every tile's 4x4 patch
+/// inside it. Rows and columns past the input's own padding stay zero; they feed only outputs
+/// past the edge, which are dropped.
+fn padded_dims(tiles: (usize, usize)) -> (usize, usize) {
+    (2 * tiles.0 + 2, 2 * tiles.1 + 2)
 }
 
 /// G g Gt for one 3x3 kernel, in f64 then rounded once: the 16 transformed weights.
@@ -195,7 +202,7 @@ impl Winograd {
             scratch,
             tiles,
             chunk_rows,
-            padded: Mutex::new(vec![0.0; cin * (2 * tiles.0 + 2) * (2 * tiles.1 + 2)]),
+            padded: Mutex::new(vec![0.0; cin * padded_dims(tiles).0 * padded_dims(tiles).1]),
             buffers,
         })
     }
@@ -211,8 +218,8 @@ impl Winograd {
         );
         let (ho, wo) = g.out_hw();
         let mut padded = self.padded.lock().unwrap_or_else(|p| p.into_inner());
-        let (hq, wq) = (2 * self.tiles.0 + 2, 2 * self.tiles.1 + 2);
-        pad(input, &mut padded, self.cin, &g, hq, wq);
+        let (_, wq) = padded_dims(self.tiles);
+        pad_input(input, &mut padded, self.cin, &g, padded_dims(self.tiles));
         let padded: &[f32] = &padded;
         let th = self.tiles.0;
         let parts = self.team.as_ref().map_or(1, |t| t.size()).min(th).max(1);
@@ -231,21 +238,7 @@ impl Winograd {
             }
             Ok(())
         };
-        match &self.team {
-            Some(team) if parts > 1 => {
-                let failure: Mutex<Option<TractError>> = Mutex::new(None);
-                let finished = team.run(parts, &|ti| {
-                    if let Err(e) = work(ti) {
-                        failure.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
-                    }
-                });
-                if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
-                    return Err(e);
-                }
-                ensure!(finished, "a convolution worker panicked");
-            }
-            _ => work(0)?,
-        }
+        run_parts(self.team.as_deref(), parts, &work)?;
         out.into_shape(&g.out_shape(self.cout))
     }
 
@@ -269,7 +262,7 @@ impl Winograd {
         let tw = self.tiles.1;
         let nt = (ty1 - ty0) * tw;
         let panels = nt.div_ceil(nr);
-        let hq = 2 * self.tiles.0 + 2;
+        let (hq, _) = padded_dims(self.tiles);
         let ChunkBuffers { v, m, rows } = buffers;
         let (patch, rest) = rows.split_at_mut(4 * (2 * tw + 2));
         let (vals, line) = rest.split_at_mut(16 * tw);
@@ -348,18 +341,15 @@ impl Winograd {
     }
 }
 
-/// Copies `run` (<= nr) floats: a whole panel row as one fixed-size move for the kernels' widths
-/// (a variable-length copy is a call to memmove, a tenth of the encoder's time at 6 floats).
+/// Copies `run` (<= nr) floats: a whole panel row of the FMA kernel (6 columns) as one
+/// fixed-size move (a variable-length copy is a call to memmove, a tenth of the encoder's time).
 #[inline(always)]
 unsafe fn copy_run(src: *const f32, dst: *mut f32, run: usize, nr: usize) {
-    match (run == nr, nr) {
-        (true, 6) => *(dst as *mut [f32; 6]) = *(src as *const [f32; 6]),
-        (true, 12) => *(dst as *mut [f32; 12]) = *(src as *const [f32; 12]),
-        (true, 16) => *(dst as *mut [f32; 16]) = *(src as *const [f32; 16]),
-        _ => {
-            for q in 0..run {
-                *dst.add(q) = *src.add(q);
-            }
+    if run == 6 && nr == 6 {
+        *(dst as *mut [f32; 6]) = *(src as *const [f32; 6]);
+    } else {
+        for q in 0..run {
+            *dst.add(q) = *src.add(q);
         }
     }
 }
@@ -432,31 +422,6 @@ fn output_row<const SECOND: bool, const RELU: bool>(m: &[&[f32]; 16], bias: f32,
         let (y0, y1) = (s0 + s1 + s2 + bias, s1 - s2 - s3 + bias);
         out[0] = if RELU { y0.max(0.0) } else { y0 };
         out[1] = if RELU { y1.max(0.0) } else { y1 };
-    }
-}
-
-/// Writes `input` ([cin, h, w]) into `padded` ([cin, hq, wq], hq >= h + 2 pad, wq >= w + 2 pad)
-/// at (pad, pad), with a zero or mirrored border; rows and columns past h + 2 pad stay zero
-/// from allocation (they feed only outputs past the edge, which are dropped).
-fn pad(input: &[f32], padded: &mut [f32], cin: usize, g: &Geometry, hq: usize, wq: usize) {
-    let p = g.pad;
-    for (c, plane) in padded.chunks_exact_mut(hq * wq).enumerate().take(cin) {
-        for y in 0..g.h {
-            let row = &mut plane[(y + p) * wq..][..g.w + 2 * p];
-            row[p..p + g.w].copy_from_slice(&input[(c * g.h + y) * g.w..][..g.w]);
-            if g.reflect {
-                for j in 0..p {
-                    row[p - 1 - j] = row[p + 1 + j];
-                    row[p + g.w + j] = row[p + g.w - 2 - j];
-                }
-            }
-        }
-        if g.reflect {
-            for j in 0..p {
-                plane.copy_within((p + 1 + j) * wq..(p + 2 + j) * wq, (p - 1 - j) * wq);
-                plane.copy_within((p + g.h - 2 - j) * wq..(p + g.h - 1 - j) * wq, (p + g.h + j) * wq);
-            }
-        }
     }
 }
 
