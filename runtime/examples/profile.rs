@@ -1,5 +1,6 @@
 //! Where one network's time goes: each node of its optimised plan, timed over a few runs on the
-//! golden inputs, slowest first. For performance work on the convolution paths.
+//! golden inputs, slowest first. For performance work on the convolution paths. Each node's time
+//! is its median over the runs: a shared VM's stalls land on a few runs and leave the median alone.
 //!
 //!     cargo run --release -p ppgeo-runtime --example profile -- models pose.onnx int8 [threads [runs]]
 
@@ -33,17 +34,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         other => return Err(format!("{file}: input {other} is not an image").into()),
     };
     let runs: usize = rest.get(1).map(|r| r.parse()).transpose()?.unwrap_or(5);
-    let mut total: BTreeMap<(usize, String, String), f64> = BTreeMap::new();
+    let mut times: BTreeMap<(usize, String, String), Vec<f64>> = BTreeMap::new();
     net.profile(tvec![input.clone()])?; // warm-up
-    for _ in 0..runs {
+    for _ in 0..runs.max(1) {
         for (i, (name, op, ms)) in net.profile(tvec![input.clone()])?.into_iter().enumerate() {
-            *total.entry((i, name, op)).or_default() += ms / runs as f64;
+            times.entry((i, name, op)).or_default().push(ms);
         }
     }
-    let mut rows: Vec<_> = total.into_iter().collect();
+    let median = |mut t: Vec<f64>| {
+        t.sort_by(f64::total_cmp);
+        t[t.len() / 2]
+    };
+    // The sum of the nodes' fastest runs too: the figure least moved by other load, for comparing
+    // two builds on a busy machine.
+    let fastest: f64 = times.values().map(|t| t.iter().copied().fold(f64::INFINITY, f64::min)).sum();
+    let mut rows: Vec<_> = times.into_iter().map(|(k, t)| (k, median(t))).collect();
     let sum: f64 = rows.iter().map(|r| r.1).sum();
     rows.sort_by(|a, b| b.1.total_cmp(&a.1));
-    println!("{file} on {conv:?}, {} thread(s): {sum:.2} ms per run (mean of {runs} after a warm-up)", threads.0);
+    println!(
+        "{file} on {conv:?}, {} thread(s): {sum:.2} ms per run (sum of the nodes' medians over {runs} runs after a warm-up; of their fastest: {fastest:.2})",
+        threads.0
+    );
     for ((_, name, op), ms) in rows.iter().take(25) {
         println!("{ms:8.3} ms  {name}  {op}");
     }

@@ -45,8 +45,9 @@ pub(super) unsafe fn pack_f32(x: &Im2col<f32>, pi: usize, nr: usize, dst: *mut u
 }
 
 /// The input as int8 bytes: round_half_even(x * inv_scale) clamped to [-127, 127], 32 values at a
-/// time (the conversion rounds by MXCSR, which Rust leaves at round-to-nearest-even; the tail
-/// takes the same arithmetic in scalar code).
+/// time, then 8 (a row of a small plane), exactly `src.len()` bytes written (the conversion
+/// rounds by MXCSR, which Rust leaves at round-to-nearest-even; the tail takes the same
+/// arithmetic in scalar code).
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn quantize(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
     debug_assert!(dst.len() >= src.len());
@@ -65,6 +66,14 @@ pub(super) unsafe fn quantize(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
         _mm256_storeu_si256(dst.as_mut_ptr().add(i) as *mut __m256i, bytes);
         i += 32;
     }
+    while i + 8 <= src.len() {
+        // Per 128-bit half, its 4 values as the low 4 bytes; the halves' then joined.
+        let v = q(i);
+        let p = _mm256_packs_epi16(_mm256_packs_epi32(v, v), _mm256_setzero_si256());
+        let bytes = _mm_unpacklo_epi32(_mm256_castsi256_si128(p), _mm256_extracti128_si256::<1>(p));
+        _mm_storel_epi64(dst.as_mut_ptr().add(i) as *mut __m128i, bytes);
+        i += 8;
+    }
     for (d, &v) in dst[i..].iter_mut().zip(&src[i..]) {
         // max then min, as the vector code: a NaN becomes -127 in both (f32::clamp keeps it).
         #[allow(clippy::manual_clamp)]
@@ -75,16 +84,51 @@ pub(super) unsafe fn quantize(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
 
 /// int8 panel (PackedI8K4(nr), nr 8 or 16) from the quantised input: per block of 4 k, nr
 /// columns x (q[4kb..4kb+4, j]) as 4 bytes, K padded with zeros to `kp`. Each im2col row's nr
-/// bytes are one load where the panel's columns are a contiguous run, else one 4-byte gather per
-/// column (whose low byte is kept: the input has
-/// [`QUANTIZED_SLACK`](super::packing::QUANTIZED_SLACK) bytes past its end); four rows are then
-/// interleaved into columns of 4 bytes.
+/// bytes are read as the panel's runs along input rows ([`Im2col::runs`]: one 16-byte load a
+/// run, or 32 bytes of which the even ones at stride 2, the runs blended by column); a partial
+/// panel, or one at another stride, takes one 4-byte gather per column (whose low byte is kept).
+/// Four rows are then interleaved into columns of 4 bytes. Reads stay within
+/// [`QUANTIZED_SLACK`](super::packing::QUANTIZED_SLACK) bytes past the input.
 #[target_feature(enable = "avx2")]
 pub(super) unsafe fn pack_i8_k4(x: &Im2col<u8>, pi: usize, nr: usize, kp: usize, dst: *mut u8) {
     debug_assert!(nr == 8 || nr == 16);
-    let (col, contiguous) = x.column_offsets(pi, nr);
     let k = x.k_offsets.len();
     let src = x.src.as_ptr();
+    if let Some(runs) = x.runs(pi, nr) {
+        // Run r covers columns firsts[r].. (to the next run's first): its blend mask.
+        let idx = _mm_setr_epi8(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        let from = |r: usize| _mm_cmpgt_epi8(idx, _mm_set1_epi8(runs.firsts[r] as i8 - 1));
+        let masks = [
+            _mm_setzero_si128(),
+            from(1.min(runs.count - 1)),
+            from(2.min(runs.count - 1)),
+            from(3.min(runs.count - 1)),
+        ];
+        let even = _mm256_set1_epi16(0xFF);
+        let load = |row: *const u8, r: usize| {
+            let at = row.add(runs.starts[r] as usize);
+            if x.stride == 1 {
+                _mm_loadu_si128(at as *const __m128i)
+            } else {
+                let v = _mm256_and_si256(_mm256_loadu_si256(at as *const __m256i), even);
+                _mm_packus_epi16(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v))
+            }
+        };
+        let row = |kk: usize| -> __m128i {
+            if kk >= k {
+                return _mm_setzero_si128();
+            }
+            let base = src.add(*x.k_offsets.get_unchecked(kk) as usize);
+            let mut v = load(base, 0);
+            for r in 1..runs.count {
+                v = _mm_blendv_epi8(v, load(base, r), masks[r]);
+            }
+            v
+        };
+        interleave_k4(row, nr, kp, dst);
+        return;
+    }
+    let (col, _) = x.column_offsets(pi, nr);
     let byte = _mm256_set1_epi32(0xFF);
     let vcol =
         [_mm256_loadu_si256(col.as_ptr() as *const __m256i), _mm256_loadu_si256(col.as_ptr().add(8) as *const __m256i)];
@@ -99,13 +143,18 @@ pub(super) unsafe fn pack_i8_k4(x: &Im2col<u8>, pi: usize, nr: usize, kp: usize,
             return _mm_setzero_si128();
         }
         let base = src.add(*x.k_offsets.get_unchecked(kk) as usize);
-        match (contiguous, nr) {
-            (true, 8) => _mm_loadl_epi64(base.add(col[0] as usize) as *const __m128i),
-            (true, _) => _mm_loadu_si128(base.add(col[0] as usize) as *const __m128i),
-            (false, 8) => gather8(base, 0),
-            (false, _) => _mm_unpacklo_epi64(gather8(base, 0), gather8(base, 1)),
+        match nr {
+            8 => gather8(base, 0),
+            _ => _mm_unpacklo_epi64(gather8(base, 0), gather8(base, 1)),
         }
     };
+    interleave_k4(row, nr, kp, dst);
+}
+
+/// The K4 panel from `row(kk)`, each im2col row's nr (8 or 16) bytes: per block of 4 k, the
+/// four rows interleaved into columns of 4 bytes.
+#[inline(always)]
+unsafe fn interleave_k4(row: impl Fn(usize) -> __m128i, nr: usize, kp: usize, dst: *mut u8) {
     let dst = dst as *mut __m128i;
     for kb in 0..kp / 4 {
         let (r0, r1, r2, r3) = (row(4 * kb), row(4 * kb + 1), row(4 * kb + 2), row(4 * kb + 3));

@@ -7,7 +7,7 @@ use std::sync::{Arc, Barrier, Mutex};
 #[cfg(target_arch = "x86_64")]
 use super::maddubs;
 use super::packing::{
-    b_panel_bytes, k_offsets, pack_panel, pack_panel_i8, pack_weights, pad_input, padded_k, quantize_input, Im2col,
+    b_panel_bytes, k_offsets, pack_panel, pack_panel_i8, pack_weights, pad_input, pad_quantized, padded_k, Im2col,
     QUANTIZED_SLACK,
 };
 use super::quant::{dequantize_row, quantize_weights};
@@ -193,10 +193,11 @@ impl ConvKernel {
         };
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
         let k_offsets = k_offsets(cin, &g);
-        let padded = if g.pad > 0 { vec![0.0; cin * hp * wp] } else { vec![] };
-        let quantized = match precision {
-            Precision::Int8 { .. } => vec![0; cin * hp * wp + QUANTIZED_SLACK],
-            Precision::Float(_) => vec![],
+        // The padded input of the float paths, or the padded and quantised one of int8.
+        let (padded, quantized) = match precision {
+            Precision::Int8 { .. } => (vec![], vec![0; cin * hp * wp + QUANTIZED_SLACK]),
+            Precision::Float(_) if g.pad > 0 => (vec![0.0; cin * hp * wp], vec![]),
+            Precision::Float(_) => (vec![], vec![]),
         };
         Ok(ConvKernel {
             cin,
@@ -234,11 +235,17 @@ impl ConvKernel {
         let mut guard = self.work.lock().unwrap_or_else(|p| p.into_inner());
         let Workspace { packed_b, padded, quantized, k_offsets } = &mut *guard;
         let wp = g.w + 2 * g.pad;
-        let src: &[f32] = if g.pad == 0 {
-            input
-        } else {
-            pad_input(input, padded, self.cin, &g, (g.h + 2 * g.pad, wp));
-            padded
+        let int8 = matches!(self.precision, Precision::Int8 { .. });
+        let src: &[f32] = match self.precision {
+            Precision::Int8 { act_scale } => {
+                pad_quantized(input, quantized, self.cin, &g, 1.0 / act_scale);
+                &[]
+            }
+            Precision::Float(_) if g.pad == 0 => input,
+            Precision::Float(_) => {
+                pad_input(input, padded, self.cin, &g, (g.h + 2 * g.pad, wp));
+                padded
+            }
         };
         let (mr, nr) = self.matmul.mr_nr();
         let parts = self.team.as_ref().map_or(1, |t| t.size());
@@ -257,7 +264,6 @@ impl ConvKernel {
         let out = unsafe { Tensor::uninitialized::<f32>(&[self.cout, n])? };
         let barrier = Barrier::new(t);
         let k_offsets: &[u32] = k_offsets;
-        let int8 = matches!(self.precision, Precision::Int8 { .. });
         let matmul = |ti: usize, m0: usize, m1: usize, n0: usize, n1: usize, b_base: usize| -> TractResult<()> {
             // SAFETY: [m0, m1) x [n0, n1) lies inside `out` ([cout, n] row-major), and each thread
             // writes a disjoint block of it.
@@ -322,9 +328,6 @@ impl ConvKernel {
             }
             Ok(())
         };
-        if let Precision::Int8 { act_scale } = self.precision {
-            quantize_input(src, 1.0 / act_scale, quantized);
-        }
         let floats = Im2col { src, k_offsets, n, wo, wp, stride: g.stride };
         let bytes = Im2col { src: &quantized[..], k_offsets, n, wo, wp, stride: g.stride };
         let pack = |pa: usize, pb: usize, b_base: usize| {

@@ -33,6 +33,7 @@
 //!   kernel table asks for it
 //! - `quant`: int8 quantisation (weights per channel, activations per tensor) and requantisation
 //! - `op`: [`FastConv`], the tract op standing in for a lowered convolution
+//! - `pool`: [`FastMaxPool`], max pooling over the same team (tract's runs on one thread)
 //! - [`team`]: the worker threads a network's convolutions are split over
 
 #[cfg(target_arch = "x86_64")]
@@ -44,6 +45,7 @@ mod kernel;
 mod maddubs;
 mod op;
 mod packing;
+mod pool;
 mod quant;
 mod rewrite;
 mod table;
@@ -57,6 +59,7 @@ mod reference;
 
 pub use kernel::ConvKernel;
 pub use op::FastConv;
+pub use pool::FastMaxPool;
 pub use rewrite::lower_convolutions;
 
 use tract_onnx::prelude::*;

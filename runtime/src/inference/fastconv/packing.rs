@@ -72,13 +72,45 @@ pub(super) fn k_offsets(cin: usize, g: &Geometry) -> Vec<u32> {
 /// at (pad, pad). A zero border stays zero from allocation; only the interior is rewritten, and
 /// rows and columns past h + 2 pad, w + 2 pad are never written. A reflected border is rewritten
 /// too: columns from the row's own interior, then rows from rows.
-pub(super) fn pad_input(input: &[f32], padded: &mut [f32], cin: usize, g: &Geometry, (hp, wp): (usize, usize)) {
+pub(super) fn pad_input(input: &[f32], padded: &mut [f32], cin: usize, g: &Geometry, dims: (usize, usize)) {
+    pad_rows(input, padded, cin, g, dims, |src, dst| dst.copy_from_slice(src));
+}
+
+/// [`pad_input`] into int8 bytes for the int8 kernels, in the same pass: round_half_even(x *
+/// inv_scale) clamped to [-127, 127]. Each input value feeds kh*kw im2col rows, so quantising the
+/// input rather than the im2col elements does a ninth of the work on a 3x3 convolution, and the
+/// packer then moves bytes, not floats. `padded` holds [`QUANTIZED_SLACK`] bytes past the plane.
+pub(super) fn pad_quantized(input: &[f32], padded: &mut [u8], cin: usize, g: &Geometry, inv_scale: f32) {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    assert!(padded.len() >= cin * hp * wp + QUANTIZED_SLACK, "quantised input buffer too short");
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the int8 kernels of the table all need AVX2 and FMA.
+    let quantize = |src: &[f32], dst: &mut [u8]| unsafe { super::avx2::quantize(src, inv_scale, dst) };
+    #[cfg(not(target_arch = "x86_64"))]
+    let quantize = |_: &[f32], _: &mut [u8]| unreachable!("no kernels of ours on this architecture: {inv_scale}");
+    if g.pad == 0 {
+        // Unpadded, the planes are the input's own rows end to end: one pass over all of it.
+        quantize(&input[..cin * g.h * g.w], &mut padded[..cin * hp * wp]);
+    } else {
+        pad_rows(input, padded, cin, g, (hp, wp), quantize);
+    }
+}
+
+/// The padding of [`pad_input`], each input row written by `write_row(input row, its place)`.
+fn pad_rows<T: Copy>(
+    input: &[f32],
+    padded: &mut [T],
+    cin: usize,
+    g: &Geometry,
+    (hp, wp): (usize, usize),
+    write_row: impl Fn(&[f32], &mut [T]),
+) {
     debug_assert!(hp >= g.h + 2 * g.pad && wp >= g.w + 2 * g.pad);
     let p = g.pad;
     for (c, plane) in padded.chunks_exact_mut(hp * wp).enumerate().take(cin) {
         for y in 0..g.h {
             let row = &mut plane[(y + p) * wp..][..g.w + 2 * p];
-            row[p..p + g.w].copy_from_slice(&input[(c * g.h + y) * g.w..][..g.w]);
+            write_row(&input[(c * g.h + y) * g.w..][..g.w], &mut row[p..p + g.w]);
             if g.reflect {
                 for j in 0..p {
                     row[p - 1 - j] = row[p + 1 + j];
@@ -123,6 +155,45 @@ impl<T> Im2col<'_, T> {
         let contiguous = width == nr && self.stride == 1 && n0 / self.wo == (n0 + nr - 1) / self.wo;
         (col, contiguous)
     }
+
+    /// Panel `pi`'s columns as runs along input rows, for packers that load each run whole
+    /// instead of gathering column by column: one run per output row the panel touches, column
+    /// j of run r at `starts[r] + stride * j` of an im2col row (from column `firsts[r]` on; run 0
+    /// from column 0). None for a partial panel, a stride past 2, or more than [`MAX_RUNS`]
+    /// runs. Every start is >= 0: an output row's first column is at least as far into the
+    /// padded input as the panel's columns before it.
+    #[inline(always)]
+    pub fn runs(&self, pi: usize, nr: usize) -> Option<Runs> {
+        let n0 = pi * nr;
+        if n0 + nr > self.n || self.stride > 2 {
+            return None;
+        }
+        let mut runs = Runs { count: 0, starts: [0; MAX_RUNS], firsts: [0; MAX_RUNS] };
+        let mut j = 0;
+        while j < nr {
+            if runs.count == MAX_RUNS {
+                return None;
+            }
+            let (oy, ox) = ((n0 + j) / self.wo, (n0 + j) % self.wo);
+            let at = oy * self.stride * self.wp + ox * self.stride;
+            runs.starts[runs.count] = (at - self.stride * j) as u32;
+            runs.firsts[runs.count] = j;
+            runs.count += 1;
+            j += self.wo - ox;
+        }
+        Some(runs)
+    }
+}
+
+/// Most runs a panel is read in (16 columns over output rows of 5 or more columns).
+pub(super) const MAX_RUNS: usize = 4;
+
+/// A panel's columns as runs along input rows ([`Im2col::runs`]).
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Runs {
+    pub count: usize,
+    pub starts: [u32; MAX_RUNS],
+    pub firsts: [usize; MAX_RUNS],
 }
 
 /// Writes float B panel `pi` (nr columns over the full K) at `dst` in `choice`'s layout.
@@ -145,24 +216,9 @@ pub(super) unsafe fn pack_panel(choice: &KernelChoice, nr: usize, x: &Im2col<f32
     unreachable!("no kernels of ours on this architecture: {choice:?} {nr} {pi} {dst:?} {}", x.n)
 }
 
-/// Bytes of slack the quantised input needs past its end: the int8 packer's 4-byte gathers read
-/// up to 3 bytes past the last value they keep.
-pub(super) const QUANTIZED_SLACK: usize = 4;
-
-/// The padded input quantised for the int8 kernels, once per run: round_half_even(x * inv_scale)
-/// clamped to [-127, 127], as bytes. Each input value feeds kh*kw im2col rows, so quantising the
-/// input rather than the im2col elements does a ninth of the work on a 3x3 convolution, and the
-/// packer then moves bytes, not floats.
-pub(super) fn quantize_input(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
-    assert!(dst.len() >= src.len() + QUANTIZED_SLACK, "quantised input buffer too short");
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: the int8 kernels of the table all need AVX2 and FMA.
-    unsafe {
-        super::avx2::quantize(src, inv_scale, dst)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("no kernels of ours on this architecture: {inv_scale}")
-}
+/// Bytes of slack the quantised input needs past its end: the int8 packer reads a run of 16
+/// columns at stride 2 as 32 bytes from its first, up to 31 past the last value it keeps.
+pub(super) const QUANTIZED_SLACK: usize = 32;
 
 /// Writes int8 B panel `pi` (PackedI8K4(nr)) at `dst` from the quantised input.
 ///
@@ -207,7 +263,7 @@ mod tests {
     /// panels (output widths 5, 10, 11, 12, 40), K not a multiple of 4.
     #[test]
     fn int8_panels_hold_the_quantised_im2col() {
-        use super::{k_offsets, pack_panel_i8, quantize_input, Im2col, QUANTIZED_SLACK};
+        use super::{k_offsets, pack_panel_i8, pad_quantized, Im2col, QUANTIZED_SLACK};
         use crate::fastconv::table::{BLayout, Engine, KernelChoice, Simd};
         use crate::fastconv::Geometry;
         if !crate::inference::isa::avx2() {
@@ -234,17 +290,27 @@ mod tests {
         ] {
             let g = Geometry { h, w, kh, kw: kh, stride, pad, batched: true, reflect: false };
             let (hp, wp) = (h + 2 * pad, w + 2 * pad);
-            let x: Vec<f32> = (0..cin * hp * wp)
+            let x: Vec<f32> = (0..cin * h * w)
                 .map(|_| {
                     seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
                     (seed >> 8) as f32 / (1 << 24) as f32 * 4.0 - 2.0
                 })
                 .collect();
             let inv_scale = 70.0;
-            let mut q = vec![0u8; x.len() + QUANTIZED_SLACK];
-            quantize_input(&x, inv_scale, &mut q);
-            for (v, &b) in x.iter().zip(&q) {
-                assert_eq!(b as i8, (v * inv_scale).round_ties_even().clamp(-127.0, 127.0) as i8);
+            let mut q = vec![0u8; cin * hp * wp + QUANTIZED_SLACK];
+            pad_quantized(&x, &mut q, cin, &g, inv_scale);
+            // The interior quantised (every row length: the 8-value steps and the scalar tail),
+            // the border zero.
+            for (i, &b) in q[..cin * hp * wp].iter().enumerate() {
+                let (c, y, xx) = (i / (hp * wp), i / wp % hp, i % wp);
+                let inside = (pad..pad + h).contains(&y) && (pad..pad + w).contains(&xx);
+                let want = if inside {
+                    let v = x[(c * h + y - pad) * w + xx - pad];
+                    (v * inv_scale).round_ties_even().clamp(-127.0, 127.0) as i8
+                } else {
+                    0
+                };
+                assert_eq!(b as i8, want, "{g:?} at {i}");
             }
             let offsets = k_offsets(cin, &g);
             let (ho, wo) = g.out_hw();

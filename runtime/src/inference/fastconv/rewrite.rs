@@ -1,10 +1,12 @@
 //! The model transform: find the convolutions we can take in tract's typed graph (with a reflect
-//! Pad before them and a ReLU after them, where there is one) and replace each by a [`FastConv`].
+//! Pad before them and a ReLU after them, where there is one) and replace each by a [`FastConv`],
+//! and the max pools between them by a [`FastMaxPool`] on the same team.
 
 use std::sync::Arc;
 
 use super::kernel::{ConvKernel, Precision};
 use super::op::{FastConv, Lowered};
+use super::pool::{FastMaxPool, MaxPool2d};
 use super::table;
 use super::team::Team;
 use super::winograd::{self, Winograd};
@@ -12,7 +14,7 @@ use super::{ActivationScales, ConvPath, Geometry};
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
-use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, MaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
@@ -36,7 +38,7 @@ pub fn lower_convolutions(
     for id in convs {
         let node = model.node(id);
         let conv = node.op_as::<Conv>().unwrap();
-        let Some(mut geometry) = geometry(model, node, conv)? else { continue };
+        let Some(mut geometry) = conv_geometry(model, node, conv)? else { continue };
         // DepthNet's decoder reflect-pads before each convolution: that pad is ours to write.
         let mut input = node.inputs[0];
         if let Some((pad, source)) = reflect_pad_before(model, node, &geometry)? {
@@ -104,17 +106,41 @@ pub fn lower_convolutions(
         replaced += 1;
     }
     if replaced > 0 {
+        lower_max_pools(model, team)?;
         *model = std::mem::take(model).into_compact()?;
     }
     Ok(replaced)
 }
 
-fn geometry(model: &TypedModel, node: &TypedNode, conv: &Conv) -> TractResult<Option<Geometry>> {
-    let p = &conv.pool_spec;
-    let ok = conv.group == 1
-        && conv.q_params.is_none()
-        && conv.kernel_fmt == KernelFormat::OIHW
-        && matches!(p.data_format, DataFormat::NCHW | DataFormat::CHW)
+/// Replace every f32 max pool (NCHW, no index output, no dilation, square stride, symmetric
+/// padding) with [`FastMaxPool`] on `team`.
+fn lower_max_pools(model: &mut TypedModel, team: Option<Arc<Team>>) -> TractResult<()> {
+    let pools: Vec<usize> = model.nodes().iter().filter(|n| n.op_is::<MaxPool>()).map(|n| n.id).collect();
+    for id in pools {
+        let node = model.node(id);
+        let pool = node.op_as::<MaxPool>().unwrap();
+        if pool.with_index_outputs.is_some() {
+            continue;
+        }
+        let Some(g) = geometry(model, node, &pool.pool_spec)? else { continue };
+        let op = FastMaxPool { pool: Arc::new(MaxPool2d::new(pool.pool_spec.input_channels, g, team.clone())) };
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, node.inputs[0])?;
+        let y = patch.wire_node(format!("{}.ppgeo_pool", node.name), op, &[x])?[0];
+        patch.shunt_outside(model, OutletId::new(id, 0), y)?;
+        patch.apply(model)?;
+    }
+    Ok(())
+}
+
+fn conv_geometry(model: &TypedModel, node: &TypedNode, conv: &Conv) -> TractResult<Option<Geometry>> {
+    let ok = conv.group == 1 && conv.q_params.is_none() && conv.kernel_fmt == KernelFormat::OIHW;
+    Ok(if ok { geometry(model, node, &conv.pool_spec)? } else { None })
+}
+
+/// The window of a convolution or pool fed by `node.inputs[0]`, where we can take it.
+fn geometry(model: &TypedModel, node: &TypedNode, p: &PoolSpec) -> TractResult<Option<Geometry>> {
+    let ok = matches!(p.data_format, DataFormat::NCHW | DataFormat::CHW)
         && p.kernel_shape.len() == 2
         && p.dilations.as_ref().is_none_or(|d| d.iter().all(|&x| x == 1));
     let fact = model.outlet_fact(node.inputs[0])?;
