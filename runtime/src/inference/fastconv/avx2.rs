@@ -5,7 +5,7 @@
 
 use std::arch::x86_64::*;
 
-use super::packing::Im2col;
+use super::packing::{Im2col, Runs, MAX_RUNS};
 
 /// Lanes 0..n all ones, the others zero: AVX2's load/store mask.
 #[inline(always)]
@@ -14,33 +14,97 @@ unsafe fn lanes(n: usize) -> __m256i {
     _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), idx)
 }
 
-/// The panel's nr (<= 8) columns of im2col row `kk` (lanes past nr are zero).
-#[inline(always)]
-unsafe fn row(x: &Im2col<f32>, kk: usize, col: &[i32; 16], vcol: __m256i, contiguous: bool, mask: __m256i) -> __m256 {
-    let base = x.src.as_ptr().add(*x.k_offsets.get_unchecked(kk) as usize);
-    if contiguous {
-        _mm256_maskload_ps(base.add(col[0] as usize), mask)
-    } else {
-        _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), base, vcol, _mm256_castsi256_ps(mask))
+/// How one f32 panel's nr (<= 8) columns are read from each im2col row: as its runs along
+/// input rows ([`Im2col::runs`], masked loads: lanes past a run are not read; AVX2's masked
+/// load is fast, unlike its masked store), or by a gather per row.
+struct Columns {
+    runs: Option<Runs>,
+    /// Per run: its lanes; at stride 2, the lanes of its first and second 8 input values.
+    lanes: [__m256i; MAX_RUNS],
+    first8: [__m256i; MAX_RUNS],
+    second8: [__m256i; MAX_RUNS],
+    col: __m256i,
+    mask: __m256i,
+    stride: usize,
+}
+
+impl Columns {
+    #[inline(always)]
+    unsafe fn new(x: &Im2col<f32>, pi: usize, nr: usize) -> Self {
+        debug_assert!(nr <= 8);
+        let (col, _) = x.column_offsets(pi, nr);
+        let (mut lane_bits, mut first8, mut second8) = ([0u8; MAX_RUNS], [0u8; MAX_RUNS], [0u8; MAX_RUNS]);
+        let runs = x.runs(pi, nr);
+        if let Some(runs) = runs {
+            for r in 0..runs.count {
+                let end = if r + 1 < runs.count { runs.firsts[r + 1] } else { nr };
+                for j in runs.firsts[r]..end {
+                    lane_bits[r] |= 1 << j;
+                    match 2 * j {
+                        e if e < 8 => first8[r] |= 1 << e,
+                        e => second8[r] |= 1 << (e - 8),
+                    }
+                }
+            }
+        }
+        Columns {
+            runs,
+            lanes: lane_bits.map(|b| bit_mask(b)),
+            first8: first8.map(|b| bit_mask(b)),
+            second8: second8.map(|b| bit_mask(b)),
+            col: _mm256_loadu_si256(col.as_ptr() as *const _),
+            mask: lanes(nr),
+            stride: x.stride,
+        }
     }
+
+    /// The panel's nr columns of im2col row `kk` (lanes past nr are zero).
+    #[inline(always)]
+    unsafe fn row(&self, x: &Im2col<f32>, kk: usize) -> __m256 {
+        let base = x.src.as_ptr().add(*x.k_offsets.get_unchecked(kk) as usize);
+        let Some(runs) = &self.runs else {
+            return _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), base, self.col, _mm256_castsi256_ps(self.mask));
+        };
+        // Masked-off lanes load as zeros: the runs' lanes are OR-ed together.
+        let mut v = _mm256_setzero_ps();
+        for r in 0..runs.count {
+            let at = base.add(runs.starts[r] as usize);
+            let run = if self.stride == 1 {
+                _mm256_maskload_ps(at, self.lanes[r])
+            } else {
+                // Columns j at 2j: the even values of the run's 16 (per half [a0 a2 b0 b2], then
+                // the halves' quarters in order).
+                let (a, b) = (_mm256_maskload_ps(at, self.first8[r]), _mm256_maskload_ps(at.add(8), self.second8[r]));
+                let pairs = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+                _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(pairs)))
+            };
+            v = _mm256_or_ps(v, run);
+        }
+        v
+    }
+}
+
+/// Lane i all ones where bit i of `bits` is set.
+#[inline(always)]
+unsafe fn bit_mask(bits: u8) -> __m256i {
+    let bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    _mm256_cmpeq_epi32(_mm256_and_si256(_mm256_set1_epi32(bits as i32), bit), bit)
 }
 
 /// f32 panel (tract's PackedFormat f32, nr <= 8 wide): for each k, nr consecutive columns.
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn pack_f32(x: &Im2col<f32>, pi: usize, nr: usize, dst: *mut u8) {
-    debug_assert!(nr <= 8);
-    let (col, contiguous) = x.column_offsets(pi, nr);
-    let (vcol, mask) = (_mm256_loadu_si256(col.as_ptr() as *const _), lanes(nr));
+    let columns = Columns::new(x, pi, nr);
     let dst = dst as *mut f32;
     // A full 8-lane store per row: the lanes past nr land on the next row's first values, which
     // its own store then writes. Only the last row, whose spill would cross into memory another
     // thread may be packing, is masked (AVX2's masked store is microcoded and slow on AMD cores).
     let k = x.k_offsets.len();
     for kk in 0..k.saturating_sub(1) {
-        _mm256_storeu_ps(dst.add(kk * nr), row(x, kk, &col, vcol, contiguous, mask));
+        _mm256_storeu_ps(dst.add(kk * nr), columns.row(x, kk));
     }
     if k > 0 {
-        _mm256_maskstore_ps(dst.add((k - 1) * nr), mask, row(x, k - 1, &col, vcol, contiguous, mask));
+        _mm256_maskstore_ps(dst.add((k - 1) * nr), columns.mask, columns.row(x, k - 1));
     }
 }
 

@@ -3,16 +3,70 @@
 
 use std::arch::x86_64::*;
 
-use super::packing::Im2col;
+use super::packing::{Im2col, Runs, MAX_RUNS};
 
-/// The panel's nr columns of im2col row `kk`, as 16 lanes (lanes past nr are zero).
-#[inline(always)]
-unsafe fn row(x: &Im2col<f32>, kk: usize, col: &[i32; 16], vcol: __m512i, contiguous: bool, mask: u16) -> __m512 {
-    let base = x.src.as_ptr().add(*x.k_offsets.get_unchecked(kk) as usize);
-    if contiguous {
-        _mm512_maskz_loadu_ps(mask, base.add(col[0] as usize))
-    } else {
-        _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, vcol, base)
+/// How one panel's nr columns are read from each im2col row: as its runs along input rows
+/// ([`Im2col::runs`], masked loads: lanes past a run are not read), or by a gather per row.
+struct Columns {
+    runs: Option<Runs>,
+    /// Per run: its lanes; at stride 2, the lanes of its first and second 16 input values.
+    lanes: [u16; MAX_RUNS],
+    first16: [u16; MAX_RUNS],
+    second16: [u16; MAX_RUNS],
+    col: __m512i,
+    mask: u16,
+    stride: usize,
+}
+
+impl Columns {
+    #[inline(always)]
+    unsafe fn new(x: &Im2col<f32>, pi: usize, nr: usize) -> Self {
+        let (col, _) = x.column_offsets(pi, nr);
+        let mut c = Columns {
+            runs: x.runs(pi, nr),
+            lanes: [0; MAX_RUNS],
+            first16: [0; MAX_RUNS],
+            second16: [0; MAX_RUNS],
+            col: _mm512_loadu_si512(col.as_ptr() as *const _),
+            mask: lanes(nr),
+            stride: x.stride,
+        };
+        if let Some(runs) = c.runs {
+            for r in 0..runs.count {
+                let end = if r + 1 < runs.count { runs.firsts[r + 1] } else { nr };
+                c.lanes[r] = lanes(end) & !lanes(runs.firsts[r]);
+                for j in runs.firsts[r]..end {
+                    match 2 * j {
+                        e if e < 16 => c.first16[r] |= 1 << e,
+                        e => c.second16[r] |= 1 << (e - 16),
+                    }
+                }
+            }
+        }
+        c
+    }
+
+    /// The panel's nr columns of im2col row `kk`, as 16 lanes (lanes past nr are zero).
+    #[inline(always)]
+    unsafe fn row(&self, x: &Im2col<f32>, kk: usize) -> __m512 {
+        let base = x.src.as_ptr().add(*x.k_offsets.get_unchecked(kk) as usize);
+        let Some(runs) = &self.runs else {
+            return _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), self.mask, self.col, base);
+        };
+        let mut v = _mm512_setzero_ps();
+        for r in 0..runs.count {
+            let at = base.add(runs.starts[r] as usize);
+            v = if self.stride == 1 {
+                _mm512_mask_loadu_ps(v, self.lanes[r], at)
+            } else {
+                // Columns j at 2j: the even values of the run's 32, then into its lanes.
+                let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+                let (a, b) =
+                    (_mm512_maskz_loadu_ps(self.first16[r], at), _mm512_maskz_loadu_ps(self.second16[r], at.add(16)));
+                _mm512_mask_mov_ps(v, self.lanes[r], _mm512_permutex2var_ps(a, even, b))
+            };
+        }
+        v
     }
 }
 
@@ -27,11 +81,10 @@ fn lanes(nr: usize) -> u16 {
 /// f32 panel (tract's PackedFormat f32, nr <= 16 wide): for each k, nr consecutive columns.
 #[target_feature(enable = "avx512f")]
 pub(super) unsafe fn pack_f32(x: &Im2col<f32>, pi: usize, nr: usize, dst: *mut u8) {
-    let (col, contiguous) = x.column_offsets(pi, nr);
-    let (vcol, mask) = (_mm512_loadu_si512(col.as_ptr() as *const _), lanes(nr));
+    let columns = Columns::new(x, pi, nr);
     let dst = dst as *mut f32;
     for kk in 0..x.k_offsets.len() {
-        _mm512_mask_storeu_ps(dst.add(kk * nr), mask, row(x, kk, &col, vcol, contiguous, mask));
+        _mm512_mask_storeu_ps(dst.add(kk * nr), columns.mask, columns.row(x, kk));
     }
 }
 
@@ -39,10 +92,9 @@ pub(super) unsafe fn pack_f32(x: &Im2col<f32>, pi: usize, nr: usize, dst: *mut u
 /// K padded with zeros to `kp`. Rounded to nearest even.
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
 pub(super) unsafe fn pack_bf16_k2(x: &Im2col<f32>, pi: usize, kp: usize, dst: *mut u8) {
-    let (col, contiguous) = x.column_offsets(pi, 16);
-    let vcol = _mm512_loadu_si512(col.as_ptr() as *const _);
+    let columns = Columns::new(x, pi, 16);
     let k = x.k_offsets.len();
-    let get = |kk: usize| if kk < k { row(x, kk, &col, vcol, contiguous, 0xFFFF) } else { _mm512_setzero_ps() };
+    let get = |kk: usize| if kk < k { columns.row(x, kk) } else { _mm512_setzero_ps() };
     let mut idx = [0i16; 32];
     for j in 0..16 {
         idx[2 * j] = j as i16;
