@@ -16,9 +16,11 @@
 //! Pad before the convolution (absorbed by the lowering where it can be), a ReLU after it, a
 //! per-channel or a scalar bias, the input scale and, for int8, the calibrated scale (from a
 //! quarter of max |x|, which clamps the largest inputs, to twice it) and whether there is one.
-//! Convolutions the lowering must leave to tract (groups, unequal strides, asymmetric padding,
-//! and a 1x1 one that tract's declutter turns into a matrix product) must stay exactly tract's;
-//! one whose stride the declutter turns into a downsample is lowered with the stride it leaves.
+//! Convolutions the lowering must leave to tract (groups, unequal strides, asymmetric padding)
+//! must stay exactly tract's; one whose stride the declutter turns into a downsample is lowered
+//! with the stride it leaves, and a 1x1 unpadded one, which the declutter turns into a matrix
+//! product after a downsample of each strided axis, is lowered with its own stride where both
+//! axes share it.
 //! Every case runs with 1 and 2 threads, which must agree bitwise. A path this CPU lacks is
 //! reported as skipped and checked only for being absent (nothing lowered, tract's output).
 
@@ -78,12 +80,14 @@ impl Case {
         s.group == 1 && st[0] == st[1] && s.pad_before == s.pad_after && s.pad_before[0] == s.pad_before[1]
     }
 
-    /// Whether the lowering must take the convolution: all the reference covers, except a 1x1
-    /// unit-stride unpadded one, which the declutter turns into a matrix product.
+    /// Whether the lowering must take the convolution: all the reference covers. A 1x1
+    /// unpadded one, which the declutter turns into a matrix product (after a downsample of each
+    /// strided axis), is taken where both axes have one stride, and left to tract where only one
+    /// axis is strided or the two strides differ.
     fn lowered(&self) -> bool {
         let s = &self.spec;
         let einsum = s.kh == 1 && s.kw == 1 && self.strides() == [1, 1] && s.pad_before == [0, 0];
-        self.has_reference() && !einsum
+        self.has_reference() && (!einsum || s.stride[0] == s.stride[1])
     }
 }
 
@@ -401,4 +405,13 @@ fn strided_1_wide_axis_is_lowered_after_the_downsample() {
     c.spec.stride = [3, 1];
     c.calibrated = false;
     check_named(c);
+}
+
+/// ResNet's downsample: a 1x1 stride-2 convolution, which the declutter leaves as a Downsample of
+/// each axis and a matrix product, is lowered as one strided convolution (odd sizes: the last
+/// row and column are kept); and a 1x1 unit-stride one, the matrix product alone.
+#[test]
+fn pointwise_convolutions_are_lowered_through_the_matrix_product() {
+    check_named(plain(24, 40, 9, 13, (1, 1), 2, 0, 0, false, 5));
+    check_named(plain(16, 8, 6, 20, (1, 1), 1, 0, 0, true, 6));
 }

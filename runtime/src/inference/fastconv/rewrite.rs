@@ -36,80 +36,182 @@ pub fn lower_convolutions(
     let team = if threads > 1 { Some(Arc::new(Team::new(threads)?)) } else { None };
     let mut replaced = 0;
     for id in convs {
-        let node = model.node(id);
-        let conv = node.op_as::<Conv>().unwrap();
-        let Some(mut geometry) = conv_geometry(model, node, conv)? else { continue };
-        // DepthNet's decoder reflect-pads before each convolution: that pad is ours to write.
-        let mut input = node.inputs[0];
-        if let Some((pad, source)) = reflect_pad_before(model, node, &geometry)? {
-            geometry = Geometry { h: geometry.h - 2 * pad, w: geometry.w - 2 * pad, pad, reflect: true, ..geometry };
-            input = source;
+        if let Some(found) = conv_at(model, id)? {
+            lower(model, found, path, scales, &team)?;
+            replaced += 1;
         }
-        let (Some(w), Some(b)) =
-            (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
-        else {
-            continue;
-        };
-        if w.datum_type() != f32::datum_type() || b.datum_type() != f32::datum_type() {
-            continue; // tract's to compute
+    }
+    // The 1x1 convolutions tract's declutter has turned into matrix products.
+    let adds: Vec<usize> = model.nodes().iter().filter(|n| n.op_is::<TypedBinOp>()).map(|n| n.id).collect();
+    for id in adds {
+        if let Some(found) = pointwise_conv_at(model, id)? {
+            lower(model, found, path, scales, &team)?;
+            replaced += 1;
         }
-        let (cout, cin) = (conv.output_channels(), conv.input_channels());
-        let b = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
-        let bias = match b.len() {
-            n if n == cout => b,
-            1 => vec![b[0]; cout],
-            _ => continue,
-        };
-        // A following ReLU (tract: max with a constant 0) is fused when nothing else reads the conv.
-        let relu = relu_after(model, id)?;
-        let precision = match path {
-            ConvPath::Int8 => match scales.get(&node.name) {
-                Some(&s) if s.is_finite() && s > 0.0 => Precision::Int8 { act_scale: s },
-                _ => Precision::Float(ConvPath::float_fallback()),
-            },
-            p => Precision::Float(p),
-        };
-        let choice = table::choose(precision.path())
-            .ok_or_else(|| TractError::msg(format!("no {} kernel on this CPU", precision.path().name())))?;
-        let w = w.try_as_plain_ram()?.as_slice::<f32>()?;
-        let kernel = if precision == Precision::Float(ConvPath::Fp32) && choice.winograd && winograd::pays(&geometry) {
-            Lowered::Winograd(Box::new(Winograd::new(
-                choice,
-                w,
-                &bias,
-                cin,
-                cout,
-                geometry,
-                relu.is_some(),
-                team.clone(),
-            )?))
-        } else {
-            Lowered::Im2col(Box::new(ConvKernel::new(
-                choice,
-                w,
-                &bias,
-                cin,
-                cout,
-                geometry,
-                relu.is_some(),
-                precision,
-                team.clone(),
-            )?))
-        };
-        let out_node = relu.unwrap_or(id);
-        let mut patch = TypedModelPatch::default();
-        let x = patch.tap_model(model, input)?;
-        let name = format!("{}.ppgeo_conv", model.node(out_node).name);
-        let y = patch.wire_node(name, FastConv { kernel: Arc::new(kernel) }, &[x])?[0];
-        patch.shunt_outside(model, OutletId::new(out_node, 0), y)?;
-        patch.apply(model)?;
-        replaced += 1;
     }
     if replaced > 0 {
         lower_max_pools(model, team)?;
         *model = std::mem::take(model).into_compact()?;
     }
     Ok(replaced)
+}
+
+/// A convolution found in the graph, ready to lower.
+struct Found {
+    /// What the lowered convolution reads (past any Pad or Downsample it absorbs).
+    input: OutletId,
+    /// The node whose output it replaces (a following ReLU is looked for after it).
+    last: usize,
+    /// The ONNX convolution's name, which keys its int8 scale.
+    name: String,
+    /// [cout, cin * kh * kw].
+    weights: Arc<Tensor>,
+    bias: Vec<f32>,
+    cin: usize,
+    cout: usize,
+    geometry: Geometry,
+}
+
+/// Replace `found` (and a ReLU after it) with a [`FastConv`] on `path`'s kernel.
+fn lower(
+    model: &mut TypedModel,
+    found: Found,
+    path: ConvPath,
+    scales: &ActivationScales,
+    team: &Option<Arc<Team>>,
+) -> TractResult<()> {
+    let Found { input, last, name, weights, bias, cin, cout, geometry } = found;
+    // A following ReLU (tract: max with a constant 0) is fused when nothing else reads the conv.
+    let relu = relu_after(model, last)?;
+    let precision = match path {
+        ConvPath::Int8 => match scales.get(&name) {
+            Some(&s) if s.is_finite() && s > 0.0 => Precision::Int8 { act_scale: s },
+            _ => Precision::Float(ConvPath::float_fallback()),
+        },
+        p => Precision::Float(p),
+    };
+    let choice = table::choose(precision.path())
+        .ok_or_else(|| TractError::msg(format!("no {} kernel on this CPU", precision.path().name())))?;
+    let w = weights.try_as_plain_ram()?.as_slice::<f32>()?;
+    let (relu_fused, team) = (relu.is_some(), team.clone());
+    let kernel = if precision == Precision::Float(ConvPath::Fp32) && choice.winograd && winograd::pays(&geometry) {
+        Lowered::Winograd(Box::new(Winograd::new(choice, w, &bias, cin, cout, geometry, relu_fused, team)?))
+    } else {
+        Lowered::Im2col(Box::new(ConvKernel::new(choice, w, &bias, cin, cout, geometry, relu_fused, precision, team)?))
+    };
+    let out_node = relu.unwrap_or(last);
+    let mut patch = TypedModelPatch::default();
+    let x = patch.tap_model(model, input)?;
+    let name = format!("{}.ppgeo_conv", model.node(out_node).name);
+    let y = patch.wire_node(name, FastConv { kernel: Arc::new(kernel) }, &[x])?[0];
+    patch.shunt_outside(model, OutletId::new(out_node, 0), y)?;
+    patch.apply(model)
+}
+
+/// Convolution node `id`, if we can take it.
+fn conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
+    let node = model.node(id);
+    let conv = node.op_as::<Conv>().unwrap();
+    let Some(mut geometry) = conv_geometry(model, node, conv)? else { return Ok(None) };
+    // DepthNet's decoder reflect-pads before each convolution: that pad is ours to write.
+    let mut input = node.inputs[0];
+    if let Some((pad, source)) = reflect_pad_before(model, node, &geometry)? {
+        geometry = Geometry { h: geometry.h - 2 * pad, w: geometry.w - 2 * pad, pad, reflect: true, ..geometry };
+        input = source;
+    }
+    let (Some(w), Some(b)) = (f32_const(model, node.inputs[1])?, f32_const(model, node.inputs[2])?) else {
+        return Ok(None); // tract's to compute
+    };
+    let (cout, cin) = (conv.output_channels(), conv.input_channels());
+    let Some(bias) = per_channel(&b, cout)? else { return Ok(None) };
+    let name = node.name.clone();
+    Ok(Some(Found { input, last: id, name, weights: w, bias, cin, cout, geometry }))
+}
+
+/// A 1x1 convolution as tract's declutter leaves it: a matrix product over the channels
+/// (EinSum `NIHW,OI->NOHW`, or without the batch axis) with constant weights, then the bias
+/// Add (node `id`, which keeps the ONNX convolution's name); at stride s, after a Downsample of
+/// each spatial axis by s, which the lowered convolution absorbs (it reads the strided columns
+/// itself, where tract's Downsample copies them element by element).
+fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
+    use tract_onnx::tract_core::ops::downsample::Downsample;
+    use tract_onnx::tract_core::ops::einsum::EinSum;
+    use tract_onnx::tract_core::ops::math::Add;
+    let add = model.node(id);
+    if !add.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Add>()) || add.inputs.len() != 2 {
+        return Ok(None);
+    }
+    for (slot, other) in [(0, 1), (1, 0)] {
+        let prod = model.node(add.inputs[slot].node);
+        let Some(einsum) = prod.op_as::<EinSum>() else { continue };
+        let batched = match einsum.axes.to_string().as_str() {
+            "NIHW,OI->NOHW" => true,
+            "IHW,OI->OHW" => false,
+            _ => continue,
+        };
+        let single = prod.outputs[0].successors.len() == 1 && !model.output_outlets()?.contains(&add.inputs[slot]);
+        let (Some(w), Some(b)) = (f32_const(model, prod.inputs[1])?, f32_const(model, add.inputs[other])?) else {
+            continue;
+        };
+        if einsum.q_params.is_some() || prod.inputs.len() != 2 || !single || w.rank() != 2 {
+            continue;
+        }
+        let (cout, cin) = (w.shape()[0], w.shape()[1]);
+        // The bias broadcasts along the channel axis only (third from the end), or is one value.
+        let r = b.rank();
+        let along_channels = r >= 3 && b.shape().iter().enumerate().all(|(i, &d)| d == 1 || (i == r - 3 && d == cout));
+        if !(along_channels || b.len() == 1) {
+            continue;
+        }
+        let Some(bias) = per_channel(&b, cout)? else { continue };
+        // Downsamples of both spatial axes by one stride, each read only by the next.
+        let spatial = if batched { [2, 3] } else { [1, 2] };
+        let (mut input, mut stride, mut axes) = (prod.inputs[0], 1, vec![]);
+        while let Some(d) = model.node(input.node).op_as::<Downsample>() {
+            let node = model.node(input.node);
+            let alone = node.outputs[0].successors.len() == 1 && !model.output_outlets()?.contains(&input);
+            let same = axes.is_empty() || d.stride as usize == stride;
+            if !alone || !same || d.modulo != 0 || d.stride < 2 || !spatial.contains(&d.axis) || axes.contains(&d.axis)
+            {
+                break;
+            }
+            (input, stride) = (node.inputs[0], d.stride as usize);
+            axes.push(d.axis);
+        }
+        if axes.len() == 1 {
+            continue; // one axis strided: tract's to compute
+        }
+        let fact = model.outlet_fact(input)?;
+        let Some(shape) = fact.shape.as_concrete() else { continue };
+        let ok = fact.datum_type == f32::datum_type()
+            && shape.len() == spatial[1] + 1
+            && shape[spatial[0] - 1] == cin
+            && (!batched || shape[0] == 1);
+        if !ok {
+            continue;
+        }
+        let (h, w_) = (shape[spatial[0]], shape[spatial[1]]);
+        let geometry = Geometry { h, w: w_, kh: 1, kw: 1, stride, pad: 0, batched, reflect: false };
+        let name = add.name.clone();
+        return Ok(Some(Found { input, last: id, name, weights: w, bias, cin, cout, geometry }));
+    }
+    Ok(None)
+}
+
+/// The constant f32 tensor at `outlet`, if it is one.
+fn f32_const(model: &TypedModel, outlet: OutletId) -> TractResult<Option<Arc<Tensor>>> {
+    let k = model.outlet_fact(outlet)?.konst.clone();
+    Ok(k.filter(|k| k.datum_type() == f32::datum_type()))
+}
+
+/// A bias as one value per output channel (from cout values, or one for all), if it is one.
+fn per_channel(b: &Tensor, cout: usize) -> TractResult<Option<Vec<f32>>> {
+    let b = b.try_as_plain_ram()?.as_slice::<f32>()?;
+    Ok(match b.len() {
+        n if n == cout => Some(b.to_vec()),
+        1 => Some(vec![b[0]; cout]),
+        _ => None,
+    })
 }
 
 /// Replace every f32 max pool (NCHW, no index output, no dilation, square stride, symmetric
