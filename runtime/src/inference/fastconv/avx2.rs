@@ -235,27 +235,41 @@ unsafe fn interleave_k4(row: impl Fn(usize) -> __m128i, nr: usize, kp: usize, ds
     }
 }
 
-/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), then ReLU if asked.
+/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), plus the residual's
+/// `len` values if there is one, then ReLU if asked.
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
+pub(super) unsafe fn dequantize_row(
+    p: *mut f32,
+    len: usize,
+    scale: f32,
+    bias: f32,
+    residual: Option<*const f32>,
+    relu: bool,
+) {
     let (vs, vb, zero) = (_mm256_set1_ps(scale), _mm256_set1_ps(bias), _mm256_setzero_ps());
-    let f = |acc: __m256i| {
-        let y = _mm256_fmadd_ps(_mm256_cvtepi32_ps(acc), vs, vb);
+    let f = |acc: __m256i, r: __m256| {
+        let mut y = _mm256_fmadd_ps(_mm256_cvtepi32_ps(acc), vs, vb);
+        if residual.is_some() {
+            y = _mm256_add_ps(y, r);
+        }
         if relu {
             _mm256_max_ps(y, zero)
         } else {
             y
         }
     };
+    let res = residual.unwrap_or(std::ptr::null());
     let mut i = 0;
     while i + 8 <= len {
-        _mm256_storeu_ps(p.add(i), f(_mm256_loadu_si256(p.add(i) as *const __m256i)));
+        let r = if residual.is_some() { _mm256_loadu_ps(res.add(i)) } else { zero };
+        _mm256_storeu_ps(p.add(i), f(_mm256_loadu_si256(p.add(i) as *const __m256i), r));
         i += 8;
     }
     if i < len {
         // The tail masked: the row's neighbour past `len` may be another thread's.
         let m = lanes(len - i);
-        _mm256_maskstore_ps(p.add(i), m, f(_mm256_maskload_epi32(p.add(i) as *const i32, m)));
+        let r = if residual.is_some() { _mm256_maskload_ps(res.add(i), m) } else { zero };
+        _mm256_maskstore_ps(p.add(i), m, f(_mm256_maskload_epi32(p.add(i) as *const i32, m), r));
     }
 }
 

@@ -109,15 +109,26 @@ pub(super) unsafe fn pack_bf16_k2(x: &Im2col<f32>, pi: usize, kp: usize, dst: *m
     }
 }
 
-/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), then ReLU if asked.
+/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), plus the residual's
+/// `len` values if there is one, then ReLU if asked.
 #[target_feature(enable = "avx512f")]
-pub(super) unsafe fn dequantize_row(p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
+pub(super) unsafe fn dequantize_row(
+    p: *mut f32,
+    len: usize,
+    scale: f32,
+    bias: f32,
+    residual: Option<*const f32>,
+    relu: bool,
+) {
     let (vs, vb, zero) = (_mm512_set1_ps(scale), _mm512_set1_ps(bias), _mm512_setzero_ps());
     let mut i = 0;
     while i < len {
         let m = lanes(len - i);
         let acc = _mm512_maskz_loadu_epi32(m, p.add(i) as *const i32);
         let mut y = _mm512_fmadd_ps(_mm512_cvtepi32_ps(acc), vs, vb);
+        if let Some(r) = residual {
+            y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(m, r.add(i)));
+        }
         if relu {
             y = _mm512_max_ps(y, zero);
         }

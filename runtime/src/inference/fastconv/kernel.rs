@@ -221,8 +221,9 @@ impl ConvKernel {
         })
     }
 
-    /// `input`: [1, cin, h, w]. Returns [1, cout, ho, wo].
-    pub(super) fn run(&self, input: &[f32]) -> TractResult<Tensor> {
+    /// `input`: [1, cin, h, w]. Returns [1, cout, ho, wo]. `residual` ([1, cout, ho, wo], int8
+    /// only): added to the output before the ReLU (a ResNet block's skip connection).
+    pub(super) fn run(&self, input: &[f32], residual: Option<&[f32]>) -> TractResult<Tensor> {
         let g = self.g;
         ensure!(
             input.len() == self.cin * g.h * g.w,
@@ -232,6 +233,10 @@ impl ConvKernel {
         );
         let (ho, wo) = g.out_hw();
         let n = ho * wo;
+        if let Some(r) = residual {
+            ensure!(matches!(self.precision, Precision::Int8 { .. }), "a residual is fused on the int8 path only");
+            ensure!(r.len() == self.cout * n, "residual has {} values, expected {}", r.len(), self.cout * n);
+        }
         let mut guard = self.work.lock().unwrap_or_else(|p| p.into_inner());
         let Workspace { packed_b, padded, quantized, k_offsets } = &mut *guard;
         let wp = g.w + 2 * g.pad;
@@ -321,6 +326,7 @@ impl ConvKernel {
                             n1 - n0,
                             self.dequant[m],
                             bias[m],
+                            residual.map(|r| r.as_ptr().add(m * n + n0)),
                             self.relu,
                         );
                     }

@@ -6,7 +6,11 @@
 //! - per run, the input is padded once (zeros, or a mirror of itself where a reflect Pad fed the
 //!   convolution: that Pad is absorbed), and im2col is written *directly* into the kernel's
 //!   packed-B panel layout, in L2-sized chunks that the kernel consumes at once;
-//! - the kernel runs with bias and ReLU fused, storing straight into the output;
+//! - the kernel runs with bias and ReLU fused, storing straight into the output (int8: the
+//!   requantisation also adds a ResNet block's skip connection, where the add follows the conv);
+//! - the 1x1 convolutions that tract's declutter turns into matrix products (ResNet's
+//!   downsample, after a Downsample of each axis) are taken back as strided convolutions, and
+//!   max pools run on the same team;
 //! - work is split by output columns (or rows, when there are few columns) over the network's
 //!   worker [`Team`](team::Team). Each output element is one kernel dot product over the full K in a fixed
 //!   order, whatever the split, so results are bit-identical for any thread count.

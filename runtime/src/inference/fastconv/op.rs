@@ -18,10 +18,13 @@ pub(super) enum Lowered {
 }
 
 impl Lowered {
-    fn run(&self, input: &[f32]) -> TractResult<Tensor> {
+    fn run(&self, input: &[f32], residual: Option<&[f32]>) -> TractResult<Tensor> {
         match self {
-            Lowered::Im2col(k) => k.run(input),
-            Lowered::Winograd(k) => k.run(input),
+            Lowered::Im2col(k) => k.run(input, residual),
+            Lowered::Winograd(k) => {
+                ensure!(residual.is_none(), "Winograd convolutions take no residual");
+                k.run(input)
+            }
         }
     }
 
@@ -33,10 +36,12 @@ impl Lowered {
     }
 }
 
-/// The tract op standing in for a lowered convolution (+ ReLU).
+/// The tract op standing in for a lowered convolution (+ ReLU), with a second input where the
+/// block's residual add is fused into it.
 #[derive(Clone)]
 pub struct FastConv {
     pub(super) kernel: Arc<Lowered>,
+    pub(super) residual: bool,
 }
 
 impl fmt::Debug for FastConv {
@@ -47,12 +52,13 @@ impl fmt::Debug for FastConv {
         };
         write!(
             f,
-            "FastConv({arithmetic}, {cin}->{cout} {}x{}/{} pad {}{}{})",
+            "FastConv({arithmetic}, {cin}->{cout} {}x{}/{} pad {}{}{}{})",
             g.kh,
             g.kw,
             g.stride,
             g.pad,
             if g.reflect { " reflect" } else { "" },
+            if self.residual { " +residual" } else { "" },
             if relu { " +relu" } else { "" }
         )
     }
@@ -82,7 +88,11 @@ impl EvalOp for FastConv {
     op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let out = self.kernel.run(inputs[0].try_as_plain_ram()?.as_slice::<f32>()?)?;
+        let residual = match inputs.get(1) {
+            Some(r) => Some(r.try_as_plain_ram()?.as_slice::<f32>()?),
+            None => None,
+        };
+        let out = self.kernel.run(inputs[0].try_as_plain_ram()?.as_slice::<f32>()?, residual)?;
         Ok(tvec!(out.into_tvalue()))
     }
 }

@@ -251,7 +251,7 @@ mod tests {
         let want = reference(&x, &w, &b, cin, cout, &g, false, |_, t| t.iter().map(|(a, b)| a * b).sum());
         // Twice: the border is rewritten on every run, not only at the first.
         for _ in 0..2 {
-            let got = k.run(&x).unwrap();
+            let got = k.run(&x, None).unwrap();
             for (a, e) in f32s(&got).iter().zip(&want) {
                 assert!((a - e).abs() <= 1e-5, "{a} vs {e}");
             }

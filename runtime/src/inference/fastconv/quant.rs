@@ -5,19 +5,29 @@
 
 use super::table::Simd;
 
-/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), then ReLU if asked. The
-/// same arithmetic at every width, so int8 outputs are bit-identical across kernels.
+/// `len` i32 accumulators at `p`, in place: f32 = fma(acc, scale, bias), plus the residual's
+/// `len` values if there is one (the block's skip connection, fused), then ReLU if asked. The
+/// same arithmetic at every width, and the same roundings as the unfused add after it, so int8
+/// outputs are bit-identical across kernels and to the unfused graph.
 ///
 /// # Safety
-/// `p` has `len` values.
-pub(super) unsafe fn dequantize_row(simd: Simd, p: *mut f32, len: usize, scale: f32, bias: f32, relu: bool) {
+/// `p` has `len` values, and so has `residual`.
+pub(super) unsafe fn dequantize_row(
+    simd: Simd,
+    p: *mut f32,
+    len: usize,
+    scale: f32,
+    bias: f32,
+    residual: Option<*const f32>,
+    relu: bool,
+) {
     #[cfg(target_arch = "x86_64")]
     match simd {
-        Simd::Avx512 => super::avx512::dequantize_row(p, len, scale, bias, relu),
-        Simd::Avx2 => super::avx2::dequantize_row(p, len, scale, bias, relu),
+        Simd::Avx512 => super::avx512::dequantize_row(p, len, scale, bias, residual, relu),
+        Simd::Avx2 => super::avx2::dequantize_row(p, len, scale, bias, residual, relu),
     }
     #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("no kernels of ours on this architecture: {simd:?} {p:?} {len} {scale} {bias} {relu}")
+    unreachable!("no kernels of ours on this architecture: {simd:?} {p:?} {len} {scale} {bias} {residual:?} {relu}")
 }
 
 /// Symmetric per-output-channel int8 weights: scale = max|w| / 127 (1 for an all-zero channel).
@@ -50,7 +60,7 @@ mod tests {
         let act_scale = 3.0 / 127.0;
         let choice = table::choose(ConvPath::Int8).unwrap();
         let k = ConvKernel::new(choice, &w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, None).unwrap();
-        let got = k.run(&x).unwrap();
+        let got = k.run(&x, None).unwrap();
         let (qw, sw) = quantize_weights(&w, cout, cin * 9);
         let inv = 1.0 / act_scale;
         let want = reference(&x, &w, &b, cin, cout, &g, true, |o, terms| {
@@ -74,6 +84,36 @@ mod tests {
         let f32_ref = reference(&x, &w, &b, cin, cout, &g, true, |_, t| t.iter().map(|(a, b)| a * b).sum());
         let worst = f32s(&got).iter().zip(&f32_ref).map(|(a, e)| (a - e).abs()).fold(0f32, f32::max);
         assert!(worst > 0.0 && worst < 0.25, "int8 vs f32: {worst}");
+    }
+
+    /// The residual fused into the requantisation gives the unfused graph's bits: the
+    /// convolution's f32 output, plus the residual, then ReLU, each rounded as tract's ops do; at
+    /// every int8 kernel this CPU has, with one and two threads (other splits of the rows).
+    #[test]
+    fn fused_residual_is_the_unfused_add_bit_for_bit() {
+        if lacks(ConvPath::Int8) {
+            return;
+        }
+        let (cin, cout, g) = (6, 21, geometry(false));
+        let (x, w, b) = case(cin, cout, &g, 2, 2.0);
+        let (ho, wo) = g.out_hw();
+        let residual = crate::fastconv::reference::values(cout * ho * wo, 9, 1.5);
+        let act_scale = 2.0 / 127.0;
+        let team = Some(std::sync::Arc::new(crate::fastconv::team::Team::new(2).unwrap()));
+        for choice in table::all_runnable(ConvPath::Int8) {
+            let plain =
+                ConvKernel::new(choice, &w, &b, cin, cout, g, false, Precision::Int8 { act_scale }, None).unwrap();
+            let conv = plain.run(&x, None).unwrap();
+            let want: Vec<f32> = f32s(&conv).iter().zip(&residual).map(|(c, r)| (c + r).max(0.0)).collect();
+            for t in [None, team.clone()] {
+                let fused =
+                    ConvKernel::new(choice, &w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, t).unwrap();
+                let got = fused.run(&x, Some(&residual)).unwrap();
+                for (i, (a, e)) in f32s(&got).iter().zip(&want).enumerate() {
+                    assert_eq!(a.to_bits(), e.to_bits(), "{} at {i}: {a} vs {e}", choice.name);
+                }
+            }
+        }
     }
 
     #[test]

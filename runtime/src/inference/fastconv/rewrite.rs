@@ -80,9 +80,7 @@ fn lower(
     scales: &ActivationScales,
     team: &Option<Arc<Team>>,
 ) -> TractResult<()> {
-    let Found { input, last, name, weights, bias, cin, cout, geometry } = found;
-    // A following ReLU (tract: max with a constant 0) is fused when nothing else reads the conv.
-    let relu = relu_after(model, last)?;
+    let Found { input, mut last, name, weights, bias, cin, cout, geometry } = found;
     let precision = match path {
         ConvPath::Int8 => match scales.get(&name) {
             Some(&s) if s.is_finite() && s > 0.0 => Precision::Int8 { act_scale: s },
@@ -90,6 +88,16 @@ fn lower(
         },
         p => Precision::Float(p),
     };
+    // int8: a residual add right after the conv (a ResNet block's skip connection) is fused into
+    // the requantisation, which writes the output anyway: one pass over it less.
+    let mut inputs = vec![input];
+    if matches!(precision, Precision::Int8 { .. }) && relu_after(model, last)?.is_none() {
+        if let Some((add, skip)) = residual_after(model, last, &geometry.out_shape(cout))? {
+            (last, inputs) = (add, vec![input, skip]);
+        }
+    }
+    // A following ReLU (tract: max with a constant 0) is fused when nothing else reads the conv.
+    let relu = relu_after(model, last)?;
     let choice = table::choose(precision.path())
         .ok_or_else(|| TractError::msg(format!("no {} kernel on this CPU", precision.path().name())))?;
     let w = weights.try_as_plain_ram()?.as_slice::<f32>()?;
@@ -101,11 +109,30 @@ fn lower(
     };
     let out_node = relu.unwrap_or(last);
     let mut patch = TypedModelPatch::default();
-    let x = patch.tap_model(model, input)?;
+    let taps = inputs.iter().map(|&i| patch.tap_model(model, i)).collect::<TractResult<Vec<_>>>()?;
     let name = format!("{}.ppgeo_conv", model.node(out_node).name);
-    let y = patch.wire_node(name, FastConv { kernel: Arc::new(kernel) }, &[x])?[0];
+    let op = FastConv { kernel: Arc::new(kernel), residual: taps.len() == 2 };
+    let y = patch.wire_node(name, op, &taps)?[0];
     patch.shunt_outside(model, OutletId::new(out_node, 0), y)?;
     patch.apply(model)
+}
+
+/// The Add right after node `id` with another f32 tensor of the conv's output `shape`, if the
+/// conv's output is read by it alone: (the Add, its other input).
+fn residual_after(model: &TypedModel, id: usize, shape: &[usize]) -> TractResult<Option<(usize, OutletId)>> {
+    use tract_onnx::tract_core::ops::math::Add;
+    let succ = &model.node(id).outputs[0].successors;
+    if succ.len() != 1 || model.output_outlets()?.contains(&OutletId::new(id, 0)) {
+        return Ok(None);
+    }
+    let add = model.node(succ[0].node);
+    if !add.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Add>()) || add.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let other = add.inputs[1 - succ[0].slot];
+    let fact = model.outlet_fact(other)?;
+    let same = fact.datum_type == f32::datum_type() && fact.shape.as_concrete() == Some(shape) && fact.konst.is_none();
+    Ok(same.then_some((add.id, other)))
 }
 
 /// Convolution node `id`, if we can take it.

@@ -231,7 +231,7 @@ mod tests {
                 let conv =
                     ConvKernel::new(k, &w, &b, cin, cout, g, true, Precision::Int8 { act_scale: 2.0 / 127.0 }, None)
                         .unwrap();
-                let got = f32s(&conv.run(&x).unwrap()).to_vec();
+                let got = f32s(&conv.run(&x, None).unwrap()).to_vec();
                 eprintln!("int8 kernel {} ran", k.name);
                 match &first {
                     None => first = Some((k.name, got)),
@@ -244,7 +244,7 @@ mod tests {
             for k in all_runnable(ConvPath::Fp32) {
                 let conv =
                     ConvKernel::new(k, &w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None).unwrap();
-                let got = conv.run(&x).unwrap();
+                let got = conv.run(&x, None).unwrap();
                 for (a, e) in f32s(&got).iter().zip(&want) {
                     assert!((a - e).abs() <= 1e-5 * e.abs().max(1.0), "{}: {a} vs {e}", k.name);
                 }
