@@ -32,27 +32,14 @@ impl Columns {
     #[inline(always)]
     unsafe fn new(x: &Im2col<f32>, pi: usize, nr: usize) -> Self {
         debug_assert!(nr <= 8);
-        let (col, _) = x.column_offsets(pi, nr);
-        let (mut lane_bits, mut first8, mut second8) = ([0u8; MAX_RUNS], [0u8; MAX_RUNS], [0u8; MAX_RUNS]);
         let runs = x.runs(pi, nr);
-        if let Some(runs) = runs {
-            for r in 0..runs.count {
-                let end = if r + 1 < runs.count { runs.firsts[r + 1] } else { nr };
-                for j in runs.firsts[r]..end {
-                    lane_bits[r] |= 1 << j;
-                    match 2 * j {
-                        e if e < 8 => first8[r] |= 1 << e,
-                        e => second8[r] |= 1 << (e - 8),
-                    }
-                }
-            }
-        }
+        let l = runs.map(|r| r.lanes(8)).unwrap_or_default();
         Columns {
             runs,
-            lanes: lane_bits.map(|b| bit_mask(b)),
-            first8: first8.map(|b| bit_mask(b)),
-            second8: second8.map(|b| bit_mask(b)),
-            col: _mm256_loadu_si256(col.as_ptr() as *const _),
+            lanes: l.map(|l| bit_mask(l.columns)),
+            first8: l.map(|l| bit_mask(l.first)),
+            second8: l.map(|l| bit_mask(l.second)),
+            col: _mm256_loadu_si256(x.column_offsets(pi, nr).as_ptr() as *const _),
             mask: lanes(nr),
             stride: x.stride,
         }
@@ -84,9 +71,9 @@ impl Columns {
     }
 }
 
-/// Lane i all ones where bit i of `bits` is set.
+/// Lane i all ones where bit i of `bits` is set (i < 8).
 #[inline(always)]
-unsafe fn bit_mask(bits: u8) -> __m256i {
+unsafe fn bit_mask(bits: u16) -> __m256i {
     let bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
     _mm256_cmpeq_epi32(_mm256_and_si256(_mm256_set1_epi32(bits as i32), bit), bit)
 }
@@ -192,7 +179,7 @@ pub(super) unsafe fn pack_i8_k4(x: &Im2col<u8>, pi: usize, nr: usize, kp: usize,
         interleave_k4(row, nr, kp, dst);
         return;
     }
-    let (col, _) = x.column_offsets(pi, nr);
+    let col = x.column_offsets(pi, nr);
     let byte = _mm256_set1_epi32(0xFF);
     let vcol =
         [_mm256_loadu_si256(col.as_ptr() as *const __m256i), _mm256_loadu_si256(col.as_ptr().add(8) as *const __m256i)];
@@ -247,9 +234,9 @@ pub(super) unsafe fn dequantize_row(
     relu: bool,
 ) {
     let (vs, vb, zero) = (_mm256_set1_ps(scale), _mm256_set1_ps(bias), _mm256_setzero_ps());
-    let f = |acc: __m256i, r: __m256| {
+    let f = |acc: __m256i, r: Option<__m256>| {
         let mut y = _mm256_fmadd_ps(_mm256_cvtepi32_ps(acc), vs, vb);
-        if residual.is_some() {
+        if let Some(r) = r {
             y = _mm256_add_ps(y, r);
         }
         if relu {
@@ -258,17 +245,16 @@ pub(super) unsafe fn dequantize_row(
             y
         }
     };
-    let res = residual.unwrap_or(std::ptr::null());
     let mut i = 0;
     while i + 8 <= len {
-        let r = if residual.is_some() { _mm256_loadu_ps(res.add(i)) } else { zero };
+        let r = residual.map(|r| _mm256_loadu_ps(r.add(i)));
         _mm256_storeu_ps(p.add(i), f(_mm256_loadu_si256(p.add(i) as *const __m256i), r));
         i += 8;
     }
     if i < len {
         // The tail masked: the row's neighbour past `len` may be another thread's.
         let m = lanes(len - i);
-        let r = if residual.is_some() { _mm256_maskload_ps(res.add(i), m) } else { zero };
+        let r = residual.map(|r| _mm256_maskload_ps(r.add(i), m));
         _mm256_maskstore_ps(p.add(i), m, f(_mm256_maskload_epi32(p.add(i) as *const i32, m), r));
     }
 }

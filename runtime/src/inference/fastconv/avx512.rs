@@ -3,16 +3,14 @@
 
 use std::arch::x86_64::*;
 
-use super::packing::{Im2col, Runs, MAX_RUNS};
+use super::packing::{Im2col, RunLanes, Runs, MAX_RUNS};
 
 /// How one panel's nr columns are read from each im2col row: as its runs along input rows
 /// ([`Im2col::runs`], masked loads: lanes past a run are not read), or by a gather per row.
 struct Columns {
     runs: Option<Runs>,
     /// Per run: its lanes; at stride 2, the lanes of its first and second 16 input values.
-    lanes: [u16; MAX_RUNS],
-    first16: [u16; MAX_RUNS],
-    second16: [u16; MAX_RUNS],
+    lanes: [RunLanes; MAX_RUNS],
     col: __m512i,
     mask: u16,
     stride: usize,
@@ -21,29 +19,14 @@ struct Columns {
 impl Columns {
     #[inline(always)]
     unsafe fn new(x: &Im2col<f32>, pi: usize, nr: usize) -> Self {
-        let (col, _) = x.column_offsets(pi, nr);
-        let mut c = Columns {
-            runs: x.runs(pi, nr),
-            lanes: [0; MAX_RUNS],
-            first16: [0; MAX_RUNS],
-            second16: [0; MAX_RUNS],
-            col: _mm512_loadu_si512(col.as_ptr() as *const _),
+        let runs = x.runs(pi, nr);
+        Columns {
+            runs,
+            lanes: runs.map(|r| r.lanes(16)).unwrap_or_default(),
+            col: _mm512_loadu_si512(x.column_offsets(pi, nr).as_ptr() as *const _),
             mask: lanes(nr),
             stride: x.stride,
-        };
-        if let Some(runs) = c.runs {
-            for r in 0..runs.count {
-                let end = if r + 1 < runs.count { runs.firsts[r + 1] } else { nr };
-                c.lanes[r] = lanes(end) & !lanes(runs.firsts[r]);
-                for j in runs.firsts[r]..end {
-                    match 2 * j {
-                        e if e < 16 => c.first16[r] |= 1 << e,
-                        e => c.second16[r] |= 1 << (e - 16),
-                    }
-                }
-            }
         }
-        c
     }
 
     /// The panel's nr columns of im2col row `kk`, as 16 lanes (lanes past nr are zero).
@@ -56,14 +39,14 @@ impl Columns {
         let mut v = _mm512_setzero_ps();
         for r in 0..runs.count {
             let at = base.add(runs.starts[r] as usize);
+            let l = self.lanes[r];
             v = if self.stride == 1 {
-                _mm512_mask_loadu_ps(v, self.lanes[r], at)
+                _mm512_mask_loadu_ps(v, l.columns, at)
             } else {
                 // Columns j at 2j: the even values of the run's 32, then into its lanes.
                 let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-                let (a, b) =
-                    (_mm512_maskz_loadu_ps(self.first16[r], at), _mm512_maskz_loadu_ps(self.second16[r], at.add(16)));
-                _mm512_mask_mov_ps(v, self.lanes[r], _mm512_permutex2var_ps(a, even, b))
+                let (a, b) = (_mm512_maskz_loadu_ps(l.first, at), _mm512_maskz_loadu_ps(l.second, at.add(16)));
+                _mm512_mask_mov_ps(v, l.columns, _mm512_permutex2var_ps(a, even, b))
             };
         }
         v

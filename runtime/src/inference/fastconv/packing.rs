@@ -141,19 +141,22 @@ pub(super) struct Im2col<'a, T> {
 
 impl<T> Im2col<'_, T> {
     /// Per-column source offsets of panel `pi` (nr columns) in the padded input (columns past `n`
-    /// repeat the last one: read, never stored), and whether the panel's columns are one
-    /// contiguous run.
+    /// repeat the last one: read, never stored), for the packers' gathers.
     #[inline(always)]
-    pub fn column_offsets(&self, pi: usize, nr: usize) -> ([i32; 16], bool) {
+    pub fn column_offsets(&self, pi: usize, nr: usize) -> [i32; 16] {
         let n0 = pi * nr;
         let width = nr.min(self.n - n0);
         let mut col = [0i32; 16];
         for (j, c) in col.iter_mut().enumerate() {
-            let nn = n0 + j.min(width - 1);
-            *c = ((nn / self.wo) * self.stride * self.wp + (nn % self.wo) * self.stride) as i32;
+            *c = self.column_offset(n0 + j.min(width - 1)) as i32;
         }
-        let contiguous = width == nr && self.stride == 1 && n0 / self.wo == (n0 + nr - 1) / self.wo;
-        (col, contiguous)
+        col
+    }
+
+    /// Offset in the padded input of output column `nn`'s first tap.
+    #[inline(always)]
+    fn column_offset(&self, nn: usize) -> usize {
+        (nn / self.wo) * self.stride * self.wp + (nn % self.wo) * self.stride
     }
 
     /// Panel `pi`'s columns as runs along input rows, for packers that load each run whole
@@ -168,18 +171,16 @@ impl<T> Im2col<'_, T> {
         if n0 + nr > self.n || self.stride > 2 {
             return None;
         }
-        let mut runs = Runs { count: 0, starts: [0; MAX_RUNS], firsts: [0; MAX_RUNS] };
+        let mut runs = Runs { nr, count: 0, starts: [0; MAX_RUNS], firsts: [0; MAX_RUNS] };
         let mut j = 0;
         while j < nr {
             if runs.count == MAX_RUNS {
                 return None;
             }
-            let (oy, ox) = ((n0 + j) / self.wo, (n0 + j) % self.wo);
-            let at = oy * self.stride * self.wp + ox * self.stride;
-            runs.starts[runs.count] = (at - self.stride * j) as u32;
+            runs.starts[runs.count] = (self.column_offset(n0 + j) - self.stride * j) as u32;
             runs.firsts[runs.count] = j;
             runs.count += 1;
-            j += self.wo - ox;
+            j += self.wo - (n0 + j) % self.wo;
         }
         Some(runs)
     }
@@ -191,9 +192,39 @@ pub(super) const MAX_RUNS: usize = 4;
 /// A panel's columns as runs along input rows ([`Im2col::runs`]).
 #[derive(Clone, Copy, Debug)]
 pub(super) struct Runs {
+    /// The panel's width.
+    pub nr: usize,
     pub count: usize,
     pub starts: [u32; MAX_RUNS],
     pub firsts: [usize; MAX_RUNS],
+}
+
+/// Which vector lanes one run touches, as bit masks (bit j = lane j): the panel columns it fills,
+/// and, for a stride-2 run read as two vectors of `half` input values from its start (column j
+/// at input value 2j), the lanes of each vector it needs.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct RunLanes {
+    pub columns: u16,
+    pub first: u16,
+    pub second: u16,
+}
+
+impl Runs {
+    /// Every run's lanes, for vectors of `half` lanes (8 or 16); runs past `count` touch none.
+    pub fn lanes(&self, half: usize) -> [RunLanes; MAX_RUNS] {
+        let mut lanes = [RunLanes::default(); MAX_RUNS];
+        for (r, l) in lanes.iter_mut().enumerate().take(self.count) {
+            let end = if r + 1 < self.count { self.firsts[r + 1] } else { self.nr };
+            for j in self.firsts[r]..end {
+                l.columns |= 1 << j;
+                match 2 * j {
+                    e if e < half => l.first |= 1 << e,
+                    e => l.second |= 1 << (e - half),
+                }
+            }
+        }
+        lanes
+    }
 }
 
 /// Writes float B panel `pi` (nr columns over the full K) at `dst` in `choice`'s layout.
