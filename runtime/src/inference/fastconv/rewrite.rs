@@ -13,7 +13,7 @@ use super::winograd::{self, Winograd};
 use super::{ActivationScales, ConvPath, Geometry};
 
 use tract_onnx::prelude::*;
-use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, MaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
@@ -123,18 +123,10 @@ fn lower(
 /// conv's output is read by it alone: (the Add, its other input).
 fn residual_after(model: &TypedModel, id: usize, shape: &[usize]) -> TractResult<Option<(usize, OutletId)>> {
     use tract_onnx::tract_core::ops::math::Add;
-    let succ = &model.node(id).outputs[0].successors;
-    if succ.len() != 1 || model.output_outlets()?.contains(&OutletId::new(id, 0)) {
-        return Ok(None);
-    }
-    let add = model.node(succ[0].node);
-    if !add.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Add>()) || add.inputs.len() != 2 {
-        return Ok(None);
-    }
-    let other = add.inputs[1 - succ[0].slot];
+    let Some((add, other)) = binary_after::<Add>(model, id)? else { return Ok(None) };
     let fact = model.outlet_fact(other)?;
     let same = fact.datum_type == f32::datum_type() && fact.shape.as_concrete() == Some(shape) && fact.konst.is_none();
-    Ok(same.then_some((add.id, other)))
+    Ok(same.then_some((add, other)))
 }
 
 /// Convolution node `id`, if we can take it.
@@ -178,7 +170,7 @@ fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>
             "IHW,OI->OHW" => false,
             _ => continue,
         };
-        let single = prod.outputs[0].successors.len() == 1 && !model.output_outlets()?.contains(&add.inputs[slot]);
+        let single = sole_reader(model, add.inputs[slot])?.is_some();
         let (Some(w), Some(b)) = (f32_const(model, prod.inputs[1])?, f32_const(model, add.inputs[other])?) else {
             continue;
         };
@@ -198,7 +190,7 @@ fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>
         let (mut input, mut stride, mut axes) = (prod.inputs[0], 1, vec![]);
         while let Some(d) = model.node(input.node).op_as::<Downsample>() {
             let node = model.node(input.node);
-            let alone = node.outputs[0].successors.len() == 1 && !model.output_outlets()?.contains(&input);
+            let alone = sole_reader(model, input)?.is_some();
             let same = axes.is_empty() || d.stride as usize == stride;
             if !alone || !same || d.modulo != 0 || d.stride < 2 || !spatial.contains(&d.axis) || axes.contains(&d.axis)
             {
@@ -318,11 +310,7 @@ fn reflect_pad_before(model: &TypedModel, conv: &TypedNode, g: &Geometry) -> Tra
     use tract_onnx::tract_core::ops::array::{Pad, PadMode};
     let prev = model.node(conv.inputs[0].node);
     let Some(pad) = prev.op_as::<Pad>() else { return Ok(None) };
-    if g.pad != 0
-        || !matches!(pad.mode, PadMode::Reflect)
-        || prev.outputs[0].successors.len() != 1
-        || model.output_outlets()?.contains(&conv.inputs[0])
-    {
+    if g.pad != 0 || !matches!(pad.mode, PadMode::Reflect) || sole_reader(model, conv.inputs[0])?.is_none() {
         return Ok(None);
     }
     let spatial = pad.pads.len() - 2;
@@ -337,20 +325,27 @@ fn reflect_pad_before(model: &TypedModel, conv: &TypedNode, g: &Geometry) -> Tra
 
 /// The ReLU node right after conv `id`, if it is the conv's only consumer.
 fn relu_after(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
-    let succ = &model.node(id).outputs[0].successors;
-    if succ.len() != 1 || model.output_outlets()?.contains(&OutletId::new(id, 0)) {
-        return Ok(None);
-    }
-    let next = model.node(succ[0].node);
-    let is_max = next.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Max>());
-    if !is_max || next.inputs.len() != 2 {
-        return Ok(None);
-    }
-    let other = next.inputs[1 - succ[0].slot];
+    let Some((max, other)) = binary_after::<Max>(model, id)? else { return Ok(None) };
     let zero = model
         .outlet_fact(other)?
         .konst
         .as_ref()
         .is_some_and(|k| k.len() == 1 && k.cast_to_scalar::<f32>().is_ok_and(|v| v == 0.0));
-    Ok(zero.then_some(next.id))
+    Ok(zero.then_some(max))
+}
+
+/// The two-input binary op `B` right after node `id`, if it alone reads `id`'s output: (its
+/// node, its other input).
+fn binary_after<B: BinMiniOp>(model: &TypedModel, id: usize) -> TractResult<Option<(usize, OutletId)>> {
+    let Some(reader) = sole_reader(model, OutletId::new(id, 0))? else { return Ok(None) };
+    let next = model.node(reader.node);
+    let ok = next.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<B>()) && next.inputs.len() == 2;
+    Ok(ok.then(|| (next.id, next.inputs[1 - reader.slot])))
+}
+
+/// The one input that reads `outlet`, if nothing else does (no other node, nor the model's
+/// outputs): then fusing the node into that reader leaves no other reader without its value.
+fn sole_reader(model: &TypedModel, outlet: OutletId) -> TractResult<Option<InletId>> {
+    let readers = &model.node(outlet.node).outputs[outlet.slot].successors;
+    Ok((readers.len() == 1 && !model.output_outlets()?.contains(&outlet)).then(|| readers[0]))
 }
