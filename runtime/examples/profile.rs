@@ -55,7 +55,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "{file} on {conv:?}, {} thread(s): {sum:.2} ms per run (sum of the nodes' medians over {runs} runs after a warm-up; of their fastest: {fastest:.2})",
         threads.0
     );
-    for ((_, name, op), ms) in rows.iter().take(60) {
+    for ((_, name, op), ms) in rows.iter().take(25) {
         println!("{ms:8.3} ms  {name}  {op}");
     }
     // And by kind of op: what the convolutions leave to tract's single thread.
