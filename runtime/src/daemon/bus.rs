@@ -28,7 +28,30 @@ pub enum BusError {
     Declare { what: &'static str, key: String, reason: String },
 }
 
+/// Batches a priority's transmit queue holds on each link. A tick publishes its samples back to
+/// back, each express (a batch of its own): on RealTime the JSON control and both ROS 2 controls,
+/// on DataHigh four. With zenoh's default of 2 and its 1 ms wait before dropping, the third is lost
+/// whenever the transmit task is not scheduled within that millisecond (a loaded 2-core machine).
+/// 8 holds two ticks' worth; a subscriber that is truly slow still only costs drops, never a wait.
+const TICK_BURST_QUEUE: u64 = 8;
+const TICK_BURST_PRIORITIES: [&str; 3] = ["real_time", "interactive_high", "data_high"];
+const QUEUE_SIZE: &str = "transport/link/tx/queue/size";
+
+/// A priority's queue size in `cfg` (zenoh's default when the config file leaves it out).
+fn queue_size(cfg: &zenoh::Config, priority: &str) -> u64 {
+    cfg.get_json(&format!("{QUEUE_SIZE}/{priority}")).ok().and_then(|v| v.parse().ok()).unwrap_or(0)
+}
+
 pub fn open_session(c: &ZenohConfig) -> Result<Session, BusError> {
+    zenoh::open(session_config(c)?).wait().map_err(|e| BusError::Open {
+        listen: c.listen.clone(),
+        connect: c.connect.clone(),
+        reason: e.to_string(),
+    })
+}
+
+/// The config file (or zenoh's defaults) with the `[zenoh]` keys on top.
+fn session_config(c: &ZenohConfig) -> Result<zenoh::Config, BusError> {
     let mut cfg = if c.config_file.is_empty() {
         zenoh::Config::default()
     } else {
@@ -48,11 +71,11 @@ pub fn open_session(c: &ZenohConfig) -> Result<Session, BusError> {
     set(&mut cfg, "connect/endpoints", json(&c.connect))?;
     // Loopback/explicit endpoints only: no multicast discovery on the vehicle network.
     set(&mut cfg, "scouting/multicast/enabled", "false".into())?;
-    zenoh::open(cfg).wait().map_err(|e| BusError::Open {
-        listen: c.listen.clone(),
-        connect: c.connect.clone(),
-        reason: e.to_string(),
-    })
+    for key in TICK_BURST_PRIORITIES {
+        let size = queue_size(&cfg, key).max(TICK_BURST_QUEUE);
+        set(&mut cfg, &format!("{QUEUE_SIZE}/{key}"), size.to_string())?;
+    }
+    Ok(cfg)
 }
 
 /// A session for tools (camera source, listener): connects to the daemon's endpoints, listens on none.
@@ -131,4 +154,30 @@ pub fn subscribe_vehicle_state(
         .wait()
         .map_err(|e| BusError::Declare { what: "the vehicle_state subscriber", key, reason: e.to_string() })?;
     Ok((state, sub))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sizes(c: &ZenohConfig) -> Vec<u64> {
+        let cfg = session_config(c).unwrap();
+        TICK_BURST_PRIORITIES.iter().map(|p| queue_size(&cfg, p)).collect()
+    }
+
+    #[test]
+    fn a_ticks_burst_fits_the_transmit_queues() {
+        assert_eq!(sizes(&crate::config::Config::embedded_default().zenoh), vec![TICK_BURST_QUEUE; 3]);
+        let dir = std::env::temp_dir().join(format!("ppgeo-bus-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("zenoh.json5");
+        // A file's smaller size is raised, a larger one kept.
+        std::fs::write(&file, "{transport: {link: {tx: {queue: {size: {real_time: 1, data_high: 12}}}}}}").unwrap();
+        let c = ZenohConfig {
+            config_file: file.to_string_lossy().into(),
+            ..crate::config::Config::embedded_default().zenoh
+        };
+        assert_eq!(sizes(&c), vec![TICK_BURST_QUEUE, TICK_BURST_QUEUE, 12]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
