@@ -1,9 +1,11 @@
 //! The matrix kernel of each path (tract-linalg's, chosen by name) and one lowered convolution's
-//! run: pad, pack B in L2-sized chunks, multiply with bias and ReLU fused, split over the team.
+//! run: pad, pack B in L2-sized chunks, multiply with bias and activation fused, split over the
+//! team.
 
 use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
+use super::activation::Elu;
 #[cfg(target_arch = "x86_64")]
 use super::maddubs;
 use super::packing::{
@@ -13,7 +15,7 @@ use super::packing::{
 use super::quant::{dequantize_row, quantize_weights};
 use super::table::{self, Engine, KernelChoice};
 use super::team::{run_parts, Team};
-use super::{ConvPath, Geometry};
+use super::{Activation, ConvPath, Geometry};
 
 use tract_linalg::mmm::{
     AsInputValue, FusedSpec, MMMInputFormat, MMMInputValue, MatMatMul, PackedExoticFact, ScratchSpace,
@@ -130,7 +132,9 @@ pub struct ConvKernel {
     pub(super) cin: usize,
     pub(super) cout: usize,
     pub(super) g: Geometry,
-    pub(super) relu: bool,
+    pub(super) activation: Activation,
+    /// The ELU pass, where `activation` is ELU.
+    elu: Option<Elu>,
     pub(super) precision: Precision,
     /// int8: per output channel, act_scale * weight_scale (i32 accumulator -> f32).
     dequant: Vec<f32>,
@@ -158,7 +162,7 @@ impl ConvKernel {
         cin: usize,
         cout: usize,
         g: Geometry,
-        relu: bool,
+        activation: Activation,
         precision: Precision,
         team: Option<Arc<Team>>,
     ) -> TractResult<Self> {
@@ -199,11 +203,13 @@ impl ConvKernel {
             Precision::Float(_) if g.pad > 0 => (vec![0.0; cin * hp * wp], vec![]),
             Precision::Float(_) => (vec![], vec![]),
         };
+        let elu = if activation == Activation::Elu { Some(Elu::new()?) } else { None };
         Ok(ConvKernel {
             cin,
             cout,
             g,
-            relu,
+            activation,
+            elu,
             precision,
             dequant,
             team,
@@ -222,7 +228,7 @@ impl ConvKernel {
     }
 
     /// `input`: [1, cin, h, w]. Returns [1, cout, ho, wo]. `residual` ([1, cout, ho, wo], int8
-    /// only): added to the output before the ReLU (a ResNet block's skip connection).
+    /// only): added to the output before the activation (a ResNet block's skip connection).
     pub(super) fn run(&self, input: &[f32], residual: Option<&[f32]>) -> TractResult<Tensor> {
         let g = self.g;
         ensure!(
@@ -296,13 +302,13 @@ impl ConvKernel {
                         },];
                         // Float: bias and ReLU in the kernel. int8: the kernel stores i32 sums
                         // straight into the f32 output's memory; scale, bias and ReLU follow below,
-                        // while the block is hot.
+                        // while the block is hot. ELU follows either, below.
                         if !int8 {
                             ops.push(FusedSpec::BinPerRow(
                                 TensorView::offsetting_unchecked(&self.bias, &[m0]),
                                 BinOp::Add,
                             ));
-                            if self.relu {
+                            if self.activation == Activation::Relu {
                                 ops.push(FusedSpec::BinScalar(&self.zero, BinOp::Max));
                             }
                         }
@@ -327,8 +333,14 @@ impl ConvKernel {
                             self.dequant[m],
                             bias[m],
                             residual.map(|r| r.as_ptr().add(m * n + n0)),
-                            self.relu,
+                            self.activation == Activation::Relu,
                         );
+                    }
+                }
+                if let Some(elu) = &self.elu {
+                    let base = out.as_ptr_unchecked::<f32>() as *mut f32;
+                    for m in m0..m1 {
+                        elu.run(base.add(m * n + n0), n1 - n0)?;
                     }
                 }
             }

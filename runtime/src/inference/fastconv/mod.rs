@@ -8,6 +8,7 @@
 //!   packed-B panel layout, in L2-sized chunks that the kernel consumes at once;
 //! - the kernel runs with bias and ReLU fused, storing straight into the output (int8: the
 //!   requantisation also adds a ResNet block's skip connection, where the add follows the conv);
+//!   DepthNet's ELU runs over each block the kernel has just written (`activation`);
 //! - the 1x1 convolutions that tract's declutter turns into matrix products (ResNet's
 //!   downsample, after a Downsample of each axis) are taken back as strided convolutions, and
 //!   max pools run on the same team;
@@ -35,11 +36,13 @@
 //! - `kernel`: one convolution's packed weights and its run, split over the team
 //! - `winograd`: the fp32 path's 3x3 stride-1 convolutions as Winograd F(2x2, 3x3), where the
 //!   kernel table asks for it
+//! - `activation`: the ELU pass over a written block (ReLU is fused in the kernels)
 //! - `quant`: int8 quantisation (weights per channel, activations per tensor) and requantisation
 //! - `op`: [`FastConv`], the tract op standing in for a lowered convolution
 //! - `pool`: [`FastMaxPool`], max pooling over the same team (tract's runs on one thread)
 //! - [`team`]: the worker threads a network's convolutions are split over
 
+mod activation;
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
@@ -150,6 +153,27 @@ impl ConvPath {
 /// Per-tensor activation scales for the int8 path, by ONNX convolution node name: the input of
 /// convolution `name` is quantised as round(x / scale), clamped to [-127, 127].
 pub type ActivationScales = std::collections::BTreeMap<String, f32>;
+
+/// What follows a lowered convolution's bias, applied in the pass that writes its output.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum Activation {
+    Identity,
+    /// max(x, 0): ResNet's.
+    Relu,
+    /// x where x > 0, else exp(x) - 1: DepthNet's decoder's (ELU, alpha 1), with tract's exp.
+    Elu,
+}
+
+impl Activation {
+    /// As the op's description writes it.
+    fn suffix(self) -> &'static str {
+        match self {
+            Activation::Identity => "",
+            Activation::Relu => " +relu",
+            Activation::Elu => " +elu",
+        }
+    }
+}
 
 /// The shape of one lowered convolution: the unpadded input (h, w), the kernel, one stride and
 /// one padding for both axes.

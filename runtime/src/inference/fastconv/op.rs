@@ -1,4 +1,5 @@
-//! [`FastConv`]: the tract op standing in for a lowered convolution (+ ReLU) in the typed graph.
+//! [`FastConv`]: the tract op standing in for a lowered convolution (+ activation) in the typed
+//! graph.
 
 use std::fmt;
 use std::sync::Arc;
@@ -36,7 +37,7 @@ impl Lowered {
     }
 }
 
-/// The tract op standing in for a lowered convolution (+ ReLU), with a second input where the
+/// The tract op standing in for a lowered convolution (+ activation), with a second input where the
 /// block's residual add is fused into it.
 #[derive(Clone)]
 pub struct FastConv {
@@ -46,9 +47,9 @@ pub struct FastConv {
 
 impl fmt::Debug for FastConv {
     fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
-        let (arithmetic, cin, cout, g, relu) = match &*self.kernel {
-            Lowered::Im2col(k) => (format!("{:?}", k.precision), k.cin, k.cout, k.g, k.relu),
-            Lowered::Winograd(k) => ("Float(Fp32) Winograd F(2x2,3x3)".to_string(), k.cin, k.cout, k.g, k.relu),
+        let (arithmetic, cin, cout, g, activation) = match &*self.kernel {
+            Lowered::Im2col(k) => (format!("{:?}", k.precision), k.cin, k.cout, k.g, k.activation),
+            Lowered::Winograd(k) => ("Float(Fp32) Winograd F(2x2,3x3)".to_string(), k.cin, k.cout, k.g, k.activation),
         };
         write!(
             f,
@@ -59,7 +60,7 @@ impl fmt::Debug for FastConv {
             g.pad,
             if g.reflect { " reflect" } else { "" },
             if self.residual { " +residual" } else { "" },
-            if relu { " +relu" } else { "" }
+            activation.suffix()
         )
     }
 }

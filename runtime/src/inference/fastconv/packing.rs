@@ -268,7 +268,7 @@ pub(super) unsafe fn pack_panel_i8(choice: &KernelChoice, nr: usize, x: &Im2col<
 mod tests {
     use crate::fastconv::kernel::{ConvKernel, Precision};
     use crate::fastconv::reference::{case, f32s, geometry, lacks, reference};
-    use crate::fastconv::{table, ConvPath};
+    use crate::fastconv::{table, Activation, ConvPath};
 
     #[test]
     fn reflect_padding_matches_a_mirrored_input() {
@@ -278,8 +278,11 @@ mod tests {
         let (cin, cout, g) = (4, 17, geometry(true));
         let (x, w, b) = case(cin, cout, &g, 4, 1.0);
         let choice = table::choose(ConvPath::Fp32).unwrap();
-        let k = ConvKernel::new(choice, &w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None).unwrap();
-        let want = reference(&x, &w, &b, cin, cout, &g, false, |_, t| t.iter().map(|(a, b)| a * b).sum());
+        let k =
+            ConvKernel::new(choice, &w, &b, cin, cout, g, Activation::Identity, Precision::Float(ConvPath::Fp32), None)
+                .unwrap();
+        let want =
+            reference(&x, &w, &b, cin, cout, &g, Activation::Identity, |_, t| t.iter().map(|(a, b)| a * b).sum());
         // Twice: the border is rewritten on every run, not only at the first.
         for _ in 0..2 {
             let got = k.run(&x, None).unwrap();

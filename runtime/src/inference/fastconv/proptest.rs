@@ -11,9 +11,11 @@
 //!   so a term by at most e (|w| + s_w / 2) + |x| s_w / 2; their sum Q plus (K + 8) eps (S + Q)
 //!   for the f32 rescale. An int8 model without a scale for the convolution runs on the float
 //!   fallback and is held to its bound.
+//! - after an ELU, which is 1-Lipschitz, the same bound plus EXP_ERR for its exponential.
 //!
 //! Varied: channels, input size, kernel size (1 to 5, each axis), stride, zero padding, a reflect
-//! Pad before the convolution (absorbed by the lowering where it can be), a ReLU after it, a
+//! Pad before the convolution (absorbed by the lowering where it can be), a ReLU or an ELU after
+//! it (fused by the lowering: none of its nodes may be left), a
 //! per-channel or a scalar bias, the input scale and, for int8, the calibrated scale (from a
 //! quarter of max |x|, which clamps the largest inputs, to twice it) and whether there is one.
 //! Convolutions the lowering must leave to tract (groups, unequal strides, asymmetric padding)
@@ -27,11 +29,12 @@
 use std::sync::OnceLock;
 
 use super::reference::{conv_model, lacks, padded, reference, values, Spec};
-use super::{lower_convolutions, ActivationScales, ConvPath, Geometry};
+use super::{lower_convolutions, Activation, ActivationScales, ConvPath, Geometry};
 
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::logic::Iff;
 
 const PATHS: [ConvPath; 4] = [ConvPath::Tract, ConvPath::Fp32, ConvPath::Bf16, ConvPath::Int8];
 /// Cases per run and the seed, unless `PPGEO_CONV_PROPTEST_CASES` / `PPGEO_CONV_PROPTEST_SEED` say
@@ -41,6 +44,8 @@ const SEED: u64 = 0x5eed_c0de;
 /// At most this many multiply-adds per case (cout * ho * wo * K), so that a run stays short.
 const BUDGET: usize = 1 << 21;
 const EPS: f32 = f32::EPSILON;
+/// tract-linalg's exp (what the ELU's exp(x) - 1 reads, in (-1, 0]) against f64's: absolute.
+const EXP_ERR: f32 = 4.0 * EPS;
 
 #[derive(Clone, Debug)]
 struct Case {
@@ -102,7 +107,7 @@ fn plain(
     stride: usize,
     pad: usize,
     reflect: usize,
-    relu: bool,
+    activation: Activation,
     seed: u64,
 ) -> Case {
     Case {
@@ -118,7 +123,7 @@ fn plain(
             pad_after: [pad; 2],
             group: 1,
             reflect,
-            relu,
+            activation,
             scalar_bias: false,
         },
         seed,
@@ -130,12 +135,13 @@ fn plain(
 
 fn cases() -> impl Strategy<Value = Case> {
     let shape = (1usize..=64, 1usize..=72, 1usize..=24, 1usize..=32, 1usize..=5, 1usize..=5);
-    let conv = (1usize..=3, 0usize..=2, 0u8..8, 0usize..=2, any::<bool>());
+    let activations = prop_oneof![Just(Activation::Identity), Just(Activation::Relu), Just(Activation::Elu)];
+    let conv = (1usize..=3, 0usize..=2, 0u8..8, 0usize..=2, activations);
     let values = (any::<u64>(), -2f32..1.0, 0.25f32..2.0, 0u8..8);
     (shape, conv, values).prop_map(
         |(
             (cin, cout, h, w, kh, kw),
-            (stride, pad, variant, reflect, relu),
+            (stride, pad, variant, reflect, activation),
             (seed, log_scale, headroom, uncalibrated),
         )| {
             let mut s = Spec {
@@ -150,7 +156,7 @@ fn cases() -> impl Strategy<Value = Case> {
                 pad_after: [pad; 2],
                 group: 1,
                 reflect: 0,
-                relu,
+                activation,
                 scalar_bias: seed >> 61 == 0,
             };
             // One case in eight each: what the lowering must leave to tract.
@@ -232,14 +238,16 @@ fn expected(c: &Case, x: &[f32], w: &[f32], b: &[f32], act_scale: f32) -> Expect
         reflect: false,
     };
     let (cin, cout) = (s.cin, s.cout);
-    let want = reference(&xr, w, b, cin, cout, &g, s.relu, |_, t| {
+    let want = reference(&xr, w, b, cin, cout, &g, s.activation, |_, t| {
         t.iter().map(|&(a, v)| a as f64 * v as f64).sum::<f64>() as f32
     });
     let abs_b: Vec<f32> = b.iter().map(|v| v.abs()).collect();
-    let scale = reference(&xr, w, &abs_b, cin, cout, &g, false, |_, t| t.iter().map(|&(a, v)| (a * v).abs()).sum());
+    let scale = reference(&xr, w, &abs_b, cin, cout, &g, Activation::Identity, |_, t| {
+        t.iter().map(|&(a, v)| (a * v).abs()).sum()
+    });
     let sw: Vec<f32> = w.chunks_exact(c.k()).map(|r| r.iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0).collect();
     let zeros = vec![0f32; cout];
-    let quant = reference(&xr, w, &zeros, cin, cout, &g, false, |o, t| {
+    let quant = reference(&xr, w, &zeros, cin, cout, &g, Activation::Identity, |o, t| {
         t.iter()
             .map(|&(a, v)| {
                 let e = (act_scale / 2.0).max(v.abs() - 127.0 * act_scale);
@@ -293,6 +301,8 @@ fn check(c: &Case) -> Result<(), TestCaseError> {
                     && s.h > s.reflect
                     && s.w > s.reflect;
                 prop_assert_eq!(pad_left, s.reflect > 0 && !absorbable, "{:?}: reflect Pad left in the model", path);
+                let elu_left = model.nodes().iter().any(|n| n.op_is::<Iff>());
+                prop_assert!(!elu_left, "{:?}: ELU left in the model", path);
             }
             outs.push(run(model, threads, &input).map_err(fail)?);
         }
@@ -319,7 +329,9 @@ fn check(c: &Case) -> Result<(), TestCaseError> {
             ConvPath::Int8 => &e.bound_int8,
             _ => &e.bound_fp32,
         };
+        let exp_err = if s.activation == Activation::Elu { EXP_ERR } else { 0.0 };
         for (i, ((&g, &r), &tol)) in got.iter().zip(&e.want).zip(bound).enumerate() {
+            let tol = tol + exp_err;
             prop_assert!(
                 (g - r).abs() <= tol,
                 "{:?} (computed as {:?}) at {}: {} vs reference {} (|err| {:e} > bound {:e})",
@@ -365,25 +377,25 @@ fn lowering_matches_the_reference_on_random_convolutions() {
 /// Few output columns and many channels: the rows are split over the threads, one shared B.
 #[test]
 fn many_channels_few_columns() {
-    check_named(plain(24, 72, 5, 6, (3, 3), 1, 1, 0, true, 1));
+    check_named(plain(24, 72, 5, 6, (3, 3), 1, 1, 0, Activation::Relu, 1));
 }
 
 /// Many columns and a long K: B is packed in several chunks per thread.
 #[test]
 fn long_reduction_many_columns() {
-    check_named(plain(40, 3, 20, 24, (5, 5), 1, 2, 0, false, 2));
+    check_named(plain(40, 3, 20, 24, (5, 5), 1, 2, 0, Activation::Identity, 2));
 }
 
-/// DepthNet's decoder: a reflect Pad of 1 and an unpadded 3x3, absorbed.
+/// DepthNet's decoder: a reflect Pad of 1 and an unpadded 3x3, absorbed, then an ELU, fused.
 #[test]
 fn reflect_pad_absorbed() {
-    check_named(plain(16, 20, 9, 13, (3, 3), 1, 0, 1, true, 3));
+    check_named(plain(16, 20, 9, 13, (3, 3), 1, 0, 1, Activation::Elu, 3));
 }
 
 /// A 1x1 output from a kernel as large as the padded input.
 #[test]
 fn one_output_pixel() {
-    check_named(plain(7, 9, 3, 3, (5, 5), 2, 1, 0, false, 4));
+    check_named(plain(7, 9, 3, 3, (5, 5), 2, 1, 0, Activation::Identity, 4));
 }
 
 /// Found by the property test (its first bf16 bound allowed half a bf16 step per operand, 2^-9,
@@ -391,7 +403,7 @@ fn one_output_pixel() {
 /// exactly, and its error reaches past the old bound.
 #[test]
 fn bf16_rounds_both_operands_by_up_to_2_pow_minus_8() {
-    let mut c = plain(1, 2, 2, 22, (5, 3), 1, 2, 0, false, 7426851885645065305);
+    let mut c = plain(1, 2, 2, 22, (5, 3), 1, 2, 0, Activation::Identity, 7426851885645065305);
     c.input_scale = 3.0748181;
     c.calibrated = false;
     check_named(c);
@@ -401,7 +413,7 @@ fn bf16_rounds_both_operands_by_up_to_2_pow_minus_8() {
 /// a downsample, leaving a unit-stride convolution that the lowering then takes.
 #[test]
 fn strided_1_wide_axis_is_lowered_after_the_downsample() {
-    let mut c = plain(1, 1, 1, 2, (1, 2), 1, 0, 0, false, 0);
+    let mut c = plain(1, 1, 1, 2, (1, 2), 1, 0, 0, Activation::Identity, 0);
     c.spec.stride = [3, 1];
     c.calibrated = false;
     check_named(c);
@@ -412,6 +424,33 @@ fn strided_1_wide_axis_is_lowered_after_the_downsample() {
 /// row and column are kept); and a 1x1 unit-stride one, the matrix product alone.
 #[test]
 fn pointwise_convolutions_are_lowered_through_the_matrix_product() {
-    check_named(plain(24, 40, 9, 13, (1, 1), 2, 0, 0, false, 5));
-    check_named(plain(16, 8, 6, 20, (1, 1), 1, 0, 0, true, 6));
+    check_named(plain(24, 40, 9, 13, (1, 1), 2, 0, 0, Activation::Identity, 5));
+    check_named(plain(16, 8, 6, 20, (1, 1), 1, 0, 0, Activation::Relu, 6));
+}
+
+/// Found by the property test: with one input or output channel the declutter leaves the weights
+/// a vector (EinSum `NIHW,I->NOHW` or `NIHW,O->NOHW`), or a scalar with both; that matrix product
+/// is lowered too.
+#[test]
+fn pointwise_convolution_with_one_channel_is_lowered() {
+    for (cin, cout) in [(2, 1), (1, 2), (1, 1)] {
+        let mut c = plain(cin, cout, 1, 1, (1, 1), 1, 0, 0, Activation::Identity, 0);
+        c.spec.scalar_bias = true;
+        c.headroom = 0.25;
+        c.calibrated = false;
+        check_named(c);
+    }
+    check_named(plain(8, 1, 5, 7, (1, 1), 2, 0, 0, Activation::Elu, 1));
+    check_named(plain(1, 6, 5, 7, (1, 1), 2, 0, 0, Activation::Relu, 2));
+}
+
+/// Found by the property test: a reflect Pad before a 1x1 unit-stride convolution (a matrix
+/// product after the declutter) is absorbed as before any other.
+#[test]
+fn reflect_pad_before_a_pointwise_convolution_is_absorbed() {
+    let mut c = plain(1, 1, 2, 2, (1, 1), 1, 0, 1, Activation::Identity, 5121085409443736535);
+    c.headroom = 0.25;
+    c.calibrated = false;
+    check_named(c);
+    check_named(plain(6, 4, 5, 7, (1, 1), 1, 0, 2, Activation::Elu, 3));
 }

@@ -48,7 +48,7 @@ mod tests {
     use super::*;
     use crate::fastconv::kernel::{ConvKernel, Precision};
     use crate::fastconv::reference::{case, f32s, geometry, lacks, reference};
-    use crate::fastconv::{table, ConvPath};
+    use crate::fastconv::{table, Activation, ConvPath};
 
     #[test]
     fn int8_matches_integer_arithmetic_exactly() {
@@ -59,11 +59,12 @@ mod tests {
         let (x, w, b) = case(cin, cout, &g, 1, 3.0);
         let act_scale = 3.0 / 127.0;
         let choice = table::choose(ConvPath::Int8).unwrap();
-        let k = ConvKernel::new(choice, &w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, None).unwrap();
+        let k = ConvKernel::new(choice, &w, &b, cin, cout, g, Activation::Relu, Precision::Int8 { act_scale }, None)
+            .unwrap();
         let got = k.run(&x, None).unwrap();
         let (qw, sw) = quantize_weights(&w, cout, cin * 9);
         let inv = 1.0 / act_scale;
-        let want = reference(&x, &w, &b, cin, cout, &g, true, |o, terms| {
+        let want = reference(&x, &w, &b, cin, cout, &g, Activation::Relu, |o, terms| {
             // The kernel's arithmetic: exact i32 sums of int8 products, then one f32 fma.
             let acc: i32 = terms
                 .iter()
@@ -81,7 +82,7 @@ mod tests {
             assert!((a - e).abs() <= 1e-6 * e.abs().max(1.0), "{a} vs {e}");
         }
         // And it is a real int8 approximation of the f32 convolution.
-        let f32_ref = reference(&x, &w, &b, cin, cout, &g, true, |_, t| t.iter().map(|(a, b)| a * b).sum());
+        let f32_ref = reference(&x, &w, &b, cin, cout, &g, Activation::Relu, |_, t| t.iter().map(|(a, b)| a * b).sum());
         let worst = f32s(&got).iter().zip(&f32_ref).map(|(a, e)| (a - e).abs()).fold(0f32, f32::max);
         assert!(worst > 0.0 && worst < 0.25, "int8 vs f32: {worst}");
     }
@@ -101,13 +102,24 @@ mod tests {
         let act_scale = 2.0 / 127.0;
         let team = Some(std::sync::Arc::new(crate::fastconv::team::Team::new(2).unwrap()));
         for choice in table::all_runnable(ConvPath::Int8) {
-            let plain =
-                ConvKernel::new(choice, &w, &b, cin, cout, g, false, Precision::Int8 { act_scale }, None).unwrap();
+            let plain = ConvKernel::new(
+                choice,
+                &w,
+                &b,
+                cin,
+                cout,
+                g,
+                Activation::Identity,
+                Precision::Int8 { act_scale },
+                None,
+            )
+            .unwrap();
             let conv = plain.run(&x, None).unwrap();
             let want: Vec<f32> = f32s(&conv).iter().zip(&residual).map(|(c, r)| (c + r).max(0.0)).collect();
             for t in [None, team.clone()] {
                 let fused =
-                    ConvKernel::new(choice, &w, &b, cin, cout, g, true, Precision::Int8 { act_scale }, t).unwrap();
+                    ConvKernel::new(choice, &w, &b, cin, cout, g, Activation::Relu, Precision::Int8 { act_scale }, t)
+                        .unwrap();
                 let got = fused.run(&x, Some(&residual)).unwrap();
                 for (i, (a, e)) in f32s(&got).iter().zip(&want).enumerate() {
                     assert_eq!(a.to_bits(), e.to_bits(), "{} at {i}: {a} vs {e}", choice.name);

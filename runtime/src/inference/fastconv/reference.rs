@@ -1,12 +1,14 @@
 //! Test support: seeded values, the naive convolution every lowering is checked against, and a
 //! one-convolution tract model as the ONNX importer gives it.
 
-use super::{lower_convolutions, ActivationScales, ConvPath, Geometry};
+use super::{lower_convolutions, Activation, ActivationScales, ConvPath, Geometry};
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::array::{Pad, PadMode};
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec, PoolSpec};
-use tract_onnx::tract_core::ops::math::max;
+use tract_onnx::tract_core::ops::logic::{comp_lt, Iff};
+use tract_onnx::tract_core::ops::math::{exp, max, sub};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
 /// A small seeded input and weights (no rand dependency: a fixed LCG).
@@ -54,7 +56,7 @@ pub(super) fn reference(
     cin: usize,
     cout: usize,
     g: &Geometry,
-    relu: bool,
+    activation: Activation,
     dot: impl Fn(usize, &[(f32, f32)]) -> f32,
 ) -> Vec<f32> {
     let (ho, wo) = g.out_hw();
@@ -72,11 +74,21 @@ pub(super) fn reference(
                     }
                 }
                 let y = dot(o, &terms) + b[o];
-                out[(o * ho + oy) * wo + ox] = if relu { y.max(0.0) } else { y };
+                out[(o * ho + oy) * wo + ox] = activate(activation, y);
             }
         }
     }
     out
+}
+
+/// The activation of `y`, its exponential in f64.
+pub(super) fn activate(activation: Activation, y: f32) -> f32 {
+    match activation {
+        Activation::Identity => y,
+        Activation::Relu => y.max(0.0),
+        Activation::Elu if y > 0.0 => y,
+        Activation::Elu => (y as f64).exp_m1() as f32,
+    }
 }
 
 pub(super) fn geometry(reflect: bool) -> Geometry {
@@ -117,7 +129,7 @@ pub(super) fn lacks(path: ConvPath) -> bool {
         pad_after: [1, 1],
         group: 1,
         reflect: 0,
-        relu: false,
+        activation: Activation::Identity,
         scalar_bias: false,
     };
     let mut model = conv_model(&s, &values(s.weights_len(), 1, 0.5), &values(s.cout, 2, 0.1)).unwrap();
@@ -145,8 +157,8 @@ pub(super) struct Spec {
     pub group: usize,
     /// A reflect Pad of this many pixels on every spatial side feeding the convolution (0: none).
     pub reflect: usize,
-    /// A ReLU (max with 0) after the convolution.
-    pub relu: bool,
+    /// After the convolution: a ReLU (max with 0), or an ELU as tract-onnx expands ONNX's.
+    pub activation: Activation,
     /// One bias for every channel, as a scalar (what the importer gives a convolution without one).
     pub scalar_bias: bool,
 }
@@ -170,8 +182,8 @@ impl Spec {
     }
 }
 
-/// x -> (reflect Pad) -> Conv "conv" (bias `b`, or `b[0]` for all) -> (ReLU), decluttered as `Network::load` does before
-/// lowering.
+/// x -> (reflect Pad) -> Conv "conv" (bias `b`, or `b[0]` for all) -> (ReLU or ELU), decluttered
+/// as `Network::load` does before lowering.
 pub(super) fn conv_model(s: &Spec, w: &[f32], b: &[f32]) -> TractResult<TypedModel> {
     let mut model = TypedModel::default();
     let mut x = model.add_source("x", f32::fact([1, s.cin, s.h, s.w]))?;
@@ -194,10 +206,26 @@ pub(super) fn conv_model(s: &Spec, w: &[f32], b: &[f32]) -> TractResult<TypedMod
     };
     let conv = Conv { pool_spec, kernel_fmt: KernelFormat::OIHW, group: s.group, q_params: None };
     let mut y = model.wire_node("conv", conv, &[x, kernel, bias])?[0];
-    if s.relu {
-        let zero = model.add_const("zero", tensor4(&[[[[0f32]]]]))?;
-        y = model.wire_node("relu", max(), &[y, zero])?[0];
-    }
+    y = wire_activation(&mut model, s.activation, y)?;
     model.select_output_outlets(&[y])?;
     model.into_decluttered()
+}
+
+/// `activation` after `y`, as tract-onnx imports ONNX's Relu and Elu (alpha 1).
+pub(super) fn wire_activation(model: &mut TypedModel, activation: Activation, y: OutletId) -> TractResult<OutletId> {
+    if activation == Activation::Identity {
+        return Ok(y);
+    }
+    let zero = model.add_const("zero", tensor4(&[[[[0f32]]]]))?;
+    Ok(match activation {
+        Activation::Identity => y,
+        Activation::Relu => model.wire_node("relu", max(), &[y, zero])?[0],
+        Activation::Elu => {
+            let one = model.add_const("one", tensor4(&[[[[1f32]]]]))?;
+            let e = model.wire_node("elu.exp", exp(), &[y])?[0];
+            let minus_one = model.wire_node("elu.minus_one", sub(), &[e, one])?[0];
+            let test = model.wire_node("elu.test", TypedBinOp(comp_lt(), None), &[zero, y])?[0];
+            model.wire_node("elu.iff", Iff, &[test, y, minus_one])?[0]
+        }
+    })
 }

@@ -1,6 +1,6 @@
 //! The model transform: find the convolutions we can take in tract's typed graph (with a reflect
-//! Pad before them and a ReLU after them, where there is one) and replace each by a [`FastConv`],
-//! and the max pools between them by a [`FastMaxPool`] on the same team.
+//! Pad before them and a ReLU or ELU after them, where there is one) and replace each by a
+//! [`FastConv`], and the max pools between them by a [`FastMaxPool`] on the same team.
 
 use std::sync::Arc;
 
@@ -10,7 +10,7 @@ use super::pool::{FastMaxPool, MaxPool2d};
 use super::table;
 use super::team::Team;
 use super::winograd::{self, Winograd};
-use super::{ActivationScales, ConvPath, Geometry};
+use super::{Activation, ActivationScales, ConvPath, Geometry};
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
@@ -20,7 +20,8 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 /// Replace every convolution of `model` we can lower (NCHW, OIHW constant weights, one group, no
 /// dilation, square stride and symmetric padding; and the 1x1 ones tract's declutter made matrix
-/// products) with [`FastConv`], fusing a following ReLU (int8: a following residual add too), and
+/// products) with [`FastConv`], fusing a following ReLU or ELU (int8: a following residual add
+/// too), and
 /// then the max pools with [`FastMaxPool`]. Returns how many convolutions were replaced. `Tract`,
 /// or a CPU without the kernels, replaces none.
 /// `scales` is read by the int8 path only.
@@ -62,7 +63,7 @@ pub fn lower_convolutions(
 struct Found {
     /// What the lowered convolution reads (past any Pad or Downsample it absorbs).
     input: OutletId,
-    /// The node whose output it replaces (a following ReLU is looked for after it).
+    /// The node whose output it replaces (a following activation is looked for after it).
     last: usize,
     /// The ONNX convolution's name, which keys its int8 scale.
     name: String,
@@ -74,7 +75,7 @@ struct Found {
     geometry: Geometry,
 }
 
-/// Replace `found` (and a ReLU after it) with a [`FastConv`] on `path`'s kernel.
+/// Replace `found` (and an activation after it) with a [`FastConv`] on `path`'s kernel.
 fn lower(
     model: &mut TypedModel,
     found: Found,
@@ -93,23 +94,23 @@ fn lower(
     // int8: a residual add right after the conv (a ResNet block's skip connection) is fused into
     // the requantisation, which writes the output anyway: one pass over it less.
     let mut inputs = vec![input];
-    if matches!(precision, Precision::Int8 { .. }) && relu_after(model, last)?.is_none() {
+    if matches!(precision, Precision::Int8 { .. }) && activation_after(model, last)?.is_none() {
         if let Some((add, skip)) = residual_after(model, last, &geometry.out_shape(cout))? {
             (last, inputs) = (add, vec![input, skip]);
         }
     }
-    // A following ReLU (tract: max with a constant 0) is fused when nothing else reads the conv.
-    let relu = relu_after(model, last)?;
+    // A following ReLU or ELU is fused when nothing else reads the conv.
+    let activation = activation_after(model, last)?;
     let choice = table::choose(precision.path())
         .ok_or_else(|| TractError::msg(format!("no {} kernel on this CPU", precision.path().name())))?;
     let w = weights.try_as_plain_ram()?.as_slice::<f32>()?;
-    let (relu_fused, team) = (relu.is_some(), team.clone());
+    let (act, team) = (activation.map_or(Activation::Identity, |(a, _)| a), team.clone());
     let kernel = if precision == Precision::Float(ConvPath::Fp32) && choice.winograd && winograd::pays(&geometry) {
-        Lowered::Winograd(Box::new(Winograd::new(choice, w, &bias, cin, cout, geometry, relu_fused, team)?))
+        Lowered::Winograd(Box::new(Winograd::new(choice, w, &bias, cin, cout, geometry, act, team)?))
     } else {
-        Lowered::Im2col(Box::new(ConvKernel::new(choice, w, &bias, cin, cout, geometry, relu_fused, precision, team)?))
+        Lowered::Im2col(Box::new(ConvKernel::new(choice, w, &bias, cin, cout, geometry, act, precision, team)?))
     };
-    let out_node = relu.unwrap_or(last);
+    let out_node = activation.map_or(last, |(_, node)| node);
     let mut patch = TypedModelPatch::default();
     let taps = inputs.iter().map(|&i| patch.tap_model(model, i)).collect::<TractResult<Vec<_>>>()?;
     let name = format!("{}.ppgeo_conv", model.node(out_node).name);
@@ -136,7 +137,8 @@ fn conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
     let Some(mut geometry) = conv_geometry(model, node, conv)? else { return Ok(None) };
     // DepthNet's decoder reflect-pads before each convolution: that pad is ours to write.
     let mut input = node.inputs[0];
-    if let Some((pad, source)) = reflect_pad_before(model, node, &geometry)? {
+    let reflect = if geometry.pad == 0 { reflect_pad_at(model, input)? } else { None };
+    if let Some((pad, source)) = reflect {
         geometry = Geometry { h: geometry.h - 2 * pad, w: geometry.w - 2 * pad, pad, reflect: true, ..geometry };
         input = source;
     }
@@ -150,7 +152,8 @@ fn conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
 }
 
 /// A 1x1 convolution as tract's declutter leaves it: a matrix product over the channels
-/// (EinSum `NIHW,OI->NOHW`, or without the batch axis) with constant weights, then the bias
+/// (EinSum `NIHW,OI->NOHW`, or without the batch axis; with one input or output channel the
+/// weights lose that axis: `NIHW,I->NOHW`) with constant weights, then the bias
 /// Add (node `id`, which keeps the ONNX convolution's name); at stride s, after a Downsample of
 /// each spatial axis by s, which the lowered convolution absorbs (it reads the strided columns
 /// itself, where tract's Downsample copies them element by element).
@@ -165,19 +168,19 @@ fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>
     for (slot, other) in [(0, 1), (1, 0)] {
         let prod = model.node(add.inputs[slot].node);
         let Some(einsum) = prod.op_as::<EinSum>() else { continue };
-        let batched = match einsum.axes.to_string().as_str() {
-            "NIHW,OI->NOHW" => true,
-            "IHW,OI->OHW" => false,
-            _ => continue,
-        };
+        let axes = einsum.axes.to_string();
+        let Some((x_axes, w_axes)) = pointwise_axes(&axes) else { continue };
+        let batched = x_axes == "NIHW";
         let single = sole_reader(model, add.inputs[slot])?.is_some();
         let (Some(w), Some(b)) = (f32_const(model, prod.inputs[1])?, f32_const(model, add.inputs[other])?) else {
             continue;
         };
-        if einsum.q_params.is_some() || prod.inputs.len() != 2 || !single || w.rank() != 2 {
+        if einsum.q_params.is_some() || prod.inputs.len() != 2 || !single || w.rank() != w_axes.len() {
             continue;
         }
-        let (cout, cin) = (w.shape()[0], w.shape()[1]);
+        let dim = |axis| w_axes.find(axis).map_or(1, |i| w.shape()[i]);
+        let (cout, cin) = (dim('O'), dim('I'));
+        let w = Arc::new(w.as_ref().clone().into_shape(&[cout, cin])?);
         // The bias broadcasts along the channel axis only (third from the end), or is one value.
         let r = b.rank();
         let along_channels = r >= 3 && b.shape().iter().enumerate().all(|(i, &d)| d == 1 || (i == r - 3 && d == cout));
@@ -202,6 +205,12 @@ fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>
         if axes.len() == 1 {
             continue; // one axis strided: tract's to compute
         }
+        // A reflect Pad before a unit-stride one is ours to write, as before any convolution.
+        let reflect = if stride == 1 { reflect_pad_at(model, input)? } else { None };
+        let pad = reflect.map_or(0, |(p, _)| p);
+        if let Some((_, source)) = reflect {
+            input = source;
+        }
         let fact = model.outlet_fact(input)?;
         let Some(shape) = fact.shape.as_concrete() else { continue };
         let ok = fact.datum_type == f32::datum_type()
@@ -212,11 +221,20 @@ fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>
             continue;
         }
         let (h, w_) = (shape[spatial[0]], shape[spatial[1]]);
-        let geometry = Geometry { h, w: w_, kh: 1, kw: 1, stride, pad: 0, batched, reflect: false };
+        let geometry = Geometry { h, w: w_, kh: 1, kw: 1, stride, pad, batched, reflect: pad > 0 };
         let name = add.name.clone();
         return Ok(Some(Found { input, last: id, name, weights: w, bias, cin, cout, geometry }));
     }
     Ok(None)
+}
+
+/// A pointwise convolution's EinSum axes, `x,w->y`: (x's, w's) where x is `NIHW` or `IHW`, y
+/// the same with O for I, and w `OI`, or `I` or `O` where the other has one channel, or neither.
+fn pointwise_axes(axes: &str) -> Option<(&str, &str)> {
+    let (inputs, y) = axes.split_once("->")?;
+    let (x, w) = inputs.split_once(',')?;
+    let ok = matches!(x, "NIHW" | "IHW") && y == x.replace('I', "O") && matches!(w, "OI" | "I" | "O" | "");
+    ok.then_some((x, w))
 }
 
 /// The constant f32 tensor at `outlet`, if it is one.
@@ -304,34 +322,82 @@ fn geometry(model: &TypedModel, node: &TypedNode, p: &PoolSpec) -> TractResult<O
     Ok((g.h + 2 * pad >= g.kh && g.w + 2 * pad >= g.kw).then_some(g))
 }
 
-/// For an unpadded convolution fed only by a reflect Pad of its two spatial axes by the same
-/// amount p (< the unpadded sizes): (p, the Pad's input).
-fn reflect_pad_before(model: &TypedModel, conv: &TypedNode, g: &Geometry) -> TractResult<Option<(usize, OutletId)>> {
+/// For a convolution input `outlet` that is a reflect Pad of the two spatial axes by the same
+/// amount p (< the unpadded sizes), read by the convolution alone: (p, the Pad's input).
+fn reflect_pad_at(model: &TypedModel, outlet: OutletId) -> TractResult<Option<(usize, OutletId)>> {
     use tract_onnx::tract_core::ops::array::{Pad, PadMode};
-    let prev = model.node(conv.inputs[0].node);
+    let prev = model.node(outlet.node);
     let Some(pad) = prev.op_as::<Pad>() else { return Ok(None) };
-    if g.pad != 0 || !matches!(pad.mode, PadMode::Reflect) || sole_reader(model, conv.inputs[0])?.is_none() {
+    if !matches!(pad.mode, PadMode::Reflect) || sole_reader(model, outlet)?.is_none() || pad.pads.len() < 2 {
         return Ok(None);
     }
+    let Some(shape) = model.outlet_fact(prev.inputs[0])?.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
     let spatial = pad.pads.len() - 2;
     let p = pad.pads[spatial].0;
     let ok = pad.pads[..spatial].iter().all(|&x| x == (0, 0))
         && pad.pads[spatial..].iter().all(|&x| x == (p, p))
         && p > 0
-        && g.h > 3 * p
-        && g.w > 3 * p;
+        && shape[spatial..].iter().all(|&d| d > p);
     Ok(ok.then_some((p, prev.inputs[0])))
 }
 
-/// The ReLU node right after conv `id`, if it is the conv's only consumer.
+/// The ReLU or ELU right after conv `id`, if nothing else reads the conv: (which, the node
+/// whose output is the activation's).
+fn activation_after(model: &TypedModel, id: usize) -> TractResult<Option<(Activation, usize)>> {
+    if let Some(relu) = relu_after(model, id)? {
+        return Ok(Some((Activation::Relu, relu)));
+    }
+    Ok(elu_after(model, id)?.map(|iff| (Activation::Elu, iff)))
+}
+
+/// The ReLU node right after conv `id` (tract: max with a constant 0), if it is the conv's only
+/// consumer.
 fn relu_after(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
     let Some((max, other)) = binary_after::<Max>(model, id)? else { return Ok(None) };
-    let zero = model
-        .outlet_fact(other)?
-        .konst
-        .as_ref()
-        .is_some_and(|k| k.len() == 1 && k.cast_to_scalar::<f32>().is_ok_and(|v| v == 0.0));
-    Ok(zero.then_some(max))
+    Ok(is_scalar(model, other, 0.0)?.then_some(max))
+}
+
+/// ONNX's Elu (alpha 1) after conv `id`, as tract-onnx expands it: `Iff(0 < x, x, Exp(x) - 1)`,
+/// the conv's output x read by those three nodes only and each intermediate by the next alone:
+/// the Iff node.
+fn elu_after(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
+    use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+    use tract_onnx::tract_core::ops::logic::{CompLT, Iff};
+    use tract_onnx::tract_core::ops::math::{Exp, Sub};
+    let x = OutletId::new(id, 0);
+    let readers = &model.node(id).outputs[0].successors;
+    let Some(iff) = readers.iter().map(|r| model.node(r.node)).find(|n| n.op_is::<Iff>()) else { return Ok(None) };
+    if readers.len() != 3 || model.output_outlets()?.contains(&x) || iff.inputs.len() != 3 || iff.inputs[1] != x {
+        return Ok(None);
+    }
+    let binary = |outlet: OutletId| -> TractResult<Option<&TypedNode>> {
+        let node = model.node(outlet.node);
+        let alone = sole_reader(model, outlet)?.is_some() && node.inputs.len() == 2;
+        Ok((alone && node.op_is::<TypedBinOp>()).then_some(node))
+    };
+    let is = |node: &TypedNode, op: fn(&dyn BinMiniOp) -> bool| node.op_as::<TypedBinOp>().is_some_and(|b| op(&*b.0));
+    // The condition: 0 < x.
+    let Some(test) = binary(iff.inputs[0])? else { return Ok(None) };
+    if !is(test, |b| b.is::<CompLT>()) || test.inputs[1] != x || !is_scalar(model, test.inputs[0], 0.0)? {
+        return Ok(None);
+    }
+    // The other branch: Exp(x) - 1.
+    let Some(minus_one) = binary(iff.inputs[2])? else { return Ok(None) };
+    if !is(minus_one, |b| b.is::<Sub>()) || !is_scalar(model, minus_one.inputs[1], 1.0)? {
+        return Ok(None);
+    }
+    let exp = model.node(minus_one.inputs[0].node);
+    let exp_alone = sole_reader(model, minus_one.inputs[0])?.is_some();
+    let is_exp = exp.op_as::<ElementWiseOp>().is_some_and(|e| e.0.is::<Exp>());
+    Ok((is_exp && exp_alone && exp.inputs == [x]).then_some(iff.id))
+}
+
+/// Whether `outlet` is a constant holding the one f32 value `v`.
+fn is_scalar(model: &TypedModel, outlet: OutletId, v: f32) -> TractResult<bool> {
+    let k = &model.outlet_fact(outlet)?.konst;
+    Ok(k.as_ref().is_some_and(|k| k.len() == 1 && k.cast_to_scalar::<f32>().is_ok_and(|x| x == v)))
 }
 
 /// The two-input binary op `B` right after node `id`, if it alone reads `id`'s output: (its

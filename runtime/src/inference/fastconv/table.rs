@@ -159,6 +159,7 @@ mod tests {
     use super::*;
     use crate::fastconv::kernel::{ConvKernel, Precision};
     use crate::fastconv::reference::{case, f32s, geometry, reference};
+    use crate::fastconv::Activation::{Identity, Relu};
     use crate::inference::isa::Tier;
 
     /// What each path resolves to under the cap, from the CPU's own feature flags.
@@ -229,7 +230,7 @@ mod tests {
             let mut first: Option<(&str, Vec<f32>)> = None;
             for k in int8 {
                 let conv =
-                    ConvKernel::new(k, &w, &b, cin, cout, g, true, Precision::Int8 { act_scale: 2.0 / 127.0 }, None)
+                    ConvKernel::new(k, &w, &b, cin, cout, g, Relu, Precision::Int8 { act_scale: 2.0 / 127.0 }, None)
                         .unwrap();
                 let got = f32s(&conv.run(&x, None).unwrap()).to_vec();
                 eprintln!("int8 kernel {} ran", k.name);
@@ -240,10 +241,10 @@ mod tests {
                     }
                 }
             }
-            let want = reference(&x, &w, &b, cin, cout, &g, false, |_, t| t.iter().map(|(a, b)| a * b).sum());
+            let want = reference(&x, &w, &b, cin, cout, &g, Identity, |_, t| t.iter().map(|(a, b)| a * b).sum());
             for k in all_runnable(ConvPath::Fp32) {
                 let conv =
-                    ConvKernel::new(k, &w, &b, cin, cout, g, false, Precision::Float(ConvPath::Fp32), None).unwrap();
+                    ConvKernel::new(k, &w, &b, cin, cout, g, Identity, Precision::Float(ConvPath::Fp32), None).unwrap();
                 let got = conv.run(&x, None).unwrap();
                 for (a, e) in f32s(&got).iter().zip(&want) {
                     assert!((a - e).abs() <= 1e-5 * e.abs().max(1.0), "{}: {a} vs {e}", k.name);

@@ -17,11 +17,12 @@
 
 use std::sync::{Arc, Mutex};
 
+use super::activation::Elu;
 use super::kernel::PanelView;
 use super::packing::{b_panel_bytes, pack_weights, pad_input};
 use super::table::{self, KernelChoice};
 use super::team::{run_parts, Team};
-use super::Geometry;
+use super::{Activation, Geometry};
 
 use tract_linalg::mmm::{AsInputValue, FusedSpec, MMMInputValue, MatMatMul, PackedExoticFact, ScratchSpace};
 use tract_onnx::prelude::*;
@@ -101,7 +102,9 @@ pub struct Winograd {
     pub(super) cin: usize,
     pub(super) cout: usize,
     pub(super) g: Geometry,
-    pub(super) relu: bool,
+    pub(super) activation: Activation,
+    /// The ELU pass, where `activation` is ELU.
+    elu: Option<Elu>,
     pub(super) choice: KernelChoice,
     mmm: Box<dyn MatMatMul>,
     u: Vec<PackedU>,
@@ -134,7 +137,7 @@ impl Winograd {
         cin: usize,
         cout: usize,
         g: Geometry,
-        relu: bool,
+        activation: Activation,
         team: Option<Arc<Team>>,
     ) -> TractResult<Self> {
         ensure!(fits(&g), "Winograd F(2x2, 3x3) takes 3x3 stride-1 convolutions");
@@ -187,11 +190,13 @@ impl Winograd {
                 }))
             })
             .collect::<TractResult<Vec<_>>>()?;
+        let elu = if activation == Activation::Elu { Some(Elu::new()?) } else { None };
         Ok(Winograd {
             cin,
             cout,
             g,
-            relu,
+            activation,
+            elu,
             choice,
             mmm,
             u,
@@ -314,7 +319,8 @@ impl Winograd {
             ];
             self.mmm.run_with_scratch_space(cout, nt, scratch, &ops)?;
         }
-        // At M A (At = [1 1 1 0; 0 1 -1 -1]) per tile row, with bias and ReLU, into the output.
+        // At M A (At = [1 1 1 0; 0 1 -1 -1]) per tile row, with bias and activation, into the output.
+        let relu = self.activation == Activation::Relu;
         let m = m.as_slice_unchecked::<f32>();
         for (o, &bias) in self.bias.iter().enumerate() {
             let plane = out.add(o * ho * wo);
@@ -327,11 +333,14 @@ impl Winograd {
                         break;
                     }
                     let line = &mut line[..2 * tw];
-                    match (dy, self.relu) {
+                    match (dy, relu) {
                         (0, false) => output_row::<false, false>(&mr, bias, line),
                         (0, true) => output_row::<false, true>(&mr, bias, line),
                         (_, false) => output_row::<true, false>(&mr, bias, line),
                         (_, true) => output_row::<true, true>(&mr, bias, line),
+                    }
+                    if let Some(elu) = &self.elu {
+                        elu.run(line.as_mut_ptr(), wo)?;
                     }
                     std::ptr::copy_nonoverlapping(line.as_ptr(), plane.add(y * wo), wo);
                 }
@@ -429,11 +438,11 @@ fn output_row<const SECOND: bool, const RELU: bool>(m: &[&[f32]; 16], bias: f32,
 mod tests {
     use super::*;
     use crate::fastconv::reference::{f32s, reference, values};
-    use crate::fastconv::ConvPath;
+    use crate::fastconv::{Activation, ConvPath};
 
     /// Against the naive convolution: odd and even sizes (partial edge tiles), zero and reflect
-    /// padding, no padding, ReLU, input channels off the kernel's panel width; and bit-identical
-    /// results over one and two threads (other chunkings).
+    /// padding, no padding, ReLU and ELU, input channels off the kernel's panel width; and
+    /// bit-identical results over one and two threads (other chunkings).
     #[test]
     fn matches_the_direct_convolution_and_any_split() {
         let Some(choice) = table::choose(ConvPath::Fp32).filter(|c| c.winograd) else {
@@ -444,19 +453,20 @@ mod tests {
             return;
         };
         let team = Some(Arc::new(Team::new(2).unwrap()));
-        for (cin, cout, h, w, pad, reflect, relu) in [
-            (3, 5, 7, 9, 1, false, false),
-            (8, 16, 10, 20, 1, false, true),
-            (5, 7, 6, 6, 1, true, false),
-            (4, 3, 5, 11, 0, false, false),
-            (17, 33, 9, 4, 1, false, true),
+        use Activation::*;
+        for (cin, cout, h, w, pad, reflect, act) in [
+            (3, 5, 7, 9, 1, false, Identity),
+            (8, 16, 10, 20, 1, false, Relu),
+            (5, 7, 6, 6, 1, true, Elu),
+            (4, 3, 5, 11, 0, false, Identity),
+            (17, 33, 9, 4, 1, false, Relu),
         ] {
             let g = Geometry { h, w, kh: 3, kw: 3, stride: 1, pad, batched: true, reflect };
             let x = values(cin * h * w, 1, 1.0);
             let wt = values(cout * cin * 9, 2, 0.5);
             let b = values(cout, 3, 0.1);
-            let want = reference(&x, &wt, &b, cin, cout, &g, relu, |_, t| t.iter().map(|(a, b)| a * b).sum());
-            let one = Winograd::new(choice, &wt, &b, cin, cout, g, relu, None).unwrap();
+            let want = reference(&x, &wt, &b, cin, cout, &g, act, |_, t| t.iter().map(|(a, b)| a * b).sum());
+            let one = Winograd::new(choice, &wt, &b, cin, cout, g, act, None).unwrap();
             let got = one.run(&x).unwrap();
             let got = f32s(&got);
             for (i, (a, e)) in got.iter().zip(&want).enumerate() {
@@ -465,7 +475,7 @@ mod tests {
                     "{cin}->{cout} {h}x{w} at {i}: {a} vs {e}"
                 );
             }
-            let two = Winograd::new(choice, &wt, &b, cin, cout, g, relu, team.clone()).unwrap();
+            let two = Winograd::new(choice, &wt, &b, cin, cout, g, act, team.clone()).unwrap();
             for _ in 0..2 {
                 let again = two.run(&x).unwrap();
                 assert!(
