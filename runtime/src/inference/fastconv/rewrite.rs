@@ -21,9 +21,8 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 /// Replace every convolution of `model` we can lower (NCHW, OIHW constant weights, one group, no
 /// dilation, square stride and symmetric padding; and the 1x1 ones tract's declutter made matrix
 /// products) with [`FastConv`], fusing a following ReLU or ELU (int8: a following residual add
-/// too), and
-/// then the max pools with [`FastMaxPool`]. Returns how many convolutions were replaced. `Tract`,
-/// or a CPU without the kernels, replaces none.
+/// too), and then the max pools with [`FastMaxPool`]. Returns how many convolutions were
+/// replaced. `Tract`, or a CPU without the kernels, replaces none.
 /// `scales` is read by the int8 path only.
 pub fn lower_convolutions(
     model: &mut TypedModel,
