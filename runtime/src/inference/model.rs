@@ -91,14 +91,15 @@ impl Network {
         }
         let mut typed = model.into_typed().and_then(|m| m.into_decluttered()).map_err(|e| Error::tract(file, e))?;
         let scales = entry.int8.as_ref().map(|c| &c.activation_scales);
-        if conv == ConvPath::Int8 && scales.is_none() {
-            log::warn!(
-                "{file}: the manifest has no int8 calibration (export with --calibration-frames): \
-                        its convolutions run on the float path"
-            );
-        }
         let lowered = lower_convolutions(&mut typed, conv, threads.0, scales.unwrap_or(&Default::default()))
             .map_err(|e| Error::tract(file, e))?;
+        // A network without convolutions (the heads) has nothing to calibrate.
+        if conv == ConvPath::Int8 && scales.is_none() && lowered > 0 {
+            log::warn!(
+                "{file}: the manifest has no int8 calibration (export with --calibration-frames): \
+                        its {lowered} convolutions run on the float path"
+            );
+        }
         if let (ConvPath::Int8, Some(c)) = (conv, &entry.int8) {
             if !c.float_convolutions.is_empty() {
                 log::info!(
