@@ -1,6 +1,8 @@
-//! Our int8 matrix kernel for x86 CPUs without an 8-bit dot product (AVX2, or AVX-512 without
+//! Our int8 matrix kernels. For x86 CPUs without an 8-bit dot product (AVX2, or AVX-512 without
 //! VNNI: AMD Zen 2/3, Intel Skylake): VPMADDUBSW (u8 x s8 pairs to i16) then VPMADDWD by ones
-//! (i16 pairs to i32) stand in for VNNI's VPDPBUSD, over the same K4 layouts.
+//! (i16 pairs to i32) stand in for VNNI's VPDPBUSD, over the same K4 layouts. With AVX-512 VNNI:
+//! VPDPBUSD itself, 16 rows x 16 columns, each activation byte read as the u8 b + 128 and the
+//! row's 128 x sum(w) taken off at the store: one instruction per row and 4 k whatever the signs.
 //!
 //! Why it is exact: activations and weights are both in [-127, 127]. An activation block with no
 //! negative byte (every convolution fed by a ReLU) is the u8 operand as it is; otherwise the
@@ -23,6 +25,8 @@ pub(super) const MR: usize = 8;
 pub(super) struct PackedA {
     bytes: Vec<i32>,
     kp: usize,
+    /// Per row, 128 x the sum of its weights: what [`Width::Vnni512`]'s offset activations add.
+    offsets: Vec<i32>,
 }
 
 impl PackedA {
@@ -40,7 +44,8 @@ impl PackedA {
                 bytes[(p * kp / 4 + kb) * MR + r] = i32::from_le_bytes(d);
             }
         }
-        PackedA { bytes, kp }
+        let offsets = q.chunks_exact(k).map(|row| 128 * row.iter().map(|&v| v as i32).sum::<i32>()).collect();
+        PackedA { bytes, kp, offsets }
     }
 
     /// Panel `p`'s first dword.
@@ -56,13 +61,15 @@ pub(super) enum Width {
     Avx2,
     /// zmm, 16 columns per B panel (AVX-512 BW).
     Avx512,
+    /// zmm, 16 columns per B panel, VPDPBUSD (AVX-512 VNNI) on the activations offset by 128.
+    Vnni512,
 }
 
 impl Width {
     pub(super) fn nr(self) -> usize {
         match self {
             Width::Avx2 => 8,
-            Width::Avx512 => 16,
+            Width::Avx512 | Width::Vnni512 => 16,
         }
     }
 }
@@ -94,8 +101,23 @@ pub(super) unsafe fn matmul(
     let mut signed = [false; SIGN_BLOCK];
     for j0 in (0..panels).step_by(SIGN_BLOCK) {
         let j1 = (j0 + SIGN_BLOCK).min(panels);
-        for j in j0..j1 {
-            signed[j - j0] = has_negative(b.add(j * b_panel_bytes), a.kp * nr);
+        if width != Width::Vnni512 {
+            for j in j0..j1 {
+                signed[j - j0] = has_negative(b.add(j * b_panel_bytes), a.kp * nr);
+            }
+        }
+        if width == Width::Vnni512 {
+            // Two A panels a tile: 16 rows of accumulators for each B load.
+            for p in (m0 / MR..m1.div_ceil(MR)).step_by(2) {
+                let rows = (m1 - p * MR).min(2 * MR);
+                let c_rows = c.add((p * MR - m0) * ldc);
+                let offsets = &a.offsets[p * MR..p * MR + rows];
+                for j in j0..j1 {
+                    let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
+                    tile_vnni512(a.panel(p), offsets, b.add(j * b_panel_bytes), a.kp, cp, ldc, n);
+                }
+            }
+            continue;
         }
         for p in m0 / MR..m1.div_ceil(MR) {
             let rows = (m1 - p * MR).min(MR);
@@ -109,6 +131,7 @@ pub(super) unsafe fn matmul(
                     (Width::Avx2, false) => tile_avx2::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
                     (Width::Avx512, true) => tile_avx512::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
                     (Width::Avx512, false) => tile_avx512::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                    (Width::Vnni512, _) => unreachable!("the VNNI tiles are above"),
                 }
             }
         }
@@ -200,6 +223,38 @@ unsafe fn tile_avx512<const SIGNED: bool>(
     }
 }
 
+/// One tile: 2 MR rows (two A panels) x 16 columns, `kp` deep; stores `offsets.len()` rows x
+/// `cols` of it. Each
+/// activation byte b is read as the u8 b + 128 (a sign flip), so one VPDPBUSD per row and block
+/// of 4 k covers every sign; the row's 128 x sum(w) is taken off at the store.
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn tile_vnni512(a: *const i32, offsets: &[i32], b: *const u8, kp: usize, c: *mut i32, ldc: usize, cols: usize) {
+    let flip = _mm512_set1_epi8(-128);
+    let mut acc = [_mm512_setzero_si512(); 2 * MR];
+    // The second panel follows the first (MR * kp bytes on); past the last row, zeros are read
+    // only when it exists, so a lone last panel runs its 8 rows alone.
+    let second = offsets.len() > MR;
+    let a2 = a.add(MR * kp / 4);
+    for kb in 0..kp / 4 {
+        let ub = _mm512_xor_si512(_mm512_loadu_si512(b.add(kb * 64) as *const _), flip);
+        let ak = a.add(kb * MR);
+        for r in 0..MR {
+            acc[r] = _mm512_dpbusd_epi32(acc[r], ub, _mm512_set1_epi32(*ak.add(r)));
+        }
+        if second {
+            let ak = a2.add(kb * MR);
+            for r in 0..MR {
+                acc[MR + r] = _mm512_dpbusd_epi32(acc[MR + r], ub, _mm512_set1_epi32(*ak.add(r)));
+            }
+        }
+    }
+    let mask = if cols >= 16 { 0xFFFF } else { ((1u32 << cols) - 1) as u16 };
+    for (r, (acc, &offset)) in acc.iter().zip(offsets).enumerate() {
+        let v = _mm512_sub_epi32(*acc, _mm512_set1_epi32(offset));
+        _mm512_mask_storeu_epi32(c.add(r * ldc), mask, v);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -208,16 +263,19 @@ mod tests {
     /// saturating i16 would show) and with mixed signs, odd K and partial tiles, at each width.
     #[test]
     fn tiles_sum_int8_products_exactly() {
-        let widths: Vec<Width> =
-            [(Width::Avx2, crate::inference::isa::avx2()), (Width::Avx512, crate::inference::isa::avx512())]
-                .into_iter()
-                .filter_map(|(w, has)| {
-                    if !has {
-                        eprintln!("SKIPPED: maddubs int8 kernel at {w:?}: this CPU (within PPGEO_ISA) lacks it");
-                    }
-                    has.then_some(w)
-                })
-                .collect();
+        let widths: Vec<Width> = [
+            (Width::Avx2, crate::inference::isa::avx2()),
+            (Width::Avx512, crate::inference::isa::avx512()),
+            (Width::Vnni512, crate::inference::isa::avx512_vnni()),
+        ]
+        .into_iter()
+        .filter_map(|(w, has)| {
+            if !has {
+                eprintln!("SKIPPED: maddubs int8 kernel at {w:?}: this CPU (within PPGEO_ISA) lacks it");
+            }
+            has.then_some(w)
+        })
+        .collect();
         let (cout, k, cols): (usize, usize, usize) = (19, 37, 21);
         let kp = k.div_ceil(4) * 4;
         let mut s = 7u64;
@@ -242,14 +300,27 @@ mod tests {
                         b[(j / nr) * kp * nr + (kk / 4) * nr * 4 + (j % nr) * 4 + kk % 4] = bm[kk * cols + j] as u8;
                     }
                 }
-                // Rows split as two threads would: [0, 8) and [8, cout).
-                let mut c = vec![i32::MIN; cout * cols];
-                for (m0, m1) in [(0, 8), (8, cout)] {
-                    unsafe {
-                        matmul(width, &packed, m0, m1, b.as_ptr(), kp * nr, cols, c.as_mut_ptr().add(m0 * cols), cols)
-                    };
+                // Rows split as two threads would: [0, 8) and [8, cout) (a pair of panels and a
+                // lone one for the VNNI tile), and all at once.
+                for split in [&[(0, 8), (8, cout)][..], &[(0, cout)]] {
+                    let mut c = vec![i32::MIN; cout * cols];
+                    for &(m0, m1) in split {
+                        unsafe {
+                            matmul(
+                                width,
+                                &packed,
+                                m0,
+                                m1,
+                                b.as_ptr(),
+                                kp * nr,
+                                cols,
+                                c.as_mut_ptr().add(m0 * cols),
+                                cols,
+                            )
+                        };
+                    }
+                    assert_eq!(c, want, "{case} at {width:?}, rows split {split:?}");
                 }
-                assert_eq!(c, want, "{case} at {width:?}");
             }
         }
     }

@@ -21,7 +21,7 @@
 //! `winograd`); `Bf16` rounds weights and im2col values to bf16 (round to
 //! nearest even) and accumulates in f32 on AMX; `Int8` quantises weights per output channel and
 //! the input with the export's calibrated per-tensor scale (symmetric, [-127, 127]), accumulates
-//! exact i32 sums (AMX, AVX-512 VNNI, AVX-VNNI, or our VPMADDUBSW kernel at 512 or 256 bits: the
+//! exact i32 sums (AMX, AVX-512 VNNI (ours), AVX-VNNI, or our VPMADDUBSW kernel at 512 or 256 bits: the
 //! same sums on every tier) and turns the i32 block into f32 with scale, bias and ReLU in one pass while it is
 //! in cache. tract stays the graph engine and loader:
 //! [`lower_convolutions`] is a model transform on its typed graph, and every convolution it cannot
@@ -31,7 +31,8 @@
 //! - `rewrite`: the model transform that finds the convolutions we can take and replaces them
 //! - `packing`: input padding, im2col into the kernels' B panels, weight (A) packing
 //! - `table`: the kernels per path and ISA tier, best first (tract-linalg's, and ours)
-//! - `maddubs`: our int8 kernel for x86 CPUs without an 8-bit dot product
+//! - `maddubs`: our int8 kernels: VPMADDUBSW for x86 CPUs without an 8-bit dot product, and
+//!   VPDPBUSD on AVX-512 VNNI
 //! - `avx512`, `avx2`: the SIMD of packing and requantisation at each vector width
 //! - `kernel`: one convolution's packed weights and its run, split over the team
 //! - `winograd`: the fp32 path's 3x3 stride-1 convolutions as Winograd F(2x2, 3x3), where the

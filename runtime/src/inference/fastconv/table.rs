@@ -36,7 +36,8 @@ pub(super) enum Simd {
 pub(super) enum Engine {
     /// tract-linalg's, found by name.
     Tract,
-    /// Ours (`maddubs`), for int8 where the CPU has no 8-bit dot product.
+    /// Ours (`maddubs`), for int8: VPMADDUBSW where the CPU has no 8-bit dot product, VPDPBUSD on
+    /// AVX-512 VNNI.
     #[cfg(target_arch = "x86_64")]
     Maddubs(Width),
 }
@@ -88,7 +89,8 @@ const fn maddubs(name: &'static str, width: Width, simd: Simd) -> KernelChoice {
 fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
     use BLayout::*;
     use Simd::*;
-    // The zmm 16x16 VNNI tile pays only on cores with two 512-bit FMA ports (tract's probe).
+    // The zmm 16x16 VNNI tile pays only on cores with two 512-bit FMA ports (tract-linalg's
+    // probe); elsewhere tract's ymm one.
     let dual_fma = || isa::avx512_vnni() && tract_linalg::x86_64::fma_width::has_dual_avx512_fma();
     match path {
         ConvPath::Tract => vec![],
@@ -99,7 +101,9 @@ fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
         ConvPath::Bf16 => vec![(isa::amx_bf16, entry("avx512amx_mmm_f32_16x16", 1, Bf16K2, Avx512, 32))],
         ConvPath::Int8 => vec![
             (isa::amx_int8, entry("avx512amx_mmm_i32_16x16", 1, I8K4, Avx512, 64)),
-            (dual_fma, entry("avx512vnni_mmm_i32_16x16", 1, I8K4, Avx512, 1)),
+            // Ours: one VPDPBUSD per row and 4 k, the activations' sign folded into the offsets
+            // (`maddubs`); tract's 16x16 also sums each column for its offset and adds per row.
+            (dual_fma, maddubs("ppgeo_vnni_i32_16x16", Width::Vnni512, Avx512)),
             (isa::avx512_vnni, entry("avx512vnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
             (isa::avx_vnni, entry("avxvnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
             // No 8-bit dot product: ours, on VPMADDUBSW (tract's AVX2 int8 kernel widens to 16
@@ -143,6 +147,9 @@ fn runnable(k: &KernelChoice) -> bool {
         #[cfg(target_arch = "x86_64")]
         Engine::Maddubs(Width::Avx2) => std::arch::is_x86_feature_detected!("avx2"),
         #[cfg(target_arch = "x86_64")]
+        Engine::Maddubs(Width::Vnni512) => {
+            std::arch::is_x86_feature_detected!("avx512bw") && std::arch::is_x86_feature_detected!("avx512vnni")
+        }
         Engine::Maddubs(Width::Avx512) => {
             std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw")
         }
@@ -178,6 +185,7 @@ mod tests {
                 _ => unreachable!(),
             };
             let cap = isa::cap();
+            let dual_fma = tract_linalg::x86_64::fma_width::has_dual_avx512_fma();
             let fp32 = choose(ConvPath::Fp32).map(|k| k.name);
             let int8 = choose(ConvPath::Int8).map(|k| k.name);
             eprintln!("PPGEO_ISA cap {}: fp32 {fp32:?}, int8 {int8:?}, bf16 {:?}", cap.name(), choose(ConvPath::Bf16));
@@ -191,6 +199,8 @@ mod tests {
             assert_eq!(fp32, want_fp32);
             let int8_tier = if cap >= Tier::Amx && has("amx") {
                 "amx"
+            } else if cap >= Tier::Avx512 && has("avx512") && has("avx512vnni") && dual_fma {
+                "ppgeo_vnni_i32_16x16"
             } else if cap >= Tier::Avx512 && has("avx512") && has("avx512vnni") {
                 "avx512vnni"
             } else if cap >= Tier::AvxVnni && has("avxvnni") {
