@@ -190,6 +190,11 @@ impl ConvKernel {
             #[cfg(target_arch = "x86_64")]
             Engine::Maddubs(width) => {
                 ensure!(matches!(precision, Precision::Int8 { .. }), "the maddubs kernel is int8 only");
+                ensure!(
+                    width != maddubs::Width::Vnni512 || k <= maddubs::VNNI_MAX_K,
+                    "a convolution with K = {k} (over {}) overflows the int8 VNNI kernel's sums",
+                    maddubs::VNNI_MAX_K
+                );
                 let kp = padded_k(&choice, k);
                 let a = maddubs::PackedA::new(weights.try_as_plain_ram()?.as_slice::<i8>()?, cout, k, kp);
                 (Matmul::Maddubs { width, a }, b_panel_bytes(&choice, width.nr(), None, k)?)

@@ -8,7 +8,10 @@
 //! negative byte (every convolution fed by a ReLU) is the u8 operand as it is; otherwise the
 //! activation's sign moves onto the weight (|b| x sign(b)·a, the `SIGNED` variant, one more op).
 //! Either way a pair sums to at most 2 x 127 x 127 = 32258 < 2^15: VPMADDUBSW never saturates,
-//! and the i32 sums are the ones every other int8 kernel computes, bit for bit.
+//! and the i32 sums are the ones every other int8 kernel computes, bit for bit. On VNNI the
+//! offset activations (1 to 255) times the weights sum into i32 without saturation (VPDPBUSD, not
+//! VPDPBUSDS) for K up to [`VNNI_MAX_K`] (66,311); minus the exact 128 x sum(w), the same
+//! sums again.
 //!
 //! Layout: the vector lanes are output columns. B is the packer's K4 panel (per block of 4 k,
 //! each column's 4 bytes: 8 columns in a ymm, 16 in a zmm); A is packed here in panels of
@@ -19,6 +22,8 @@ use std::arch::x86_64::*;
 
 /// Output channels per A panel (accumulator registers per tile).
 pub(super) const MR: usize = 8;
+/// The longest K whose offset sums fit an i32 on VNNI (255 x 127 per term).
+pub(super) const VNNI_MAX_K: usize = i32::MAX as usize / (255 * 127);
 
 /// The A panels: weights [cout, k] as int8, rows padded to a multiple of [`MR`] and K to `kp` (a
 /// multiple of 4) with zeros. Panel p holds rows p*MR.. ; its bytes are [kb][row][4].
@@ -94,6 +99,9 @@ pub(super) unsafe fn matmul(
     ldc: usize,
 ) {
     debug_assert!(m0.is_multiple_of(MR));
+    if width == Width::Vnni512 {
+        return matmul_vnni512(a, m0, m1, b, b_panel_bytes, cols, c, ldc);
+    }
     let nr = width.nr();
     let panels = cols.div_ceil(nr);
     // Each B panel's sign is read once per block of panels, not once per row panel: the check
@@ -101,23 +109,8 @@ pub(super) unsafe fn matmul(
     let mut signed = [false; SIGN_BLOCK];
     for j0 in (0..panels).step_by(SIGN_BLOCK) {
         let j1 = (j0 + SIGN_BLOCK).min(panels);
-        if width != Width::Vnni512 {
-            for j in j0..j1 {
-                signed[j - j0] = has_negative(b.add(j * b_panel_bytes), a.kp * nr);
-            }
-        }
-        if width == Width::Vnni512 {
-            // Two A panels a tile: 16 rows of accumulators for each B load.
-            for p in (m0 / MR..m1.div_ceil(MR)).step_by(2) {
-                let rows = (m1 - p * MR).min(2 * MR);
-                let c_rows = c.add((p * MR - m0) * ldc);
-                let offsets = &a.offsets[p * MR..p * MR + rows];
-                for j in j0..j1 {
-                    let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
-                    tile_vnni512(a.panel(p), offsets, b.add(j * b_panel_bytes), a.kp, cp, ldc, n);
-                }
-            }
-            continue;
+        for j in j0..j1 {
+            signed[j - j0] = has_negative(b.add(j * b_panel_bytes), a.kp * nr);
         }
         for p in m0 / MR..m1.div_ceil(MR) {
             let rows = (m1 - p * MR).min(MR);
@@ -131,7 +124,7 @@ pub(super) unsafe fn matmul(
                     (Width::Avx2, false) => tile_avx2::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
                     (Width::Avx512, true) => tile_avx512::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
                     (Width::Avx512, false) => tile_avx512::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
-                    (Width::Vnni512, _) => unreachable!("the VNNI tiles are above"),
+                    (Width::Vnni512, _) => unreachable!("the VNNI tiles run in matmul_vnni512"),
                 }
             }
         }
@@ -223,16 +216,41 @@ unsafe fn tile_avx512<const SIGNED: bool>(
     }
 }
 
-/// One tile: 2 MR rows (two A panels) x 16 columns, `kp` deep; stores `offsets.len()` rows x
-/// `cols` of it. Each
-/// activation byte b is read as the u8 b + 128 (a sign flip), so one VPDPBUSD per row and block
-/// of 4 k covers every sign; the row's 128 x sum(w) is taken off at the store.
+/// [`matmul`] on AVX-512 VNNI: two A panels (16 rows) a tile, for each B load. No sign check:
+/// the offset covers every sign.
+#[allow(clippy::too_many_arguments)]
+unsafe fn matmul_vnni512(
+    a: &PackedA,
+    m0: usize,
+    m1: usize,
+    b: *const u8,
+    b_panel_bytes: usize,
+    cols: usize,
+    c: *mut i32,
+    ldc: usize,
+) {
+    let nr = Width::Vnni512.nr();
+    for p in (m0 / MR..m1.div_ceil(MR)).step_by(2) {
+        let rows = (m1 - p * MR).min(2 * MR);
+        let c_rows = c.add((p * MR - m0) * ldc);
+        let offsets = &a.offsets[p * MR..p * MR + rows];
+        for j in 0..cols.div_ceil(nr) {
+            let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
+            tile_vnni512(a.panel(p), offsets, b.add(j * b_panel_bytes), a.kp, cp, ldc, n);
+        }
+    }
+}
+
+/// One tile: up to 2 MR rows (two A panels) x 16 columns, `kp` deep; stores `offsets.len()` rows
+/// x `cols` of it. Each activation byte b is read as the u8 b + 128 (a sign flip), so one
+/// VPDPBUSD per row and block of 4 k covers every sign; the row's 128 x sum(w) is taken off at
+/// the store.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 unsafe fn tile_vnni512(a: *const i32, offsets: &[i32], b: *const u8, kp: usize, c: *mut i32, ldc: usize, cols: usize) {
     let flip = _mm512_set1_epi8(-128);
     let mut acc = [_mm512_setzero_si512(); 2 * MR];
-    // The second panel follows the first (MR * kp bytes on); past the last row, zeros are read
-    // only when it exists, so a lone last panel runs its 8 rows alone.
+    // The second panel follows the first in memory (MR * kp bytes on). A last panel without a
+    // second (8 rows or fewer left) runs alone.
     let second = offsets.len() > MR;
     let a2 = a.add(MR * kp / 4);
     for kb in 0..kp / 4 {
