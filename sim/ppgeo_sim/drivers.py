@@ -113,7 +113,10 @@ class DaemonDriver:
         seq = self.seq
         self.seq += 1
         self.bus.publish_state(obs.speed_mps, obs.command)
-        time.sleep(0.003)  # the state reaches the daemon before the frame a tick can take with it
+        # The state must reach the daemon before the frame a tick can take with it. Nothing
+        # acknowledges it, so this is a margin: 3 ms was too short on a loaded 2-core machine (a
+        # lockstep rerun once differed at the step where the car started to move).
+        time.sleep(0.02)
         self.captures[seq] = self.camera.publish(obs.frame_bgr, seq)
         if self.mode == "lockstep":
             timeout = self.step_timeout_s
