@@ -8,6 +8,8 @@ use tract_linalg::element_wise::ElementWise;
 use tract_linalg::Func;
 use tract_onnx::prelude::*;
 
+use super::Activation;
+
 /// Values the exp kernel is given at once: whole vectors from an aligned buffer, so that each
 /// value takes the same path through the kernel wherever it lies in the row.
 const BLOCK: usize = 256;
@@ -21,8 +23,12 @@ pub(super) struct Elu {
 }
 
 impl Elu {
-    pub(super) fn new() -> TractResult<Self> {
-        Ok(Elu { exp: Func::Exp.ew_f32()? })
+    /// The pass a convolution followed by `activation` runs: only ELU needs one.
+    pub(super) fn for_activation(activation: Activation) -> TractResult<Option<Self>> {
+        Ok(match activation {
+            Activation::Elu => Some(Elu { exp: Func::Exp.ew_f32()? }),
+            Activation::Identity | Activation::Relu => None,
+        })
     }
 
     /// ELU (alpha 1) of `len` values at `p`, in place.

@@ -208,7 +208,7 @@ impl ConvKernel {
             Precision::Float(_) if g.pad > 0 => (vec![0.0; cin * hp * wp], vec![]),
             Precision::Float(_) => (vec![], vec![]),
         };
-        let elu = if activation == Activation::Elu { Some(Elu::new()?) } else { None };
+        let elu = Elu::for_activation(activation)?;
         Ok(ConvKernel {
             cin,
             cout,
@@ -327,25 +327,26 @@ impl ConvKernel {
                         maddubs::matmul(*width, a, m0, m1, b_base as *const u8, self.b_panel_bytes, n1 - n0, c, n);
                     }
                 }
-                if int8 {
+                // One pass per row of the block: int8's requantisation, then ELU, each row in cache.
+                if int8 || self.elu.is_some() {
                     let base = out.as_ptr_unchecked::<f32>() as *mut f32;
                     let bias = self.bias.as_slice_unchecked::<f32>();
                     for m in m0..m1 {
-                        dequantize_row(
-                            self.choice.simd,
-                            base.add(m * n + n0),
-                            n1 - n0,
-                            self.dequant[m],
-                            bias[m],
-                            residual.map(|r| r.as_ptr().add(m * n + n0)),
-                            self.activation == Activation::Relu,
-                        );
-                    }
-                }
-                if let Some(elu) = &self.elu {
-                    let base = out.as_ptr_unchecked::<f32>() as *mut f32;
-                    for m in m0..m1 {
-                        elu.run(base.add(m * n + n0), n1 - n0)?;
+                        let row = base.add(m * n + n0);
+                        if int8 {
+                            dequantize_row(
+                                self.choice.simd,
+                                row,
+                                n1 - n0,
+                                self.dequant[m],
+                                bias[m],
+                                residual.map(|r| r.as_ptr().add(m * n + n0)),
+                                self.activation == Activation::Relu,
+                            );
+                        }
+                        if let Some(elu) = &self.elu {
+                            elu.run(row, n1 - n0)?;
+                        }
                     }
                 }
             }

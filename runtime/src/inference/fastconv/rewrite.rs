@@ -92,14 +92,16 @@ fn lower(
     };
     // int8: a residual add right after the conv (a ResNet block's skip connection) is fused into
     // the requantisation, which writes the output anyway: one pass over it less.
+    // A following ReLU or ELU is fused when nothing else reads the conv (after the residual add,
+    // where that is fused).
     let mut inputs = vec![input];
-    if matches!(precision, Precision::Int8 { .. }) && activation_after(model, last)?.is_none() {
+    let mut activation = activation_after(model, last)?;
+    if matches!(precision, Precision::Int8 { .. }) && activation.is_none() {
         if let Some((add, skip)) = residual_after(model, last, &geometry.out_shape(cout))? {
             (last, inputs) = (add, vec![input, skip]);
+            activation = activation_after(model, last)?;
         }
     }
-    // A following ReLU or ELU is fused when nothing else reads the conv.
-    let activation = activation_after(model, last)?;
     let choice = table::choose(precision.path())
         .ok_or_else(|| TractError::msg(format!("no {} kernel on this CPU", precision.path().name())))?;
     let w = weights.try_as_plain_ram()?.as_slice::<f32>()?;
@@ -371,20 +373,14 @@ fn elu_after(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
     if readers.len() != 3 || model.output_outlets()?.contains(&x) || iff.inputs.len() != 3 || iff.inputs[1] != x {
         return Ok(None);
     }
-    let binary = |outlet: OutletId| -> TractResult<Option<&TypedNode>> {
-        let node = model.node(outlet.node);
-        let alone = sole_reader(model, outlet)?.is_some() && node.inputs.len() == 2;
-        Ok((alone && node.op_is::<TypedBinOp>()).then_some(node))
-    };
-    let is = |node: &TypedNode, op: fn(&dyn BinMiniOp) -> bool| node.op_as::<TypedBinOp>().is_some_and(|b| op(&*b.0));
     // The condition: 0 < x.
-    let Some(test) = binary(iff.inputs[0])? else { return Ok(None) };
-    if !is(test, |b| b.is::<CompLT>()) || test.inputs[1] != x || !is_scalar(model, test.inputs[0], 0.0)? {
+    let Some(test) = binary_at::<CompLT>(model, iff.inputs[0])? else { return Ok(None) };
+    if test.inputs[1] != x || !is_scalar(model, test.inputs[0], 0.0)? {
         return Ok(None);
     }
     // The other branch: Exp(x) - 1.
-    let Some(minus_one) = binary(iff.inputs[2])? else { return Ok(None) };
-    if !is(minus_one, |b| b.is::<Sub>()) || !is_scalar(model, minus_one.inputs[1], 1.0)? {
+    let Some(minus_one) = binary_at::<Sub>(model, iff.inputs[2])? else { return Ok(None) };
+    if !is_scalar(model, minus_one.inputs[1], 1.0)? {
         return Ok(None);
     }
     let exp = model.node(minus_one.inputs[0].node);
@@ -406,6 +402,13 @@ fn binary_after<B: BinMiniOp>(model: &TypedModel, id: usize) -> TractResult<Opti
     let next = model.node(reader.node);
     let ok = next.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<B>()) && next.inputs.len() == 2;
     Ok(ok.then(|| (next.id, next.inputs[1 - reader.slot])))
+}
+
+/// The two-input binary op `B` whose output is `outlet`, if nothing but its one reader reads it.
+fn binary_at<B: BinMiniOp>(model: &TypedModel, outlet: OutletId) -> TractResult<Option<&TypedNode>> {
+    let node = model.node(outlet.node);
+    let ok = node.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<B>()) && node.inputs.len() == 2;
+    Ok((ok && sole_reader(model, outlet)?.is_some()).then_some(node))
 }
 
 /// The one input that reads `outlet`, if nothing else does (no other node, nor the model's

@@ -190,7 +190,7 @@ impl Winograd {
                 }))
             })
             .collect::<TractResult<Vec<_>>>()?;
-        let elu = if activation == Activation::Elu { Some(Elu::new()?) } else { None };
+        let elu = Elu::for_activation(activation)?;
         Ok(Winograd {
             cin,
             cout,
