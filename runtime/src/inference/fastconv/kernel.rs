@@ -6,6 +6,7 @@ use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
 use super::activation::Elu;
+use super::direct::Direct;
 #[cfg(target_arch = "x86_64")]
 use super::maddubs;
 use super::packing::{
@@ -141,6 +142,8 @@ pub struct ConvKernel {
     team: Option<Arc<Team>>,
     pub(super) choice: KernelChoice,
     matmul: Matmul,
+    /// int8 stride-1 on a kernel that reads the quantised input itself: its layout.
+    pub(super) direct: Option<Direct>,
     b_panel_bytes: usize,
     bias: Tensor,
     zero: Tensor,
@@ -175,6 +178,8 @@ impl ConvKernel {
             }
             Precision::Float(_) => (tensor1(w).into_shape(&[cout, k])?, vec![]),
         };
+        let direct = (choice.direct && Direct::pays(&g) && matches!(precision, Precision::Int8 { .. }))
+            .then(|| Direct::new(cin, &g));
         let (matmul, b_panel_bytes) = match choice.engine {
             Engine::Tract => {
                 let mmm = table::kernel(choice.name).context("kernel table names a kernel tract-linalg lacks")?;
@@ -190,23 +195,34 @@ impl ConvKernel {
             #[cfg(target_arch = "x86_64")]
             Engine::Maddubs(width) => {
                 ensure!(matches!(precision, Precision::Int8 { .. }), "the maddubs kernel is int8 only");
+                let q = weights.try_as_plain_ram()?.as_slice::<i8>()?;
+                // The direct path's K: every channel group's 4 channels at each kernel position.
+                let reordered;
+                let (q, k) = match &direct {
+                    Some(d) => {
+                        reordered = d.weights(q, cout, &g);
+                        (&reordered[..], d.k())
+                    }
+                    None => (q, k),
+                };
                 ensure!(
                     width != maddubs::Width::Vnni512 || k <= maddubs::VNNI_MAX_K,
                     "a convolution with K = {k} (over {}) overflows the int8 VNNI kernel's sums",
                     maddubs::VNNI_MAX_K
                 );
-                let kp = padded_k(&choice, k);
-                let a = maddubs::PackedA::new(weights.try_as_plain_ram()?.as_slice::<i8>()?, cout, k, kp);
+                let kp = if direct.is_some() { k } else { padded_k(&choice, k) };
+                let a = maddubs::PackedA::new(q, cout, k, kp);
                 (Matmul::Maddubs { width, a }, b_panel_bytes(&choice, width.nr(), None, k)?)
             }
         };
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
         let k_offsets = k_offsets(cin, &g);
         // The padded input of the float paths, or the padded and quantised one of int8.
-        let (padded, quantized) = match precision {
-            Precision::Int8 { .. } => (vec![], vec![0; cin * hp * wp + QUANTIZED_SLACK]),
-            Precision::Float(_) if g.pad > 0 => (vec![0.0; cin * hp * wp], vec![]),
-            Precision::Float(_) => (vec![], vec![]),
+        let (padded, quantized) = match (precision, &direct) {
+            (Precision::Int8 { .. }, Some(d)) => (vec![], d.buffer()),
+            (Precision::Int8 { .. }, None) => (vec![], vec![0; cin * hp * wp + QUANTIZED_SLACK]),
+            (Precision::Float(_), _) if g.pad > 0 => (vec![0.0; cin * hp * wp], vec![]),
+            (Precision::Float(_), _) => (vec![], vec![]),
         };
         let elu = Elu::for_activation(activation)?;
         Ok(ConvKernel {
@@ -220,6 +236,7 @@ impl ConvKernel {
             team,
             choice,
             matmul,
+            direct,
             b_panel_bytes,
             bias: tensor1(bias),
             zero: tensor0(0f32),
@@ -250,6 +267,9 @@ impl ConvKernel {
         }
         let mut guard = self.work.lock().unwrap_or_else(|p| p.into_inner());
         let Workspace { packed_b, padded, quantized, k_offsets } = &mut *guard;
+        if let Some(direct) = &self.direct {
+            return self.run_direct(direct, input, residual, quantized);
+        }
         let wp = g.w + 2 * g.pad;
         let int8 = matches!(self.precision, Precision::Int8 { .. });
         let src: &[f32] = match self.precision {
@@ -328,27 +348,7 @@ impl ConvKernel {
                     }
                 }
                 // One pass per row of the block: int8's requantisation, then ELU, each row in cache.
-                if int8 || self.elu.is_some() {
-                    let base = out.as_ptr_unchecked::<f32>() as *mut f32;
-                    let bias = self.bias.as_slice_unchecked::<f32>();
-                    for m in m0..m1 {
-                        let row = base.add(m * n + n0);
-                        if int8 {
-                            dequantize_row(
-                                self.choice.simd,
-                                row,
-                                n1 - n0,
-                                self.dequant[m],
-                                bias[m],
-                                residual.map(|r| r.as_ptr().add(m * n + n0)),
-                                self.activation == Activation::Relu,
-                            );
-                        }
-                        if let Some(elu) = &self.elu {
-                            elu.run(row, n1 - n0)?;
-                        }
-                    }
-                }
+                self.finish_rows(out.as_ptr_unchecked::<f32>() as *mut f32, n, (m0, m1), (n0, n1), residual)?;
             }
             Ok(())
         };
@@ -393,5 +393,107 @@ impl ConvKernel {
         };
         run_parts(self.team.as_deref(), t, &work)?;
         out.into_shape(&g.out_shape(self.cout))
+    }
+
+    /// [`run`](Self::run) on the direct path: the input quantised into its interleaved layout,
+    /// then each part's output rows (or, with few rows, its output channels) multiplied from it
+    /// in chunks whose i32 block stays in cache for the requantisation.
+    fn run_direct(
+        &self,
+        direct: &Direct,
+        input: &[f32],
+        residual: Option<&[f32]>,
+        quantized: &mut [u8],
+    ) -> TractResult<Tensor> {
+        let g = self.g;
+        let Precision::Int8 { act_scale } = self.precision else { bail!("the direct path is int8 only") };
+        direct.quantize(input, quantized, &g, 1.0 / act_scale);
+        let (ho, wo) = g.out_hw();
+        let (n, pitch) = (ho * wo, direct.pitch);
+        let out = unsafe { Tensor::uninitialized::<f32>(&[self.cout, n])? };
+        let out_base = unsafe { out.as_ptr_unchecked::<f32>() as usize };
+        let x = quantized.as_ptr() as usize;
+        // Work is split by output rows; with fewer than 4 a part (ResNet's last stage), by
+        // blocks of 16 output channels instead.
+        let blocks = self.cout.div_ceil(16);
+        let parts = self.team.as_ref().map_or(1, |t| t.size());
+        let t = parts.min(ho.max(blocks)).max(1);
+        let split_m = t > 1 && ho < 4 * t && blocks >= 2 * t;
+        let chunk_rows = (CHUNK_BYTES / (4 * self.cout * wo)).max(1);
+        let work = |ti: usize| -> TractResult<()> {
+            let (m0, m1, y0, y1) = if split_m {
+                (16 * (blocks * ti / t), (16 * (blocks * (ti + 1) / t)).min(self.cout), 0, ho)
+            } else {
+                (0, self.cout, ho * ti / t, ho * (ti + 1) / t)
+            };
+            let mut ya = y0;
+            while ya < y1 {
+                let yb = (ya + chunk_rows).min(y1);
+                // SAFETY: the quantised input holds the slack the tiles read past its end, and
+                // each part writes its own rows or channels of `out` only.
+                unsafe {
+                    #[cfg(target_arch = "x86_64")]
+                    match &self.matmul {
+                        Matmul::Maddubs { width: maddubs::Width::Vnni512, a } => maddubs::matmul_direct(
+                            a,
+                            m0,
+                            m1,
+                            x as *const u8,
+                            &direct.k_offsets,
+                            (ya * pitch, (yb - 1) * pitch + wo),
+                            (pitch, wo),
+                            (out_base as *mut i32).add(m0 * n),
+                            n,
+                        ),
+                        _ => bail!("the direct path runs on the VNNI kernel only"),
+                    }
+                    #[cfg(not(target_arch = "x86_64"))]
+                    bail!("no direct kernel on this architecture ({x:x})");
+                    self.finish_rows(out_base as *mut f32, n, (m0, m1), (ya * wo, yb * wo), residual)?;
+                }
+                ya = yb;
+            }
+            Ok(())
+        };
+        run_parts(self.team.as_deref(), t, &work)?;
+        out.into_shape(&g.out_shape(self.cout))
+    }
+
+    /// Rows [m0, m1), columns [n0, n1) of the output at `out` (row stride `n`), just written by
+    /// the kernel: int8's requantisation (with the residual, if fused), then ELU, a row at a time.
+    ///
+    /// # Safety
+    /// `out` has those rows and columns, written by this thread, and `residual` the same shape.
+    unsafe fn finish_rows(
+        &self,
+        out: *mut f32,
+        n: usize,
+        (m0, m1): (usize, usize),
+        (n0, n1): (usize, usize),
+        residual: Option<&[f32]>,
+    ) -> TractResult<()> {
+        let int8 = matches!(self.precision, Precision::Int8 { .. });
+        if !int8 && self.elu.is_none() {
+            return Ok(());
+        }
+        let bias = self.bias.as_slice_unchecked::<f32>();
+        for m in m0..m1 {
+            let row = out.add(m * n + n0);
+            if int8 {
+                dequantize_row(
+                    self.choice.simd,
+                    row,
+                    n1 - n0,
+                    self.dequant[m],
+                    bias[m],
+                    residual.map(|r| r.as_ptr().add(m * n + n0)),
+                    self.activation == Activation::Relu,
+                );
+            }
+            if let Some(elu) = &self.elu {
+                elu.run(row, n1 - n0)?;
+            }
+        }
+        Ok(())
     }
 }

@@ -235,18 +235,104 @@ unsafe fn matmul_vnni512(
         let c_rows = c.add((p * MR - m0) * ldc);
         let offsets = &a.offsets[p * MR..p * MR + rows];
         for j in 0..cols.div_ceil(nr) {
-            let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
-            tile_vnni512(a.panel(p), offsets, b.add(j * b_panel_bytes), a.kp, cp, ldc, n);
+            let n = (cols - j * nr).min(nr);
+            let store = [Segment { mask: lanes16(0, n), shift: 0 }];
+            tile_vnni512::<false>(
+                a.panel(p),
+                offsets,
+                b.add(j * b_panel_bytes),
+                &[],
+                a.kp,
+                c_rows.add(j * nr),
+                ldc,
+                &store,
+            );
         }
     }
 }
 
+/// The direct path's product (`direct`): rows [m0, m1) (m0 a multiple of MR) of A times the
+/// interleaved input `x`, for output pixels [q0, q1) numbered over the input's row pitch `wp`
+/// (pixel q at x + 4 q, block kb of 4 k at `k_offsets[kb]` from it; each byte already offset by
+/// 128). Stores the i32 sums of the pixels with q % wp < wo into `c` ([cout, ho * wo], row
+/// stride `ldc`, row 0 at `c`), the others not at all.
+///
+/// # Safety
+/// `x` holds every byte the offsets reach from pixels [q0, q0 + 16 ceil((q1 - q0) / 16)), `c` has
+/// the rows and pixels written, and the CPU has AVX-512 F/BW and VNNI.
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn matmul_direct(
+    a: &PackedA,
+    m0: usize,
+    m1: usize,
+    x: *const u8,
+    k_offsets: &[u32],
+    (q0, q1): (usize, usize),
+    (wp, wo): (usize, usize),
+    c: *mut i32,
+    ldc: usize,
+) {
+    debug_assert!(m0.is_multiple_of(MR) && 4 * k_offsets.len() == a.kp);
+    let mut store = [Segment { mask: 0, shift: 0 }; 17];
+    for p in (m0 / MR..m1.div_ceil(MR)).step_by(2) {
+        let rows = (m1 - p * MR).min(2 * MR);
+        let c_rows = c.add((p * MR - m0) * ldc);
+        let offsets = &a.offsets[p * MR..p * MR + rows];
+        for q in (q0..q1).step_by(16) {
+            // The tile's pixels by output row: row y's stored ones go to y * wo + x = q - y (wp - wo).
+            let end = (q + 16).min(q1);
+            let mut segments = 0;
+            for y in q / wp..=(end - 1) / wp {
+                let (lo, hi) = (q.max(y * wp), end.min(y * wp + wo));
+                if lo < hi {
+                    store[segments] = Segment { mask: lanes16(lo - q, hi - q), shift: -((y * (wp - wo)) as isize) };
+                    segments += 1;
+                }
+            }
+            tile_vnni512::<true>(
+                a.panel(p),
+                offsets,
+                x.add(4 * q),
+                k_offsets,
+                a.kp,
+                c_rows.add(q),
+                ldc,
+                &store[..segments],
+            );
+        }
+    }
+}
+
+/// Lanes [lo, hi) of a 16-lane mask.
+fn lanes16(lo: usize, hi: usize) -> u16 {
+    (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as u16
+}
+
+/// Part of a tile's row stored at one place: the lanes of `mask`, `shift` i32 from the tile's
+/// column 0.
+#[derive(Clone, Copy)]
+struct Segment {
+    mask: u16,
+    shift: isize,
+}
+
 /// One tile: up to 2 MR rows (two A panels) x 16 columns, `kp` deep; stores `offsets.len()` rows
-/// x `cols` of it. Each activation byte b is read as the u8 b + 128 (a sign flip), so one
-/// VPDPBUSD per row and block of 4 k covers every sign; the row's 128 x sum(w) is taken off at
-/// the store.
+/// of it, each row's lanes as `store` says. Each activation byte b is read as the u8 b + 128, so
+/// one VPDPBUSD per row and block of 4 k covers every sign; the row's 128 x sum(w) is taken off
+/// at the store. B: a packed panel (block kb at b + 64 kb, flipped here), or, `DIRECT`, the
+/// interleaved input (block kb at b + k_offsets[kb], flipped already).
+#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-unsafe fn tile_vnni512(a: *const i32, offsets: &[i32], b: *const u8, kp: usize, c: *mut i32, ldc: usize, cols: usize) {
+unsafe fn tile_vnni512<const DIRECT: bool>(
+    a: *const i32,
+    offsets: &[i32],
+    b: *const u8,
+    k_offsets: &[u32],
+    kp: usize,
+    c: *mut i32,
+    ldc: usize,
+    store: &[Segment],
+) {
     let flip = _mm512_set1_epi8(-128);
     let mut acc = [_mm512_setzero_si512(); 2 * MR];
     // The second panel follows the first in memory (MR * kp bytes on). A last panel without a
@@ -254,7 +340,11 @@ unsafe fn tile_vnni512(a: *const i32, offsets: &[i32], b: *const u8, kp: usize, 
     let second = offsets.len() > MR;
     let a2 = a.add(MR * kp / 4);
     for kb in 0..kp / 4 {
-        let ub = _mm512_xor_si512(_mm512_loadu_si512(b.add(kb * 64) as *const _), flip);
+        let ub = if DIRECT {
+            _mm512_loadu_si512(b.add(*k_offsets.get_unchecked(kb) as usize) as *const _)
+        } else {
+            _mm512_xor_si512(_mm512_loadu_si512(b.add(kb * 64) as *const _), flip)
+        };
         let ak = a.add(kb * MR);
         for r in 0..MR {
             acc[r] = _mm512_dpbusd_epi32(acc[r], ub, _mm512_set1_epi32(*ak.add(r)));
@@ -266,10 +356,11 @@ unsafe fn tile_vnni512(a: *const i32, offsets: &[i32], b: *const u8, kp: usize, 
             }
         }
     }
-    let mask = if cols >= 16 { 0xFFFF } else { ((1u32 << cols) - 1) as u16 };
     for (r, (acc, &offset)) in acc.iter().zip(offsets).enumerate() {
         let v = _mm512_sub_epi32(*acc, _mm512_set1_epi32(offset));
-        _mm512_mask_storeu_epi32(c.add(r * ldc), mask, v);
+        for s in store {
+            _mm512_mask_storeu_epi32(c.wrapping_offset((r * ldc) as isize + s.shift), s.mask, v);
+        }
     }
 }
 

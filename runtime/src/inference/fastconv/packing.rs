@@ -312,6 +312,7 @@ mod tests {
             simd: Simd::Avx2,
             k_tile: 1,
             winograd: false,
+            direct: false,
         };
         let mut seed = 3u32;
         for (cin, h, w, kh, stride, pad) in [

@@ -58,15 +58,21 @@ pub(super) struct KernelChoice {
     /// fp32: 3x3 stride-1 convolutions run as Winograd F(2x2, 3x3) on this kernel (`winograd`):
     /// where the kernel already runs near the core's sgemm rate and only fewer multiplies pay.
     pub winograd: bool,
+    /// int8: stride-1 convolutions read the quantised input itself, no im2col (`direct`).
+    pub direct: bool,
 }
 
 const fn entry(name: &'static str, packing: usize, b: BLayout, simd: Simd, k_tile: usize) -> KernelChoice {
-    KernelChoice { name, engine: Engine::Tract, packing, b, simd, k_tile, winograd: false }
+    KernelChoice { name, engine: Engine::Tract, packing, b, simd, k_tile, winograd: false, direct: false }
 }
 
 impl KernelChoice {
     const fn with_winograd(self) -> Self {
         KernelChoice { winograd: true, ..self }
+    }
+
+    const fn with_direct(self) -> Self {
+        KernelChoice { direct: true, ..self }
     }
 }
 
@@ -81,6 +87,7 @@ const fn maddubs(name: &'static str, width: Width, simd: Simd) -> KernelChoice {
         simd,
         k_tile: 1,
         winograd: false,
+        direct: false,
     }
 }
 
@@ -103,7 +110,8 @@ fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
             (isa::amx_int8, entry("avx512amx_mmm_i32_16x16", 1, I8K4, Avx512, 64)),
             // Ours: one VPDPBUSD per row and 4 k, the activations' sign folded into the offsets
             // (`maddubs`); tract's 16x16 also sums each column for its offset and adds per row.
-            (dual_fma, maddubs("ppgeo_vnni_i32_16x16", Width::Vnni512, Avx512)),
+            // Stride-1 convolutions without im2col (`direct`).
+            (dual_fma, maddubs("ppgeo_vnni_i32_16x16", Width::Vnni512, Avx512).with_direct()),
             (isa::avx512_vnni, entry("avx512vnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
             (isa::avx_vnni, entry("avxvnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
             // No 8-bit dot product: ours, on VPMADDUBSW (tract's AVX2 int8 kernel widens to 16
@@ -233,7 +241,11 @@ mod tests {
         for reflect in [false, true] {
             let g = geometry(reflect);
             let (x, w, b) = case(cin, cout, &g, 3, 2.0);
-            let int8 = all_runnable(ConvPath::Int8);
+            // A kernel that reads stride-1 inputs directly runs on im2col panels too.
+            let int8: Vec<_> = all_runnable(ConvPath::Int8)
+                .into_iter()
+                .flat_map(|k| if k.direct { vec![k, KernelChoice { direct: false, ..k }] } else { vec![k] })
+                .collect();
             if int8.is_empty() {
                 eprintln!("SKIPPED: no int8 kernel on this CPU");
             }
@@ -243,7 +255,7 @@ mod tests {
                     ConvKernel::new(k, &w, &b, cin, cout, g, Relu, Precision::Int8 { act_scale: 2.0 / 127.0 }, None)
                         .unwrap();
                 let got = f32s(&conv.run(&x, None).unwrap()).to_vec();
-                eprintln!("int8 kernel {} ran", k.name);
+                eprintln!("int8 kernel {}{} ran", k.name, if k.direct { " (direct)" } else { "" });
                 match &first {
                     None => first = Some((k.name, got)),
                     Some((name, want)) => {

@@ -1,0 +1,281 @@
+//! int8 stride-1 convolutions read straight from the quantised input (an implicit matrix
+//! product): no im2col.
+//!
+//! Why: im2col copies each input byte kh*kw times into B panels (9x the input on a 3x3
+//! convolution), and on a CPU with an 8-bit dot product that copy was a seventh of the int8
+//! encoder's time, the tiles most of the rest. Here the tiles read the input itself.
+//!
+//! Layout: the quantised input is stored as `groups` = ceil(cin / 4) planes of padded rows, `pitch`
+//! pixels apart, each pixel four channels' bytes side by side, each offset by 128 (VPDPBUSD's
+//! unsigned operand, as the packed VNNI tile reads it; a padded or missing channel is 128, a
+//! zero). K is ordered (group, ky, kx, channel of the group), the weights reordered to match at
+//! load (a missing channel's weight is zero). Then the block of 4 k at (group, ky, kx) for output
+//! pixel q = y * pitch + x is the 4 bytes of pixel q + ky * pitch + kx of the group's plane: 16
+//! consecutive output pixels are one 64-byte load at a fixed offset per block of 4 k. Output
+//! pixels are numbered over the pitch, so a tile runs on across the end of a row; the pitch - wo
+//! columns past each row's end are computed and not stored. With zero padding a row's right
+//! border is the next row's left one (pitch w + pad, one wasted column per row on a 3x3
+//! convolution, not two); a reflected border differs on each side, and a kernel narrower than
+//! the padding's two sides has outputs past w + pad (pitch w + 2 pad for both).
+
+use super::Geometry;
+
+/// Bytes the kernel may read past the last group's plane: a tile's 16 pixels start at most 15
+/// before the plane's end.
+const SLACK: usize = 64;
+
+/// One stride-1 convolution's view of its quantised input.
+pub(super) struct Direct {
+    /// ceil(cin / 4): the input's channel groups.
+    groups: usize,
+    cin: usize,
+    /// Pixels from one row to the next.
+    pub(super) pitch: usize,
+    /// Bytes of a group's plane: hp rows, then the last row's right border.
+    plane: usize,
+    /// Per block of 4 k, the byte offset of its first pixel from output pixel 0's.
+    pub(super) k_offsets: Vec<u32>,
+}
+
+impl Direct {
+    /// Whether a convolution of this geometry reads its input directly: stride 1, and the
+    /// columns past each row's end (plus the last tile's padding) cost fewer 16-pixel tiles than
+    /// im2col would save. On Zen 5 the packing is about 5 % of a convolution's time: ResNet's
+    /// first and last stages pay (3 % and 0 % more tiles), the second and third do not (4 %, 8 %).
+    pub(super) fn pays(g: &Geometry) -> bool {
+        let (ho, wo) = g.out_hw();
+        let direct = ((ho - 1) * Self::pitch(g) + wo).div_ceil(16);
+        g.stride == 1 && 100 * direct <= 103 * (ho * wo).div_ceil(16)
+    }
+
+    /// Pixels from one padded row to the next. A shared border needs every output column inside
+    /// the pitch: wo <= w + pad.
+    fn pitch(g: &Geometry) -> usize {
+        if g.reflect || g.kw <= g.pad {
+            g.w + 2 * g.pad
+        } else {
+            g.w + g.pad
+        }
+    }
+
+    pub(super) fn new(cin: usize, g: &Geometry) -> Self {
+        debug_assert_eq!(g.stride, 1);
+        let (hp, pitch) = (g.h + 2 * g.pad, Self::pitch(g));
+        let groups = cin.div_ceil(4);
+        let plane = 4 * (hp * pitch + g.pad);
+        let mut k_offsets = Vec::with_capacity(groups * g.kh * g.kw);
+        for group in 0..groups {
+            for ky in 0..g.kh {
+                for kx in 0..g.kw {
+                    k_offsets.push((group * plane + 4 * (ky * pitch + kx)) as u32);
+                }
+            }
+        }
+        Direct { groups, cin, pitch, plane, k_offsets }
+    }
+
+    /// K as the kernel sees it: every group's 4 channels at each kernel position.
+    pub(super) fn k(&self) -> usize {
+        4 * self.k_offsets.len()
+    }
+
+    /// `q` ([cout, cin, kh, kw] int8, K in im2col order) in this K order, missing channels zero.
+    pub(super) fn weights(&self, q: &[i8], cout: usize, g: &Geometry) -> Vec<i8> {
+        let taps = g.kh * g.kw;
+        let k = self.cin * taps;
+        debug_assert_eq!(q.len(), cout * k);
+        let mut out = vec![0i8; cout * self.k()];
+        for (row, dst) in q.chunks_exact(k).zip(out.chunks_exact_mut(self.k())) {
+            for c in 0..self.cin {
+                for t in 0..taps {
+                    dst[((c / 4) * taps + t) * 4 + c % 4] = row[c * taps + t];
+                }
+            }
+        }
+        out
+    }
+
+    /// The quantised input's buffer, every byte a zero activation (128): the zero padding, which
+    /// [`quantize`](Self::quantize) never writes.
+    pub(super) fn buffer(&self) -> Vec<u8> {
+        vec![128; self.groups * self.plane + SLACK]
+    }
+
+    /// `input` ([cin, h, w] f32) padded, quantised (round_half_even(x * inv_scale) clamped to
+    /// [-127, 127], as the packed path) and interleaved into `dst` (from [`buffer`](Self::buffer)).
+    /// A reflected border is rewritten from the interior, a zero one is never touched.
+    pub(super) fn quantize(&self, input: &[f32], dst: &mut [u8], g: &Geometry, inv_scale: f32) {
+        let (w, p, pitch) = (g.w, g.pad, self.pitch);
+        assert!(dst.len() >= self.groups * self.plane, "quantised input buffer too short");
+        // Four channels' rows, quantised, each padded to whole 16-byte blocks.
+        let stride = w.next_multiple_of(16);
+        let mut rows = vec![0u8; 4 * stride];
+        for (group, plane) in dst.chunks_exact_mut(self.plane).enumerate().take(self.groups) {
+            for y in 0..g.h {
+                for (i, row) in rows.chunks_exact_mut(stride).enumerate() {
+                    let c = 4 * group + i;
+                    if c < self.cin {
+                        quantize_row(&input[(c * g.h + y) * w..][..w], inv_scale, &mut row[..w]);
+                    } else {
+                        // An int8 zero: 128 once interleaved.
+                        row[..w].fill(0);
+                    }
+                }
+                // The row from its left border on (the right one is the next row's left one, or
+                // its own where reflected).
+                let line = &mut plane[4 * (y + p) * pitch..][..4 * (w + 2 * p)];
+                interleave(&rows, stride, w, &mut line[4 * p..4 * (p + w)]);
+                if g.reflect {
+                    for j in 0..p {
+                        line.copy_within(4 * (p + 1 + j)..4 * (p + 2 + j), 4 * (p - 1 - j));
+                        line.copy_within(4 * (p + w - 2 - j)..4 * (p + w - 1 - j), 4 * (p + w + j));
+                    }
+                }
+            }
+            if g.reflect {
+                let row = 4 * pitch;
+                for j in 0..p {
+                    plane.copy_within((p + 1 + j) * row..(p + 2 + j) * row, (p - 1 - j) * row);
+                    plane.copy_within((p + g.h - 2 - j) * row..(p + g.h - 1 - j) * row, (p + g.h + j) * row);
+                }
+            }
+        }
+    }
+}
+
+/// One row quantised to int8 bytes (the packed path's arithmetic: one code for both).
+fn quantize_row(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the direct path runs on the VNNI kernel only, whose CPUs have AVX2 and FMA.
+    unsafe {
+        super::avx2::quantize(src, inv_scale, dst)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no kernels of ours on this architecture: {} {inv_scale} {}", src.len(), dst.len())
+}
+
+/// Four rows of `w` int8 bytes (`stride` apart in `rows`) into `dst` (4 w bytes): pixel x's four
+/// bytes are the rows' x-th, each plus 128.
+fn interleave(rows: &[u8], stride: usize, w: usize, dst: &mut [u8]) {
+    let (r0, r1, r2, r3) = (&rows[..w], &rows[stride..][..w], &rows[2 * stride..][..w], &rows[3 * stride..][..w]);
+    let mut x = 0;
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE2 is part of x86-64; 16 pixels are read from each row and 64 bytes written.
+    unsafe {
+        use std::arch::x86_64::*;
+        let flip = _mm_set1_epi8(-128);
+        while x + 16 <= w {
+            let load = |r: &[u8]| _mm_xor_si128(_mm_loadu_si128(r.as_ptr().add(x) as *const __m128i), flip);
+            let (a, b, c, d) = (load(r0), load(r1), load(r2), load(r3));
+            let (ab0, ab1) = (_mm_unpacklo_epi8(a, b), _mm_unpackhi_epi8(a, b));
+            let (cd0, cd1) = (_mm_unpacklo_epi8(c, d), _mm_unpackhi_epi8(c, d));
+            let out = dst.as_mut_ptr().add(4 * x) as *mut __m128i;
+            _mm_storeu_si128(out, _mm_unpacklo_epi16(ab0, cd0));
+            _mm_storeu_si128(out.add(1), _mm_unpackhi_epi16(ab0, cd0));
+            _mm_storeu_si128(out.add(2), _mm_unpacklo_epi16(ab1, cd1));
+            _mm_storeu_si128(out.add(3), _mm_unpackhi_epi16(ab1, cd1));
+            x += 16;
+        }
+    }
+    for x in x..w {
+        for (i, r) in [r0, r1, r2, r3].into_iter().enumerate() {
+            dst[4 * x + i] = r[x] ^ 0x80;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fastconv::kernel::{ConvKernel, Precision};
+    use crate::fastconv::reference::{f32s, values};
+    use crate::fastconv::table::{self, KernelChoice};
+    use crate::fastconv::{Activation, ConvPath};
+
+    /// The direct path gives im2col's bits on the same kernel: zero and reflected borders, a
+    /// shared border and a full one (a 1x1 kernel under padding 1), a partial channel group,
+    /// one output channel, a fused residual with ReLU, and ELU; at 1 and 2 threads.
+    #[test]
+    fn direct_and_im2col_give_the_same_bits() {
+        let Some(k) = table::all_runnable(ConvPath::Int8).into_iter().find(|k| k.direct) else {
+            eprintln!("SKIPPED: direct int8 convolutions: this CPU has no kernel that reads its input directly");
+            return;
+        };
+        let geometry = |h, w, kh, kw, pad, reflect| Geometry { h, w, kh, kw, stride: 1, pad, batched: true, reflect };
+        let cases = [
+            (geometry(6, 47, 3, 3, 1, false), 7, 21, Activation::Relu, true),
+            (geometry(4, 160, 3, 3, 1, true), 16, 1, Activation::Elu, false),
+            (geometry(5, 33, 1, 1, 1, false), 12, 18, Activation::Identity, false),
+            (geometry(7, 20, 1, 1, 0, false), 64, 32, Activation::Relu, true),
+        ];
+        for (i, &(g, cin, cout, activation, with_residual)) in cases.iter().enumerate() {
+            assert!(Direct::pays(&g), "case {i} should take the direct path");
+            let (ho, wo) = g.out_hw();
+            let seed = 10 * i as u64;
+            let (x, w, b) = (
+                values(cin * g.h * g.w, seed, 2.0),
+                values(cout * cin * g.kh * g.kw, seed + 1, 0.5),
+                values(cout, seed + 2, 0.1),
+            );
+            let residual = with_residual.then(|| values(cout * ho * wo, seed + 3, 1.0));
+            let int8 = Precision::Int8 { act_scale: 2.0 / 127.0 };
+            let run = |choice: KernelChoice, threads: usize| {
+                let team =
+                    (threads > 1).then(|| std::sync::Arc::new(crate::fastconv::team::Team::new(threads).unwrap()));
+                let conv = ConvKernel::new(choice, &w, &b, cin, cout, g, activation, int8, team).unwrap();
+                assert_eq!(conv.direct.is_some(), choice.direct, "case {i}");
+                f32s(&conv.run(&x, residual.as_deref()).unwrap()).to_vec()
+            };
+            let want = run(KernelChoice { direct: false, ..k }, 1);
+            for threads in [1, 2] {
+                let got = run(k, threads);
+                assert!(want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "case {i}, {threads} threads");
+            }
+        }
+    }
+
+    /// Every padded pixel's four bytes are its channels' int8 values plus 128 (zero outside the
+    /// input, a mirror of it where reflected), and each block of 4 k's offset finds the pixel of
+    /// its kernel position: the layout against plain indexing, with a partial group.
+    #[test]
+    fn the_interleaved_input_holds_each_channel_at_its_pixel() {
+        for reflect in [false, true] {
+            let g = Geometry { h: 5, w: 19, kh: 3, kw: 2, stride: 1, pad: 1, batched: true, reflect };
+            let cin = 6;
+            let input: Vec<f32> = (0..cin * g.h * g.w).map(|i| ((i * 37) % 255) as f32 - 127.0).collect();
+            let d = Direct::new(cin, &g);
+            let mut buf = d.buffer();
+            d.quantize(&input, &mut buf, &g, 1.0);
+            let (hp, wp) = (g.h + 2, g.w + 2);
+            let pitch = if reflect { wp } else { g.w + 1 };
+            let source = |i: usize, n: usize| {
+                // The padded coordinate's input index: mirrored, or none in a zero border.
+                let i = i as isize - 1;
+                if (0..n as isize).contains(&i) {
+                    Some(i as usize)
+                } else if reflect {
+                    Some(if i < 0 { (-i) as usize } else { 2 * n - 2 - i as usize })
+                } else {
+                    None
+                }
+            };
+            for c in 0..8 {
+                for y in 0..hp {
+                    // Columns past the pitch are the next row's first ones.
+                    for x in 0..wp {
+                        let want = match (source(y, g.h), source(x, g.w)) {
+                            (Some(sy), Some(sx)) if c < cin => input[(c * g.h + sy) * g.w + sx] as i8,
+                            _ => 0,
+                        };
+                        let got = buf[(c / 4) * d.plane + 4 * (y * pitch + x) + c % 4] as i8;
+                        assert_eq!(got, (want as u8 ^ 0x80) as i8, "channel {c} at ({y}, {x}), reflect {reflect}");
+                    }
+                }
+            }
+            // Block (group 1, ky 2, kx 1): pixel (2, 1) of the second group's plane.
+            assert_eq!(d.k_offsets[(g.kh + 2) * g.kw + 1] as usize, d.plane + 4 * (2 * pitch + 1));
+            assert_eq!(d.plane, 4 * (hp * pitch + 1));
+            assert_eq!(d.k(), 2 * 4 * g.kh * g.kw);
+        }
+    }
+}
