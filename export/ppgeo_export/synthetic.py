@@ -96,9 +96,13 @@ def pose_params(source: int, target: int = TARGET) -> dict:
 
 def ray_cast(k: int, width: int = INPUT_WIDTH, height: int = INPUT_HEIGHT):
     """Points where frame k's pixel rays leave the box: (world points HxWx3, z-depth HxW)."""
+    return ray_cast_from(camera_to_world(k), K, width, height)
+
+
+def ray_cast_from(pose: np.ndarray, intrinsics: np.ndarray, width: int, height: int):
+    """`ray_cast` for any camera inside the box: camera-to-world `pose` (4x4), `intrinsics` (3x3)."""
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
-    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K).T  # camera rays, z = 1
-    pose = camera_to_world(k)
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(intrinsics).T  # camera rays, z = 1
     dirs = rays @ pose[:3, :3].T
     origin = pose[:3, 3]
     with np.errstate(divide="ignore"):

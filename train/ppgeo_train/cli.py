@@ -85,10 +85,15 @@ def parser() -> argparse.ArgumentParser:
     fr.add_argument("--out", required=True, metavar="DIR")
     fr.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame (default 1)")
     fr.add_argument("--limit", type=int, metavar="N", help="at most N frames")
+    dr = sub.add_parser("drives", help="render synthetic drives with known K, poses and depth (stage 1's check)")
+    dr.add_argument("--out", required=True, metavar="DIR")
+    dr.add_argument("--sequences", type=int, default=32, metavar="N", help="drives (default 32)")
+    dr.add_argument("--frames", type=int, default=24, metavar="N", help="frames per drive (default 24)")
+    dr.add_argument("--seed", type=int, default=0, help="trajectories and textures (default 0)")
     ev = sub.add_parser("eval-geometry", help="stage 1's intrinsics, depth and ego-motion against ground truth")
     ev.add_argument("--stage1", metavar="CKPT", help="stage 1's checkpoint (default: untrained networks)")
     ev.add_argument("--data", required=True, metavar="DIR",
-                    help="the synthetic sequence or simulator episodes (with camera.json)")
+                    help="the synthetic sequence, synthetic drives or simulator episodes (with camera.json)")
     ev.add_argument("--size", type=_size, default=(160, 320), metavar="HxW")
     ev.add_argument("--interval", type=int, default=1, metavar="D")
     ev.add_argument("--max-triplets", type=int, default=200, metavar="N", help="evenly spread (default 200)")
@@ -122,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "frames":
             from .data import frames_from_video
             frames_from_video(args.video, args.out, args.every, args.limit, log=_log)
+            return 0
+        if args.command == "drives":
+            from .drives import write_drives
+            write_drives(args.out, args.sequences, args.frames, args.seed, log=_log)
             return 0
         if args.command == "eval-geometry":
             from .geometry import evaluate

@@ -2,6 +2,7 @@
 
 Ground truth comes from
   the synthetic sequence  K, the target's z-depth and both relative poses (sequence.json)
+  synthetic drives        K and every frame's pose (drive.json); each frame's depth ray-cast again
   simulator episodes      the camera's true K (camera.json) and the car's pose per step
                           (steps.jsonl); no depth
 Metrics, per triplet, averaged:
@@ -27,6 +28,7 @@ from ppgeo_export.preprocess import CROP_TOP
 from ppgeo_export.synthetic import load_sequence
 from ppgeo_export.untrained import calibrate_batchnorm
 
+from . import drives
 from .data import Triplets, ego_offset, load_sequences
 from .stage1 import Stage1, load_stage1, upsampled_depth
 
@@ -59,22 +61,28 @@ def _direction_error_deg(ta: np.ndarray, tb: np.ndarray) -> float | None:
 
 
 def ground_truth(root: str):
-    """(K at 320x160, per-sequence function (sequence, t, interval) -> T(0,+1) or None, depth)."""
+    """(K at 320x160, pose_of(sequence, t, interval) -> T(0,+1), depth_of(sequence, t) -> the
+    frame's z-depth at 320x160 or None)."""
     if os.path.isfile(os.path.join(root, "sequence.json")):
         seq = load_sequence(root)
-        return np.array(seq["K"]), (lambda s, t, d: np.array(seq["T"]["2"])), seq["depth_map"]
+        return np.array(seq["K"]), (lambda s, t, d: np.array(seq["T"]["2"])), (lambda s, t: seq["depth_map"])
+    index = drives.load_index(root)
+    if index is not None:
+        poses = index["poses"]
+        return (np.array(index["K"]), (lambda s, t, d: drives.relative_pose(poses[s.name], t, d)),
+                (lambda s, t: drives.depth(poses[s.name][t])))
     cam_path = os.path.join(root, "camera.json")
     if not os.path.isfile(cam_path):
         raise FileNotFoundError(f"{root}: neither sequence.json nor camera.json (the true intrinsics)")
     with open(cam_path) as f:
         cam = json.load(f)["ppgeo_320x180"]
     K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"] - CROP_TOP], [0, 0, 1]])
-    return K, (lambda s, t, d: sim_relative_pose(s.steps[t], s.steps[t + d])), None
+    return K, (lambda s, t, d: sim_relative_pose(s.steps[t], s.steps[t + d])), (lambda s, t: None)
 
 
 @torch.no_grad()
 def evaluate_model(model: Stage1, root: str, size=(160, 320), interval: int = 1, max_triplets: int = 200) -> dict:
-    K_true, pose_of, depth_true = ground_truth(root)
+    K_true, pose_of, depth_of = ground_truth(root)
     seqs = load_sequences(root)
     data = Triplets(seqs, size, interval, augment=False, min_speed_mps=1.0 if seqs[0].steps else 0.0)
     picks = np.linspace(0, len(data) - 1, min(max_triplets, len(data))).round().astype(int)
@@ -89,6 +97,7 @@ def evaluate_model(model: Stage1, root: str, size=(160, 320), interval: int = 1,
         cx, cy = K[0, 2] * per_pixel[0], K[1, 2] * per_pixel[1]
         s, t = data.items[i]
         T_true = pose_of(data.sequences[s], t, interval)
+        depth_true = depth_of(data.sequences[s], t)
         T_pred = T[1][0].double().numpy()
         row = {"fx": fx, "fy": fy, "cx": cx, "cy": cy,
                "rotation_error_deg": _rotation_error_deg(T_pred[:3, :3], T_true[:3, :3]),

@@ -1,0 +1,64 @@
+"""Synthetic drives: their ground truth (K, poses, depth) is the geometry of their frames, and
+the data and evaluation code read it as such."""
+import numpy as np
+import pytest
+import torch
+
+from ppgeo_train import drives, warp
+from ppgeo_train.data import Triplets, load_sequences
+from ppgeo_train.geometry import ground_truth
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    d = tmp_path_factory.mktemp("drives")
+    drives.write_drives(str(d), sequences=2, frames=4, seed=3, log=lambda *_: None)
+    return str(d)
+
+
+def test_true_geometry_warps_each_frame_onto_the_next(folder):
+    """Frame t+1 warped into frame t through t's true depth, the true K and T(t, t+1) matches
+    frame t far better than frame t+1 itself does, and better than through a shifted principal
+    point, no motion, the inverse motion, twice the depth or a 15 % longer focal length: the
+    stored truth is the frames' own geometry, conventions included. (A focal length matters
+    only through the rotation and the sideways motion, so its margin is the smallest: on a pair
+    that barely turns, 0.027 against 0.021.)"""
+    K_true, pose_of, depth_of = ground_truth(folder)
+    seqs = load_sequences(folder)
+    data = Triplets(seqs, augment=False)
+    assert len(seqs) == 2 and len(data) == 2 * 2
+    for i in range(len(data)):
+        s, t = data.items[i]
+        b = data[i]
+        depth = torch.from_numpy(depth_of(seqs[s], t))[None, None]
+        T = torch.from_numpy(pose_of(seqs[s], t, 1)).float()[None]
+
+        def loss(K, T, depth=depth):
+            warped = warp.warp(b["next"][None], depth, torch.from_numpy(K).float()[None], T)
+            # Pixels the warp takes outside the frame are left out (border padding there).
+            return float(warp.reprojection_loss(warped, b["cur"][None])[..., 20:-20, 40:-40].mean())
+
+        identity = float(warp.reprojection_loss(b["next"][None], b["cur"][None]).mean())
+        true = loss(K_true, T)
+        shifted, longer = K_true.copy(), K_true.copy()
+        shifted[:2, 2] += 8
+        longer[:2, :2] *= 1.15
+        assert true < 0.1 * identity, (i, true, identity)
+        for what, wrong in (("principal point", loss(shifted, T)), ("no motion", loss(K_true, torch.eye(4)[None])),
+                            ("inverse motion", loss(K_true, torch.linalg.inv(T))), ("depth", loss(K_true, T, 2 * depth))):
+            assert true < 0.5 * wrong, (i, what, true, wrong)
+        assert true < 0.9 * loss(longer, T), (i, true)
+
+
+def test_drives_move_turn_and_pitch(folder):
+    """What the drives are for: forward motion with rotations about both image axes."""
+    index = drives.load_index(folder)
+    assert np.allclose(index["K"], [[192, 0, 161], [0, 186, 78.5], [0, 0, 1]])
+    for poses in index["poses"].values():
+        for t in range(len(poses) - 1):
+            T = drives.relative_pose(poses, t, 1)
+            forward = -T[2, 3]  # the next camera sees this one's points nearer
+            assert 0.45 < forward < 0.95
+    yaw = [np.arctan2(p[0, 2], p[2, 2]) for ps in index["poses"].values() for p in ps]
+    pitch = [np.arcsin(-p[1, 2]) for ps in index["poses"].values() for p in ps]
+    assert np.ptp(yaw) > 0.02 and np.ptp(pitch) > 0.005
