@@ -6,12 +6,14 @@
 //! encoder's time, the tiles most of the rest. Here the tiles read the input itself.
 //!
 //! Layout: the quantised input is stored as `groups` = ceil(cin / 4) planes of padded rows, `pitch`
-//! pixels apart, each pixel four channels' bytes side by side, each offset by 128 (VPDPBUSD's
-//! unsigned operand, as the packed VNNI tile reads it; a padded or missing channel is 128, a
-//! zero). K is ordered (group, ky, kx, channel of the group), the weights reordered to match at
+//! pixels apart, each pixel four channels' bytes side by side. For VNNI each byte is offset by
+//! 128 (VPDPBUSD's unsigned operand, as the packed VNNI tile reads it; a padded or missing
+//! channel is 128, a zero); for the VPMADDUBSW kernel it is the int8 value itself (its sign
+//! handled as on the packed path, once for the whole input). K is ordered (group, ky, kx, channel of the group), the weights reordered to match at
 //! load (a missing channel's weight is zero). Then the block of 4 k at (group, ky, kx) for output
 //! pixel q = y * pitch + x is the 4 bytes of pixel q + ky * pitch + kx of the group's plane: 16
-//! consecutive output pixels are one 64-byte load at a fixed offset per block of 4 k. Output
+//! (8 on AVX2) consecutive output pixels are one 64-byte (32-byte) load at a fixed offset per
+//! block of 4 k. Output
 //! pixels are numbered over the pitch, so a tile runs on across the end of a row; the pitch - wo
 //! columns past each row's end are computed and not stored. With zero padding a row's right
 //! border is the next row's left one (pitch w + pad, one wasted column per row on a 3x3
@@ -28,6 +30,8 @@ const SLACK: usize = 64;
 pub(super) struct Direct {
     /// ceil(cin / 4): the input's channel groups.
     groups: usize,
+    /// Each byte is the int8 value plus 128 (VNNI's unsigned operand), not the value itself.
+    offset: bool,
     cin: usize,
     /// Pixels from one row to the next.
     pub(super) pitch: usize,
@@ -38,14 +42,15 @@ pub(super) struct Direct {
 }
 
 impl Direct {
-    /// Whether a convolution of this geometry reads its input directly: stride 1, and the
-    /// columns past each row's end (plus the last tile's padding) cost fewer 16-pixel tiles than
-    /// im2col would save. On Zen 5 the packing is about 5 % of a convolution's time: ResNet's
-    /// first and last stages pay (3 % and 0 % more tiles), the second and third do not (4 %, 8 %).
-    pub(super) fn pays(g: &Geometry) -> bool {
+    /// Whether a convolution of this geometry reads its input directly with tiles of `nr`
+    /// pixels: stride 1, and the columns past each row's end (plus the last tile's padding) cost
+    /// fewer tiles than im2col would save. On Zen 5 the packing is about 5 % of a convolution's
+    /// time: with 16-pixel tiles ResNet's first and last stages pay (1.5 % and 0 % more tiles),
+    /// the second and third do not (4 %, 8 %).
+    pub(super) fn pays(g: &Geometry, nr: usize) -> bool {
         let (ho, wo) = g.out_hw();
-        let direct = ((ho - 1) * Self::pitch(g) + wo).div_ceil(16);
-        g.stride == 1 && 100 * direct <= 103 * (ho * wo).div_ceil(16)
+        let direct = ((ho - 1) * Self::pitch(g) + wo).div_ceil(nr);
+        g.stride == 1 && 100 * direct <= 103 * (ho * wo).div_ceil(nr)
     }
 
     /// Pixels from one padded row to the next. A shared border needs every output column inside
@@ -58,7 +63,8 @@ impl Direct {
         }
     }
 
-    pub(super) fn new(cin: usize, g: &Geometry) -> Self {
+    /// `offset`: the kernel reads each byte as the int8 value plus 128 (VNNI).
+    pub(super) fn new(cin: usize, g: &Geometry, offset: bool) -> Self {
         debug_assert_eq!(g.stride, 1);
         let (hp, pitch) = (g.h + 2 * g.pad, Self::pitch(g));
         let groups = cin.div_ceil(4);
@@ -71,7 +77,7 @@ impl Direct {
                 }
             }
         }
-        Direct { groups, cin, pitch, plane, k_offsets }
+        Direct { groups, offset, cin, pitch, plane, k_offsets }
     }
 
     /// K as the kernel sees it: every group's 4 channels at each kernel position.
@@ -95,36 +101,61 @@ impl Direct {
         out
     }
 
-    /// The quantised input's buffer, every byte a zero activation (128): the zero padding, which
+    /// The quantised input's buffer, every byte a zero activation: the zero padding, which
     /// [`quantize`](Self::quantize) never writes.
     pub(super) fn buffer(&self) -> Vec<u8> {
-        vec![128; self.groups * self.plane + SLACK]
+        vec![self.flip(); self.groups * self.plane + SLACK]
     }
 
-    /// `input` ([cin, h, w] f32) padded, quantised (round_half_even(x * inv_scale) clamped to
-    /// [-127, 127], as the packed path) and interleaved into `dst` (from [`buffer`](Self::buffer)).
-    /// A reflected border is rewritten from the interior, a zero one is never touched.
-    pub(super) fn quantize(&self, input: &[f32], dst: &mut [u8], g: &Geometry, inv_scale: f32) {
+    /// What each int8 byte is XORed with in the buffer: 0x80 adds 128.
+    fn flip(&self) -> u8 {
+        if self.offset {
+            0x80
+        } else {
+            0
+        }
+    }
+
+    /// The buffer's bytes that hold planes (without the slack).
+    pub(super) fn planes_len(&self) -> usize {
+        self.groups * self.plane
+    }
+
+    /// Bytes of one channel group's plane in the buffer.
+    pub(super) fn plane_bytes(&self) -> usize {
+        self.plane
+    }
+
+    /// The channel groups [first, first + planes.len() / plane) of `input` ([cin, h, w] f32)
+    /// padded, quantised (round_half_even(x * inv_scale) clamped to [-127, 127], as the packed
+    /// path) and interleaved into `planes`, those groups' part of the buffer from
+    /// [`buffer`](Self::buffer). A reflected border is rewritten from the interior, a zero one is
+    /// never touched. Parts of a team each take their own groups.
+    pub(super) fn quantize(&self, input: &[f32], planes: &mut [u8], first: usize, g: &Geometry, inv_scale: f32) {
         let (w, p, pitch) = (g.w, g.pad, self.pitch);
-        assert!(dst.len() >= self.groups * self.plane, "quantised input buffer too short");
-        // Four channels' rows, quantised, each padded to whole 16-byte blocks.
-        let stride = w.next_multiple_of(16);
-        let mut rows = vec![0u8; 4 * stride];
-        for (group, plane) in dst.chunks_exact_mut(self.plane).enumerate().take(self.groups) {
+        debug_assert!(planes.len().is_multiple_of(self.plane) && first + planes.len() / self.plane <= self.groups);
+        // Four channels' runs of up to SEGMENT pixels, quantised (on the stack: no allocation
+        // per run).
+        let mut rows = [0u8; 4 * SEGMENT];
+        for (i, plane) in planes.chunks_exact_mut(self.plane).enumerate() {
+            let group = first + i;
             for y in 0..g.h {
-                for (i, row) in rows.chunks_exact_mut(stride).enumerate() {
-                    let c = 4 * group + i;
-                    if c < self.cin {
-                        quantize_row(&input[(c * g.h + y) * w..][..w], inv_scale, &mut row[..w]);
-                    } else {
-                        // An int8 zero: 128 once interleaved.
-                        row[..w].fill(0);
-                    }
-                }
                 // The row from its left border on (the right one is the next row's left one, or
                 // its own where reflected).
                 let line = &mut plane[4 * (y + p) * pitch..][..4 * (w + 2 * p)];
-                interleave(&rows, stride, w, &mut line[4 * p..4 * (p + w)]);
+                for x0 in (0..w).step_by(SEGMENT) {
+                    let n = (w - x0).min(SEGMENT);
+                    for (i, row) in rows.chunks_exact_mut(SEGMENT).enumerate() {
+                        let c = 4 * group + i;
+                        if c < self.cin {
+                            quantize_row(&input[(c * g.h + y) * w + x0..][..n], inv_scale, &mut row[..n]);
+                        } else {
+                            // An int8 zero.
+                            row[..n].fill(0);
+                        }
+                    }
+                    interleave(&rows, SEGMENT, n, self.flip(), &mut line[4 * (p + x0)..4 * (p + x0 + n)]);
+                }
                 if g.reflect {
                     for j in 0..p {
                         line.copy_within(4 * (p + 1 + j)..4 * (p + 2 + j), 4 * (p - 1 - j));
@@ -143,6 +174,9 @@ impl Direct {
     }
 }
 
+/// Pixels of an input row quantised at a time (a multiple of 16, the interleave's step).
+const SEGMENT: usize = 256;
+
 /// One row quantised to int8 bytes (the packed path's arithmetic: one code for both).
 fn quantize_row(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
     #[cfg(target_arch = "x86_64")]
@@ -155,15 +189,15 @@ fn quantize_row(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
 }
 
 /// Four rows of `w` int8 bytes (`stride` apart in `rows`) into `dst` (4 w bytes): pixel x's four
-/// bytes are the rows' x-th, each plus 128.
-fn interleave(rows: &[u8], stride: usize, w: usize, dst: &mut [u8]) {
+/// bytes are the rows' x-th, each XORed with `flip`.
+fn interleave(rows: &[u8], stride: usize, w: usize, flip: u8, dst: &mut [u8]) {
     let (r0, r1, r2, r3) = (&rows[..w], &rows[stride..][..w], &rows[2 * stride..][..w], &rows[3 * stride..][..w]);
     let mut x = 0;
     #[cfg(target_arch = "x86_64")]
     // SAFETY: SSE2 is part of x86-64; 16 pixels are read from each row and 64 bytes written.
     unsafe {
         use std::arch::x86_64::*;
-        let flip = _mm_set1_epi8(-128);
+        let flip = _mm_set1_epi8(flip as i8);
         while x + 16 <= w {
             let load = |r: &[u8]| _mm_xor_si128(_mm_loadu_si128(r.as_ptr().add(x) as *const __m128i), flip);
             let (a, b, c, d) = (load(r0), load(r1), load(r2), load(r3));
@@ -179,7 +213,7 @@ fn interleave(rows: &[u8], stride: usize, w: usize, dst: &mut [u8]) {
     }
     for x in x..w {
         for (i, r) in [r0, r1, r2, r3].into_iter().enumerate() {
-            dst[4 * x + i] = r[x] ^ 0x80;
+            dst[4 * x + i] = r[x] ^ flip;
         }
     }
 }
@@ -189,34 +223,44 @@ mod tests {
     use super::*;
     use crate::fastconv::kernel::{ConvKernel, Precision};
     use crate::fastconv::reference::{f32s, values};
-    use crate::fastconv::table::{self, KernelChoice};
+    use crate::fastconv::table::{self, Engine, KernelChoice};
     use crate::fastconv::{Activation, ConvPath};
 
-    /// The direct path gives im2col's bits on the same kernel: zero and reflected borders, a
-    /// shared border and a full one (a 1x1 kernel under padding 1), a partial channel group,
-    /// one output channel, a fused residual with ReLU, and ELU; at 1 and 2 threads.
+    /// The direct path gives im2col's bits on the same kernel, for each kernel that has one:
+    /// zero and reflected borders, a shared border and a full one (a 1x1 kernel under padding 1),
+    /// a partial channel group, one output channel, a fused residual with ReLU, ELU, inputs with
+    /// and without negative values (VPMADDUBSW's two variants); at 1 and 2 threads.
     #[test]
     fn direct_and_im2col_give_the_same_bits() {
-        let Some(k) = table::all_runnable(ConvPath::Int8).into_iter().find(|k| k.direct) else {
+        let kernels: Vec<_> = table::all_runnable(ConvPath::Int8).into_iter().filter(|k| k.direct).collect();
+        if kernels.is_empty() {
             eprintln!("SKIPPED: direct int8 convolutions: this CPU has no kernel that reads its input directly");
-            return;
-        };
+        }
+        for k in kernels {
+            eprintln!("direct int8 on {}", k.name);
+            direct_matches_im2col(k);
+        }
+    }
+
+    fn direct_matches_im2col(k: KernelChoice) {
+        let Engine::Maddubs(width) = k.engine else { unreachable!("only our kernels read their input directly") };
         let geometry = |h, w, kh, kw, pad, reflect| Geometry { h, w, kh, kw, stride: 1, pad, batched: true, reflect };
         let cases = [
             (geometry(6, 47, 3, 3, 1, false), 7, 21, Activation::Relu, true),
-            (geometry(4, 160, 3, 3, 1, true), 16, 1, Activation::Elu, false),
+            (geometry(4, 300, 3, 3, 1, true), 16, 1, Activation::Elu, false),
             (geometry(5, 33, 1, 1, 1, false), 12, 18, Activation::Identity, false),
             (geometry(7, 20, 1, 1, 0, false), 64, 32, Activation::Relu, true),
         ];
         for (i, &(g, cin, cout, activation, with_residual)) in cases.iter().enumerate() {
-            assert!(Direct::pays(&g), "case {i} should take the direct path");
+            assert!(Direct::pays(&g, width.nr()), "case {i} should take the direct path");
             let (ho, wo) = g.out_hw();
             let seed = 10 * i as u64;
-            let (x, w, b) = (
-                values(cin * g.h * g.w, seed, 2.0),
-                values(cout * cin * g.kh * g.kw, seed + 1, 0.5),
-                values(cout, seed + 2, 0.1),
-            );
+            let mut x = values(cin * g.h * g.w, seed, 2.0);
+            if i == 3 {
+                // A ReLU's output: no negative value.
+                x.iter_mut().for_each(|v| *v = v.abs());
+            }
+            let (w, b) = (values(cout * cin * g.kh * g.kw, seed + 1, 0.5), values(cout, seed + 2, 0.1));
             let residual = with_residual.then(|| values(cout * ho * wo, seed + 3, 1.0));
             let int8 = Precision::Int8 { act_scale: 2.0 / 127.0 };
             let run = |choice: KernelChoice, threads: usize| {
@@ -234,18 +278,20 @@ mod tests {
         }
     }
 
-    /// Every padded pixel's four bytes are its channels' int8 values plus 128 (zero outside the
-    /// input, a mirror of it where reflected), and each block of 4 k's offset finds the pixel of
-    /// its kernel position: the layout against plain indexing, with a partial group.
+    /// Every padded pixel's four bytes are its channels' int8 values (plus 128 where offset;
+    /// zero outside the input, a mirror of it where reflected), and each block of 4 k's offset
+    /// finds the pixel of its kernel position: the layout against plain indexing, with a partial
+    /// group.
     #[test]
     fn the_interleaved_input_holds_each_channel_at_its_pixel() {
-        for reflect in [false, true] {
+        for (reflect, offset) in [(false, true), (true, true), (false, false), (true, false)] {
             let g = Geometry { h: 5, w: 19, kh: 3, kw: 2, stride: 1, pad: 1, batched: true, reflect };
             let cin = 6;
             let input: Vec<f32> = (0..cin * g.h * g.w).map(|i| ((i * 37) % 255) as f32 - 127.0).collect();
-            let d = Direct::new(cin, &g);
+            let d = Direct::new(cin, &g, offset);
             let mut buf = d.buffer();
-            d.quantize(&input, &mut buf, &g, 1.0);
+            let groups = buf.len() / d.plane_bytes();
+            d.quantize(&input, &mut buf[..groups * d.plane_bytes()], 0, &g, 1.0);
             let (hp, wp) = (g.h + 2, g.w + 2);
             let pitch = if reflect { wp } else { g.w + 1 };
             let source = |i: usize, n: usize| {
@@ -268,7 +314,8 @@ mod tests {
                             _ => 0,
                         };
                         let got = buf[(c / 4) * d.plane + 4 * (y * pitch + x) + c % 4] as i8;
-                        assert_eq!(got, (want as u8 ^ 0x80) as i8, "channel {c} at ({y}, {x}), reflect {reflect}");
+                        let flip = if offset { 0x80 } else { 0 };
+                        assert_eq!(got, (want as u8 ^ flip) as i8, "channel {c} at ({y}, {x}), reflect {reflect}");
                     }
                 }
             }

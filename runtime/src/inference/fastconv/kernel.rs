@@ -178,8 +178,15 @@ impl ConvKernel {
             }
             Precision::Float(_) => (tensor1(w).into_shape(&[cout, k])?, vec![]),
         };
-        let direct = (choice.direct && Direct::pays(&g) && matches!(precision, Precision::Int8 { .. }))
-            .then(|| Direct::new(cin, &g));
+        let direct = match choice.engine {
+            #[cfg(target_arch = "x86_64")]
+            Engine::Maddubs(width)
+                if choice.direct && Direct::pays(&g, width.nr()) && matches!(precision, Precision::Int8 { .. }) =>
+            {
+                Some(Direct::new(cin, &g, width == maddubs::Width::Vnni512))
+            }
+            _ => None,
+        };
         let (matmul, b_panel_bytes) = match choice.engine {
             Engine::Tract => {
                 let mmm = table::kernel(choice.name).context("kernel table names a kernel tract-linalg lacks")?;
@@ -407,7 +414,23 @@ impl ConvKernel {
     ) -> TractResult<Tensor> {
         let g = self.g;
         let Precision::Int8 { act_scale } = self.precision else { bail!("the direct path is int8 only") };
-        direct.quantize(input, quantized, &g, 1.0 / act_scale);
+        let parts = self.team.as_ref().map_or(1, |t| t.size());
+        // The quantisation, by channel groups over the team (each part its own planes).
+        let plane = direct.plane_bytes();
+        let groups = self.cin.div_ceil(4);
+        let tq = parts.min(groups).max(1);
+        let planes = quantized.as_mut_ptr() as usize;
+        run_parts(self.team.as_deref(), tq, &|ti: usize| -> TractResult<()> {
+            let (g0, g1) = (groups * ti / tq, groups * (ti + 1) / tq);
+            // SAFETY: the parts' group ranges are disjoint, inside the buffer's `groups` planes.
+            let mine = unsafe { std::slice::from_raw_parts_mut((planes + g0 * plane) as *mut u8, (g1 - g0) * plane) };
+            direct.quantize(input, mine, g0, &g, 1.0 / act_scale);
+            Ok(())
+        })?;
+        // VPMADDUBSW's operands need the activations' sign (VNNI's offset bytes do not).
+        #[cfg(target_arch = "x86_64")]
+        let signed = matches!(self.matmul, Matmul::Maddubs { width: maddubs::Width::Avx2, .. })
+            && unsafe { maddubs::any_negative(quantized.as_ptr(), direct.planes_len()) };
         let (ho, wo) = g.out_hw();
         let (n, pitch) = (ho * wo, direct.pitch);
         let out = unsafe { Tensor::uninitialized::<f32>(&[self.cout, n])? };
@@ -416,7 +439,6 @@ impl ConvKernel {
         // Work is split by output rows; with fewer than 4 a part (ResNet's last stage), by
         // blocks of 16 output channels instead.
         let blocks = self.cout.div_ceil(16);
-        let parts = self.team.as_ref().map_or(1, |t| t.size());
         let t = parts.min(ho.max(blocks)).max(1);
         let split_m = t > 1 && ho < 4 * t && blocks >= 2 * t;
         let chunk_rows = (CHUNK_BYTES / (4 * self.cout * wo)).max(1);
@@ -434,18 +456,20 @@ impl ConvKernel {
                 unsafe {
                     #[cfg(target_arch = "x86_64")]
                     match &self.matmul {
-                        Matmul::Maddubs { width: maddubs::Width::Vnni512, a } => maddubs::matmul_direct(
+                        Matmul::Maddubs { width, a } => maddubs::matmul_direct(
+                            *width,
                             a,
                             m0,
                             m1,
                             x as *const u8,
                             &direct.k_offsets,
+                            signed,
                             (ya * pitch, (yb - 1) * pitch + wo),
                             (pitch, wo),
                             (out_base as *mut i32).add(m0 * n),
                             n,
                         ),
-                        _ => bail!("the direct path runs on the VNNI kernel only"),
+                        Matmul::Tract { .. } => bail!("the direct path runs on our kernels only"),
                     }
                     #[cfg(not(target_arch = "x86_64"))]
                     bail!("no direct kernel on this architecture ({x:x})");

@@ -186,6 +186,52 @@ unsafe fn tile_avx2<const SIGNED: bool>(
     }
 }
 
+/// [`tile_avx2`] on the direct path: block kb of B at b + k_offsets[kb] (the interleaved input),
+/// each row of the tile stored as `store` says. A partial row goes through the stack (AVX2's
+/// masked store is microcoded and slow on AMD cores, and a row's end falls inside a tile often
+/// here).
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_avx2_direct<const SIGNED: bool>(
+    a: *const i32,
+    b: *const u8,
+    k_offsets: &[u32],
+    kp: usize,
+    c: *mut i32,
+    ldc: usize,
+    rows: usize,
+    store: &[Segment],
+) {
+    let ones = _mm256_set1_epi16(1);
+    let mut acc = [_mm256_setzero_si256(); MR];
+    for kb in 0..kp / 4 {
+        let bv = _mm256_loadu_si256(b.add(*k_offsets.get_unchecked(kb) as usize) as *const __m256i);
+        let ub = if SIGNED { _mm256_abs_epi8(bv) } else { bv };
+        let ak = a.add(kb * MR);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let av = _mm256_set1_epi32(*ak.add(r));
+            let sv = if SIGNED { _mm256_sign_epi8(av, bv) } else { av };
+            *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(_mm256_maddubs_epi16(ub, sv), ones));
+        }
+    }
+    for (r, acc) in acc.iter().enumerate().take(rows) {
+        for seg in store {
+            let dst = c.wrapping_offset((r * ldc) as isize + seg.shift);
+            if seg.mask == 0xFF {
+                _mm256_storeu_si256(dst as *mut __m256i, *acc);
+            } else {
+                let mut lanes = [0i32; 8];
+                _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, *acc);
+                for (j, &v) in lanes.iter().enumerate() {
+                    if seg.mask & (1 << j) != 0 {
+                        *dst.add(j) = v;
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// One tile: MR rows x 16 columns, `kp` deep; stores `rows` x `cols` of it.
 #[target_feature(enable = "avx512f,avx512bw")]
 unsafe fn tile_avx512<const SIGNED: bool>(
@@ -251,36 +297,41 @@ unsafe fn matmul_vnni512(
     }
 }
 
-/// The direct path's product (`direct`): rows [m0, m1) (m0 a multiple of MR) of A times the
-/// interleaved input `x`, for output pixels [q0, q1) numbered over the input's row pitch `wp`
-/// (pixel q at x + 4 q, block kb of 4 k at `k_offsets[kb]` from it; each byte already offset by
-/// 128). Stores the i32 sums of the pixels with q % wp < wo into `c` ([cout, ho * wo], row
-/// stride `ldc`, row 0 at `c`), the others not at all.
+/// The direct path's product (`direct`) at `width` (VNNI or AVX2): rows [m0, m1) (m0 a multiple
+/// of MR) of A times the interleaved input `x`, for output pixels [q0, q1) numbered over the
+/// input's row pitch `wp` (pixel q at x + 4 q, block kb of 4 k at `k_offsets[kb]` from it; on
+/// VNNI each byte offset by 128, on AVX2 as it is, `signed` saying whether any is negative).
+/// Stores the i32 sums of the pixels with q % wp < wo into `c` ([cout, ho * wo], row stride
+/// `ldc`, row 0 at `c`), the others not at all.
 ///
 /// # Safety
-/// `x` holds every byte the offsets reach from pixels [q0, q0 + 16 ceil((q1 - q0) / 16)), `c` has
-/// the rows and pixels written, and the CPU has AVX-512 F/BW and VNNI.
+/// `x` holds every byte the offsets reach from pixels [q0, q0 + nr ceil((q1 - q0) / nr)), `c`
+/// has the rows and pixels written, and the CPU has the width's ISA.
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn matmul_direct(
+    width: Width,
     a: &PackedA,
     m0: usize,
     m1: usize,
     x: *const u8,
     k_offsets: &[u32],
+    signed: bool,
     (q0, q1): (usize, usize),
     (wp, wo): (usize, usize),
     c: *mut i32,
     ldc: usize,
 ) {
     debug_assert!(m0.is_multiple_of(MR) && 4 * k_offsets.len() == a.kp);
+    let nr = width.nr();
+    // Two A panels a tile on VNNI (16 accumulators), one on AVX2.
+    let panels = if width == Width::Vnni512 { 2 } else { 1 };
     let mut store = [Segment { mask: 0, shift: 0 }; 17];
-    for p in (m0 / MR..m1.div_ceil(MR)).step_by(2) {
-        let rows = (m1 - p * MR).min(2 * MR);
+    for p in (m0 / MR..m1.div_ceil(MR)).step_by(panels) {
+        let rows = (m1 - p * MR).min(panels * MR);
         let c_rows = c.add((p * MR - m0) * ldc);
-        let offsets = &a.offsets[p * MR..p * MR + rows];
-        for q in (q0..q1).step_by(16) {
+        for q in (q0..q1).step_by(nr) {
             // The tile's pixels by output row: row y's stored ones go to y * wo + x = q - y (wp - wo).
-            let end = (q + 16).min(q1);
+            let end = (q + nr).min(q1);
             let mut segments = 0;
             for y in q / wp..=(end - 1) / wp {
                 let (lo, hi) = (q.max(y * wp), end.min(y * wp + wo));
@@ -289,18 +340,28 @@ pub(super) unsafe fn matmul_direct(
                     segments += 1;
                 }
             }
-            tile_vnni512::<true>(
-                a.panel(p),
-                offsets,
-                x.add(4 * q),
-                k_offsets,
-                a.kp,
-                c_rows.add(q),
-                ldc,
-                &store[..segments],
-            );
+            let (b, c, store) = (x.add(4 * q), c_rows.wrapping_add(q), &store[..segments]);
+            match (width, signed) {
+                (Width::Vnni512, _) => {
+                    let offsets = &a.offsets[p * MR..p * MR + rows];
+                    tile_vnni512::<true>(a.panel(p), offsets, b, k_offsets, a.kp, c, ldc, store)
+                }
+                (Width::Avx2, true) => tile_avx2_direct::<true>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, store),
+                (Width::Avx2, false) => tile_avx2_direct::<false>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, store),
+                (Width::Avx512, _) => unreachable!("no direct path at {width:?}: the kernel table names none"),
+            }
         }
     }
+}
+
+/// Whether any of the `len` bytes at `p` is negative (int8): the direct path's sign check of its
+/// whole input, once a run.
+///
+/// # Safety
+/// `p` has `len` bytes, and the CPU has AVX2.
+pub(super) unsafe fn any_negative(p: *const u8, len: usize) -> bool {
+    let whole = len / 32 * 32;
+    has_negative(p, whole) || (whole..len).any(|i| *p.add(i) >= 0x80)
 }
 
 /// Lanes [lo, hi) of a 16-lane mask.

@@ -117,7 +117,7 @@ fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
             // No 8-bit dot product: ours, on VPMADDUBSW (tract's AVX2 int8 kernel widens to 16
             // bits and is slower than its fp32 one).
             (isa::avx512, maddubs("ppgeo_maddubs_i32_8x16", Width::Avx512, Avx512)),
-            (isa::avx2, maddubs("ppgeo_maddubs_i32_8x8", Width::Avx2, Avx2)),
+            (isa::avx2, maddubs("ppgeo_maddubs_i32_8x8", Width::Avx2, Avx2).with_direct()),
         ],
     }
 }
