@@ -30,6 +30,17 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _intrinsics(text: str) -> tuple[float, float, float, float]:
+    try:
+        fx, fy, cx, cy = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY in pixels at 320x160, e.g. 192,186,161,78.5, "
+                                         f"not {text!r}") from None
+    if fx <= 0 or fy <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: focal lengths must be positive")
+    return fx, fy, cx, cy
+
+
 def _common(p: argparse.ArgumentParser, epochs: int, batch: int) -> None:
     p.add_argument("--data", action="append", required=True, metavar="DIR",
                    help="a data folder: simulator episodes, camera frames or the synthetic sequence (repeatable)")
@@ -68,6 +79,9 @@ def parser() -> argparse.ArgumentParser:
     s1 = sub.add_parser("stage1", help="DepthNet + PoseNet (and intrinsics) from unlabeled video")
     _common(s1, epochs=10, batch=8)
     _triplet_args(s1)
+    s1.add_argument("--intrinsics", type=_intrinsics, metavar="FX,FY,CX,CY",
+                    help="a known camera's K in pixels at 320x160, used instead of learning it (the "
+                         "intrinsics heads are then not trained: `ppgeo calib estimate` needs them)")
     s2 = sub.add_parser("stage2", help="the visual encoder's ego-motion, through the frozen stage 1")
     _common(s2, epochs=10, batch=8)
     _triplet_args(s2)
@@ -165,7 +179,8 @@ def _job(args):
         meta = _meta(args, interval=args.interval, min_speed=args.min_speed)
         if args.command == "stage1":
             from .stage1 import Stage1
-            return Stage1(), dataset, meta
+            meta["intrinsics"] = list(args.intrinsics) if args.intrinsics else None
+            return Stage1(args.intrinsics), dataset, meta
         from .stage1 import load_stage1
         from .stage2 import Stage2
         meta["stage1"] = os.path.abspath(args.stage1)

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ppgeo_export import INPUT_HEIGHT, INPUT_WIDTH
 from ppgeo_export.checkpoints import CheckpointError, load_checkpoint, load_strict
 from ppgeo_export.depth import DepthNet, disp_to_depth
 from ppgeo_export.pose import PoseNet
@@ -26,12 +27,22 @@ SMOOTHNESS = 1e-3
 
 
 class Stage1(nn.Module):
-    def __init__(self):
+    """`intrinsics`: a known camera's (fx, fy, cx, cy) in pixels at 320x160, used in place of the
+    heads' K (which then get no gradient): for a calibrated camera, and to check whether depth
+    and motion converge when K is right. None (PPGeo's recipe): the heads learn K."""
+
+    def __init__(self, intrinsics: tuple[float, float, float, float] | None = None):
         super().__init__()
         depth, pose = DepthNet(), PoseNet()
         self.depth_encoder, self.depth_decoder = depth.depth_encoder, depth.depth_decoder
         self.pose_encoder, self.pose_decoder = pose.pose_encoder, pose.pose_decoder
         self.fl, self.offset = pose.fl, pose.offset
+        self.known = None
+        if intrinsics is not None:
+            fx, fy, cx, cy = intrinsics
+            # As the heads' fractions of the image: the same at any training size.
+            self.known = (torch.tensor([fx / INPUT_WIDTH, fy / INPUT_HEIGHT]),
+                          torch.tensor([cx / INPUT_WIDTH, cy / INPUT_HEIGHT]))
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """The stage-1 loss of a batch of triplets, and what to log."""
@@ -69,6 +80,9 @@ class Stage1(nn.Module):
         h, w = cur.shape[2:]
         aa1, t1, f1, o1 = self.pose(prev, cur)
         aa2, t2, f2, o2 = self.pose(cur, nxt)
+        if self.known is not None:
+            f, o = (v.to(cur).expand(len(cur), 2) for v in self.known)
+            f1, o1, f2, o2 = f, o, f, o
         K = (warp.intrinsics(f1, o1, h, w) + warp.intrinsics(f2, o2, h, w)) / 2
         return K, {-1: warp.transformation_from_parameters(aa1, t1, invert=True),
                    1: warp.transformation_from_parameters(aa2, t2)}
@@ -97,10 +111,13 @@ def intrinsics_fractions(K: torch.Tensor, size) -> dict:
 
 
 def load_stage1(path: str):
-    """A stage-1 module from any checkpoint holding DepthNet and PoseNet (through the export's loaders)."""
+    """A stage-1 module from any checkpoint holding DepthNet and PoseNet (through the export's
+    loaders), with the known K it was trained with, if any (our own checkpoints record it)."""
     ck = load_checkpoint(path)
     if not {"depthnet", "posenet"} <= ck.parts.keys():
         raise CheckpointError(f"{path} ({ck.kind}) does not hold both DepthNet and PoseNet")
-    model = Stage1()
+    meta = torch.load(path, map_location="cpu", weights_only=True).get("ppgeo_train") or {}
+    known = meta.get("intrinsics")
+    model = Stage1(tuple(known) if known else None)
     load_strict(model, {**ck.parts["depthnet"], **ck.parts["posenet"]}, f"stage 1 from {path}")
     return model.eval()

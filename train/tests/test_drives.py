@@ -62,3 +62,25 @@ def test_drives_move_turn_and_pitch(folder):
     yaw = [np.arctan2(p[0, 2], p[2, 2]) for ps in index["poses"].values() for p in ps]
     pitch = [np.arcsin(-p[1, 2]) for ps in index["poses"].values() for p in ps]
     assert np.ptp(yaw) > 0.02 and np.ptp(pitch) > 0.005
+
+
+def test_known_intrinsics_replace_the_heads_and_reach_stage2(folder, tmp_path):
+    """Stage 1 with a known K warps with exactly that K (the heads get no gradient), records it
+    in its checkpoint, and the stage-1 module stage 2 loads uses it again."""
+    from ppgeo_train.engine import TrainConfig, init_world, train
+    from ppgeo_train.stage1 import Stage1, load_stage1
+    known = (192.0, 186.0, 161.0, 78.5)
+    data = Triplets(load_sequences(folder), size=(64, 128), augment=False)
+    job = Stage1(known)
+    batch = {k: v[None] for k, v in data[0].items()}
+    K, _ = job.intrinsics_and_motion(batch["prev"], batch["cur"], batch["next"])
+    torch.testing.assert_close(K[0], torch.tensor([[192 * 0.4, 0, 161 * 0.4], [0, 186 * 0.4, 78.5 * 0.4], [0, 0, 1]]))
+    loss, _ = job(batch)
+    loss.backward()
+    assert all(p.grad is None for p in [*job.fl.parameters(), *job.offset.parameters()])
+    cfg = TrainConfig(stage="stage1", epochs=1, max_steps=1, batch_size=1, lr=1e-4, lr_cycle_steps=10, seed=0,
+                      workers=0, save_every=1, batchnorm_batches=0, log_every_s=60)
+    train(Stage1(known), data, cfg, str(tmp_path), init_world("cpu"), {"intrinsics": list(known)}, log=lambda *_: None)
+    again = load_stage1(str(tmp_path / "stage1.ckpt"))
+    K2, _ = again.intrinsics_and_motion(batch["prev"], batch["cur"], batch["next"])
+    torch.testing.assert_close(K2, K)
