@@ -124,15 +124,7 @@ class Texture:
         self.lattice = rng.uniform(-1, 1, (3, NOISE_LATTICE, NOISE_LATTICE))
 
     def value_noise(self, c: int, q: np.ndarray) -> np.ndarray:
-        g = q * NOISE_CELLS_PER_UNIT_Q
-        i = np.floor(g).astype(np.int64)
-        f = g - i
-        w = f * f * f * (f * (f * 6 - 15) + 10)  # quintic fade: C2 continuous
-        i0, i1 = i % NOISE_LATTICE, (i + 1) % NOISE_LATTICE
-        lat = self.lattice[c]
-        top = lat[i0[..., 1], i0[..., 0]] * (1 - w[..., 0]) + lat[i0[..., 1], i1[..., 0]] * w[..., 0]
-        bot = lat[i1[..., 1], i0[..., 0]] * (1 - w[..., 0]) + lat[i1[..., 1], i1[..., 0]] * w[..., 0]
-        return top * (1 - w[..., 1]) + bot * w[..., 1]
+        return value_noise(self.lattice[c], q * NOISE_CELLS_PER_UNIT_Q)
 
     def colour(self, points: np.ndarray) -> np.ndarray:
         """World points (..., 3) -> RGB (3, ...) in [0.05, 0.95]."""
@@ -145,6 +137,18 @@ class Texture:
                 s = s + amp * np.sin(2 * np.pi * (q @ wave) + phase)
             out.append(0.5 + 0.45 * np.tanh(s))
         return np.stack(out)
+
+
+def value_noise(lattice: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Value noise at lattice coordinates g (..., 2), the square `lattice` repeating."""
+    n = lattice.shape[0]
+    i = np.floor(g).astype(np.int64)
+    f = g - i
+    w = f * f * f * (f * (f * 6 - 15) + 10)  # quintic fade: C2 continuous
+    i0, i1 = i % n, (i + 1) % n
+    top = lattice[i0[..., 1], i0[..., 0]] * (1 - w[..., 0]) + lattice[i0[..., 1], i1[..., 0]] * w[..., 0]
+    bot = lattice[i1[..., 1], i0[..., 0]] * (1 - w[..., 0]) + lattice[i1[..., 1], i1[..., 0]] * w[..., 0]
+    return top * (1 - w[..., 1]) + bot * w[..., 1]
 
 
 def render(seed: int = 0):

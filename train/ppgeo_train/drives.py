@@ -104,22 +104,11 @@ class WallTexture:
             uv[on] = points[on][:, [i, j]] + self.shifts[a]
         out = []
         for c in range(3):
-            s = 0.5 * _value_noise(self.lattice[c], uv / NOISE_CELL_M)
+            s = 0.5 * box.value_noise(self.lattice[c], uv / NOISE_CELL_M)
             for wave, phase, amp in zip(self.waves[c], self.phases[c], WAVE_AMPLITUDES):
                 s = s + amp * np.sin(2 * np.pi * (uv @ wave) + phase)
             out.append(0.5 + 0.45 * np.tanh(s))
         return np.stack(out)
-
-
-def _value_noise(lattice: np.ndarray, g: np.ndarray) -> np.ndarray:
-    n = lattice.shape[0]
-    i = np.floor(g).astype(np.int64)
-    f = g - i
-    w = f * f * f * (f * (f * 6 - 15) + 10)
-    i0, i1 = i % n, (i + 1) % n
-    top = lattice[i0[..., 1], i0[..., 0]] * (1 - w[..., 0]) + lattice[i0[..., 1], i1[..., 0]] * w[..., 0]
-    bot = lattice[i1[..., 1], i0[..., 0]] * (1 - w[..., 0]) + lattice[i1[..., 1], i1[..., 0]] * w[..., 0]
-    return top * (1 - w[..., 1]) + bot * w[..., 1]
 
 
 def render_frame(pose: np.ndarray, texture: WallTexture) -> np.ndarray:
