@@ -112,15 +112,16 @@ class DaemonDriver:
         self._check_alive()
         seq = self.seq
         self.seq += 1
-        self.bus.publish_state(obs.speed_mps, obs.command)
-        # The state must reach the daemon before the frame a tick can take with it. Nothing
-        # acknowledges it, so this is a margin: 3 ms was too short on a loaded 2-core machine (a
-        # lockstep rerun once differed at the step where the car started to move).
+        state_ns = self.bus.publish_state(obs.speed_mps, obs.command)
+        # The state should reach the daemon before the first tick that takes the frame. Nothing
+        # acknowledges it, so lockstep checks each tick's health for when its state arrived and
+        # takes the first control computed with this one; the margin only saves a tick's wait
+        # (3 ms was often too short on a loaded 2-core machine).
         time.sleep(0.02)
         self.captures[seq] = self.camera.publish(obs.frame_bgr, seq)
         if self.mode == "lockstep":
             timeout = self.step_timeout_s
-            got = self.bus.control_for(seq, timeout)
+            got = self.bus.control_for(seq, timeout, state_after_ns=state_ns)
             if got is None:
                 self._check_alive()
                 raise DriverError(f"no control named frame {seq} within {timeout:.0f} s: see {self.log_path}")

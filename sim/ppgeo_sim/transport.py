@@ -79,7 +79,9 @@ class Bus:
     not a failsafe of time: a deadline overrun, or a camera or vehicle state that went stale while
     the sim rendered or loaded a map. Those say how busy the machine was, not what the policy does
     with the frame: lockstep takes the next tick, which ran on time on fresh inputs; real time
-    applies whatever came last (`latest_control`)."""
+    applies whatever came last (`latest_control`). `control_for(seq, state_after_ns=t)` also
+    waits for a tick whose vehicle state arrived after t (from the ages in that tick's health):
+    nothing acknowledges a vehicle state, so a tick may take a new frame with the state before it."""
 
     def __init__(self, prefix: str, endpoint: str):
         import zenoh
@@ -91,7 +93,9 @@ class Bus:
         self._state = self._session.declare_publisher(f"{prefix}/vehicle_state",
                                                       encoding=zenoh.Encoding.APPLICATION_JSON)
         self._cv = threading.Condition()
-        self._controls = {}       # frame_seq -> (control, receive ns)
+        self._controls = {}       # frame_seq -> (control, receive ns), the first on-time one
+        self._ticks = {}          # frame_seq -> [(control, receive ns)], every on-time one
+        self._health_by_tick = {}  # tick -> health message
         self.latest_control = None
         self.health = []          # every health message, in arrival order
         self._subs = [self._session.declare_subscriber(f"{prefix}/control", self._on_control),
@@ -103,8 +107,9 @@ class Bus:
         with self._cv:
             seq = msg.get("frame_seq")
             on_time = msg.get("reason") not in TIME_FAILSAFES
-            if seq is not None and on_time and seq not in self._controls:
-                self._controls[seq] = (msg, now)
+            if seq is not None and on_time:
+                self._controls.setdefault(seq, (msg, now))
+                self._ticks.setdefault(seq, []).append((msg, now))
             self.latest_control = (msg, now)
             self._cv.notify_all()
 
@@ -112,21 +117,40 @@ class Bus:
         msg = json.loads(sample.payload.to_bytes())
         with self._cv:
             self.health.append(msg)
+            self._health_by_tick[msg.get("tick")] = msg
+            self._cv.notify_all()
 
-    def publish_state(self, speed_mps: float, command: str):
-        self._state.put(json.dumps({"speed_mps": speed_mps, "command": command,
-                                    "timestamp_ns": monotonic_ns()}))
+    def publish_state(self, speed_mps: float, command: str) -> int:
+        """Sends the vehicle state; returns when (CLOCK_MONOTONIC ns, just before sending)."""
+        now = monotonic_ns()
+        self._state.put(json.dumps({"speed_mps": speed_mps, "command": command, "timestamp_ns": now}))
+        return now
 
-    def control_for(self, seq: int, timeout_s: float):
-        """(control, receive ns) of the first control naming frame `seq`, or None on timeout."""
+    def control_for(self, seq: int, timeout_s: float, state_after_ns: int | None = None):
+        """(control, receive ns) of the first control naming frame `seq` (with `state_after_ns`:
+        the first whose tick took a vehicle state received after it), or None on timeout."""
         deadline = time.monotonic() + timeout_s
         with self._cv:
-            while seq not in self._controls:
+            while True:
+                for got in self._ticks.get(seq, []):
+                    if state_after_ns is None or self._state_received_after(got[0], state_after_ns):
+                        return got
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return None
                 self._cv.wait(left)
-            return self._controls[seq]
+
+    def _state_received_after(self, control: dict, t_ns: int) -> bool:
+        """Whether the tick of `control` ran on a vehicle state received after t_ns. Its health
+        gives both inputs' ages at the tick's start, and the control the frame's capture stamp,
+        so the state arrived at capture + frame age - state age (the daemon's clock is this
+        machine's CLOCK_MONOTONIC). False until that health message is in."""
+        health = self._health_by_tick.get(control.get("tick"))
+        if health is None or health.get("frame_age_ms") is None or health.get("vehicle_state_age_ms") is None:
+            return False
+        received = control["capture_ns"] + 1e6 * (health["frame_age_ms"] - health["vehicle_state_age_ms"])
+        # The ages are f32 milliseconds: allow for their rounding.
+        return received >= t_ns - 1e5
 
     def received_for(self, seq: int):
         with self._cv:
@@ -136,6 +160,8 @@ class Bus:
         with self._cv:
             for k in [k for k in self._controls if k < seq]:
                 del self._controls[k]
+            for k in [k for k in self._ticks if k < seq]:
+                del self._ticks[k]
 
     def last_health(self):
         with self._cv:
