@@ -119,9 +119,10 @@ pub(super) unsafe fn matmul(
             for j in j0..j1 {
                 let bp = b.add(j * b_panel_bytes);
                 let (cp, n) = (c_rows.add(j * nr), (cols - j * nr).min(nr));
+                let store = [Segment { mask: lanes16(0, n), shift: 0 }];
                 match (width, signed[j - j0]) {
-                    (Width::Avx2, true) => tile_avx2::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
-                    (Width::Avx2, false) => tile_avx2::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
+                    (Width::Avx2, true) => tile_avx2::<true, false>(a_panel, bp, &[], a.kp, cp, ldc, rows, &store),
+                    (Width::Avx2, false) => tile_avx2::<false, false>(a_panel, bp, &[], a.kp, cp, ldc, rows, &store),
                     (Width::Avx512, true) => tile_avx512::<true>(a_panel, bp, a.kp, cp, ldc, rows, n),
                     (Width::Avx512, false) => tile_avx512::<false>(a_panel, bp, a.kp, cp, ldc, rows, n),
                     (Width::Vnni512, _) => unreachable!("the VNNI tiles run in matmul_vnni512"),
@@ -146,53 +147,13 @@ unsafe fn has_negative(p: *const u8, len: usize) -> bool {
     _mm256_movemask_epi8(any) != 0
 }
 
-/// Lanes 0..n all ones, the others zero.
-#[inline(always)]
-unsafe fn lanes8(n: usize) -> __m256i {
-    _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
-}
-
-/// One tile: MR rows x 8 columns, `kp` deep; stores `rows` x `cols` of it.
-#[target_feature(enable = "avx2")]
-unsafe fn tile_avx2<const SIGNED: bool>(
-    a: *const i32,
-    b: *const u8,
-    kp: usize,
-    c: *mut i32,
-    ldc: usize,
-    rows: usize,
-    cols: usize,
-) {
-    let ones = _mm256_set1_epi16(1);
-    let mut acc = [_mm256_setzero_si256(); MR];
-    for kb in 0..kp / 4 {
-        let bv = _mm256_loadu_si256(b.add(kb * 32) as *const __m256i);
-        let ub = if SIGNED { _mm256_abs_epi8(bv) } else { bv };
-        let ak = a.add(kb * MR);
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let av = _mm256_set1_epi32(*ak.add(r));
-            let sv = if SIGNED { _mm256_sign_epi8(av, bv) } else { av };
-            *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(_mm256_maddubs_epi16(ub, sv), ones));
-        }
-    }
-    // A masked store only for a partial tile: AVX2's is microcoded and slow on AMD cores.
-    let mask = lanes8(cols);
-    for (r, acc) in acc.iter().enumerate().take(rows) {
-        if cols >= 8 {
-            _mm256_storeu_si256(c.add(r * ldc) as *mut __m256i, *acc);
-        } else {
-            _mm256_maskstore_epi32(c.add(r * ldc), mask, *acc);
-        }
-    }
-}
-
-/// [`tile_avx2`] on the direct path: block kb of B at b + k_offsets[kb] (the interleaved input),
-/// each row of the tile stored as `store` says. A partial row goes through the stack (AVX2's
-/// masked store is microcoded and slow on AMD cores, and a row's end falls inside a tile often
-/// here).
+/// One tile: MR rows x 8 columns, `kp` deep; stores `rows` rows of it, each row's lanes as
+/// `store` says. B: a packed panel (block kb at b + 32 kb), or, `DIRECT`, the interleaved input
+/// (block kb at b + k_offsets[kb]). A partial row goes through the stack: AVX2's masked store is
+/// microcoded and slow on AMD cores, and on the direct path a row's end falls inside a tile often.
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn tile_avx2_direct<const SIGNED: bool>(
+unsafe fn tile_avx2<const SIGNED: bool, const DIRECT: bool>(
     a: *const i32,
     b: *const u8,
     k_offsets: &[u32],
@@ -205,7 +166,8 @@ unsafe fn tile_avx2_direct<const SIGNED: bool>(
     let ones = _mm256_set1_epi16(1);
     let mut acc = [_mm256_setzero_si256(); MR];
     for kb in 0..kp / 4 {
-        let bv = _mm256_loadu_si256(b.add(*k_offsets.get_unchecked(kb) as usize) as *const __m256i);
+        let at = if DIRECT { *k_offsets.get_unchecked(kb) as usize } else { kb * 32 };
+        let bv = _mm256_loadu_si256(b.add(at) as *const __m256i);
         let ub = if SIGNED { _mm256_abs_epi8(bv) } else { bv };
         let ak = a.add(kb * MR);
         for (r, acc) in acc.iter_mut().enumerate() {
@@ -346,8 +308,8 @@ pub(super) unsafe fn matmul_direct(
                     let offsets = &a.offsets[p * MR..p * MR + rows];
                     tile_vnni512::<true>(a.panel(p), offsets, b, k_offsets, a.kp, c, ldc, store)
                 }
-                (Width::Avx2, true) => tile_avx2_direct::<true>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, store),
-                (Width::Avx2, false) => tile_avx2_direct::<false>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, store),
+                (Width::Avx2, true) => tile_avx2::<true, true>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, store),
+                (Width::Avx2, false) => tile_avx2::<false, true>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, store),
                 (Width::Avx512, _) => unreachable!("no direct path at {width:?}: the kernel table names none"),
             }
         }
