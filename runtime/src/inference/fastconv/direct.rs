@@ -5,21 +5,22 @@
 //! convolution), and on a CPU with an 8-bit dot product that copy was a seventh of the int8
 //! encoder's time, the tiles most of the rest. Here the tiles read the input itself.
 //!
-//! Layout: the quantised input is stored as `groups` = ceil(cin / 4) planes of padded rows, `pitch`
-//! pixels apart, each pixel four channels' bytes side by side. For VNNI each byte is offset by
-//! 128 (VPDPBUSD's unsigned operand, as the packed VNNI tile reads it; a padded or missing
-//! channel is 128, a zero); for the VPMADDUBSW kernel it is the int8 value itself (its sign
-//! handled as on the packed path, once for the whole input). K is ordered (group, ky, kx, channel of the group), the weights reordered to match at
-//! load (a missing channel's weight is zero). Then the block of 4 k at (group, ky, kx) for output
-//! pixel q = y * pitch + x is the 4 bytes of pixel q + ky * pitch + kx of the group's plane: 16
-//! (8 on AVX2) consecutive output pixels are one 64-byte (32-byte) load at a fixed offset per
-//! block of 4 k. Output
-//! pixels are numbered over the pitch, so a tile runs on across the end of a row; the pitch - wo
-//! columns past each row's end are computed and not stored. With zero padding a row's right
+//! Layout: the quantised input is stored as `groups` = ceil(cin / 4) planes of padded rows,
+//! `pitch` pixels apart, each pixel four channels' bytes side by side. For VNNI each byte is
+//! offset by 128 (VPDPBUSD's unsigned operand, as the packed VNNI tile reads it; a padded or
+//! missing channel is 128, a zero); for the VPMADDUBSW kernel it is the int8 value itself (its
+//! sign handled as on the packed path, once for the whole input). K is ordered (group, ky, kx,
+//! channel of the group), the weights reordered to match at load (a missing channel's weight is
+//! zero). Then the block of 4 k at (group, ky, kx) for output pixel q = y * pitch + x is the 4
+//! bytes of pixel q + ky * pitch + kx of the group's plane: 16 (8 on AVX2) consecutive output
+//! pixels are one 64-byte (32-byte) load at a fixed offset per block of 4 k. Output pixels are
+//! numbered over the pitch, so a tile runs on across the end of a row; the pitch - wo columns
+//! past each row's end are computed and not stored. With zero padding a row's right
 //! border is the next row's left one (pitch w + pad, one wasted column per row on a 3x3
 //! convolution, not two); a reflected border differs on each side, and a kernel narrower than
 //! the padding's two sides has outputs past w + pad (pitch w + 2 pad for both).
 
+use super::packing::{mirror_columns, mirror_rows};
 use super::Geometry;
 
 /// Bytes the kernel may read past the last group's plane: a tile's 16 pixels start at most 15
@@ -116,9 +117,9 @@ impl Direct {
         }
     }
 
-    /// The buffer's bytes that hold planes (without the slack).
-    pub(super) fn planes_len(&self) -> usize {
-        self.groups * self.plane
+    /// The input's channel groups: the buffer's planes.
+    pub(super) fn groups(&self) -> usize {
+        self.groups
     }
 
     /// Bytes of one channel group's plane in the buffer.
@@ -157,18 +158,11 @@ impl Direct {
                     interleave(&rows, SEGMENT, n, self.flip(), &mut line[4 * (p + x0)..4 * (p + x0 + n)]);
                 }
                 if g.reflect {
-                    for j in 0..p {
-                        line.copy_within(4 * (p + 1 + j)..4 * (p + 2 + j), 4 * (p - 1 - j));
-                        line.copy_within(4 * (p + w - 2 - j)..4 * (p + w - 1 - j), 4 * (p + w + j));
-                    }
+                    mirror_columns(line, p, w, 4);
                 }
             }
             if g.reflect {
-                let row = 4 * pitch;
-                for j in 0..p {
-                    plane.copy_within((p + 1 + j) * row..(p + 2 + j) * row, (p - 1 - j) * row);
-                    plane.copy_within((p + g.h - 2 - j) * row..(p + g.h - 1 - j) * row, (p + g.h + j) * row);
-                }
+                mirror_rows(plane, p, g.h, 4 * pitch);
             }
         }
     }
@@ -290,7 +284,7 @@ mod tests {
             let input: Vec<f32> = (0..cin * g.h * g.w).map(|i| ((i * 37) % 255) as f32 - 127.0).collect();
             let d = Direct::new(cin, &g, offset);
             let mut buf = d.buffer();
-            let groups = buf.len() / d.plane_bytes();
+            let groups = d.groups();
             d.quantize(&input, &mut buf[..groups * d.plane_bytes()], 0, &g, 1.0);
             let (hp, wp) = (g.h + 2, g.w + 2);
             let pitch = if reflect { wp } else { g.w + 1 };

@@ -223,7 +223,8 @@ impl ConvKernel {
             }
         };
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-        let k_offsets = k_offsets(cin, &g);
+        // The im2col rows' offsets (the direct path reads the input at its own).
+        let k_offsets = if direct.is_some() { vec![] } else { k_offsets(cin, &g) };
         // The padded input of the float paths, or the padded and quantised one of int8.
         let (padded, quantized) = match (precision, &direct) {
             (Precision::Int8 { .. }, Some(d)) => (vec![], d.buffer()),
@@ -416,8 +417,7 @@ impl ConvKernel {
         let Precision::Int8 { act_scale } = self.precision else { bail!("the direct path is int8 only") };
         let parts = self.team.as_ref().map_or(1, |t| t.size());
         // The quantisation, by channel groups over the team (each part its own planes).
-        let plane = direct.plane_bytes();
-        let groups = self.cin.div_ceil(4);
+        let (plane, groups) = (direct.plane_bytes(), direct.groups());
         let tq = parts.min(groups).max(1);
         let planes = quantized.as_mut_ptr() as usize;
         run_parts(self.team.as_deref(), tq, &|ti: usize| -> TractResult<()> {
@@ -430,7 +430,7 @@ impl ConvKernel {
         // VPMADDUBSW's operands need the activations' sign (VNNI's offset bytes do not).
         #[cfg(target_arch = "x86_64")]
         let signed = matches!(self.matmul, Matmul::Maddubs { width: maddubs::Width::Avx2, .. })
-            && unsafe { maddubs::any_negative(quantized.as_ptr(), direct.planes_len()) };
+            && unsafe { maddubs::any_negative(quantized.as_ptr(), groups * plane) };
         let (ho, wo) = g.out_hw();
         let (n, pitch) = (ho * wo, direct.pitch);
         let out = unsafe { Tensor::uninitialized::<f32>(&[self.cout, n])? };

@@ -112,18 +112,30 @@ fn pad_rows<T: Copy>(
             let row = &mut plane[(y + p) * wp..][..g.w + 2 * p];
             write_row(&input[(c * g.h + y) * g.w..][..g.w], &mut row[p..p + g.w]);
             if g.reflect {
-                for j in 0..p {
-                    row[p - 1 - j] = row[p + 1 + j];
-                    row[p + g.w + j] = row[p + g.w - 2 - j];
-                }
+                mirror_columns(row, p, g.w, 1);
             }
         }
         if g.reflect {
-            for j in 0..p {
-                plane.copy_within((p + 1 + j) * wp..(p + 2 + j) * wp, (p - 1 - j) * wp);
-                plane.copy_within((p + g.h - 2 - j) * wp..(p + g.h - 1 - j) * wp, (p + g.h + j) * wp);
-            }
+            mirror_rows(plane, p, g.h, wp);
         }
+    }
+}
+
+/// A reflected border's columns from the row's interior: `row` holds a padded row from its left
+/// border on, `w` values of `unit` elements each between borders of `p`.
+pub(super) fn mirror_columns<T: Copy>(row: &mut [T], p: usize, w: usize, unit: usize) {
+    for j in 0..p {
+        row.copy_within(unit * (p + 1 + j)..unit * (p + 2 + j), unit * (p - 1 - j));
+        row.copy_within(unit * (p + w - 2 - j)..unit * (p + w - 1 - j), unit * (p + w + j));
+    }
+}
+
+/// A reflected border's rows from the plane's interior rows (`h` of them between borders of `p`,
+/// `row` elements apart), once their own columns are written.
+pub(super) fn mirror_rows<T: Copy>(plane: &mut [T], p: usize, h: usize, row: usize) {
+    for j in 0..p {
+        plane.copy_within((p + 1 + j) * row..(p + 2 + j) * row, (p - 1 - j) * row);
+        plane.copy_within((p + h - 2 - j) * row..(p + h - 1 - j) * row, (p + h + j) * row);
     }
 }
 
