@@ -50,6 +50,8 @@ class Checkpoint:
     sha256: str
     # part name -> state dict in our module layout (prefixes as in our nn.Modules)
     parts: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
+    # what ppgeo_train recorded with its own checkpoints (their `ppgeo_train` entry), else empty
+    training: dict = field(default_factory=dict)
 
 
 def sha256_file(path: str) -> str:
@@ -188,7 +190,9 @@ def load_checkpoint(spec: str, trust: bool = False) -> Checkpoint:
                 f"{path}: cannot tell what kind of checkpoint this is (top-level keys: {keys}); "
                 f"name it explicitly as KIND:{path} with KIND one of {', '.join(KINDS)}")
         kind = detected
-    ck = Checkpoint(kind=kind, path=os.path.abspath(path), sha256=sha256_file(path))
+    training = obj.get("ppgeo_train") if isinstance(obj, dict) else None
+    ck = Checkpoint(kind=kind, path=os.path.abspath(path), sha256=sha256_file(path),
+                    training=training if isinstance(training, dict) else {})
 
     if kind in ("lightning-stage1", "lightning-stage2"):
         sd = _tensors_only(_state_dict_of(obj, path, "state_dict"), path, "state_dict")

@@ -116,8 +116,7 @@ def load_stage1(path: str):
     ck = load_checkpoint(path)
     if not {"depthnet", "posenet"} <= ck.parts.keys():
         raise CheckpointError(f"{path} ({ck.kind}) does not hold both DepthNet and PoseNet")
-    meta = torch.load(path, map_location="cpu", weights_only=True).get("ppgeo_train") or {}
-    known = meta.get("intrinsics")
+    known = ck.training.get("intrinsics")
     model = Stage1(tuple(known) if known else None)
     load_strict(model, {**ck.parts["depthnet"], **ck.parts["posenet"]}, f"stage 1 from {path}")
     return model.eval()
