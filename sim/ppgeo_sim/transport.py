@@ -93,8 +93,7 @@ class Bus:
         self._state = self._session.declare_publisher(f"{prefix}/vehicle_state",
                                                       encoding=zenoh.Encoding.APPLICATION_JSON)
         self._cv = threading.Condition()
-        self._controls = {}       # frame_seq -> (control, receive ns), the first on-time one
-        self._ticks = {}          # frame_seq -> [(control, receive ns)], every on-time one
+        self._controls = {}       # frame_seq -> [(control, receive ns)], every on-time one in order
         self._health_by_tick = {}  # tick -> health message
         self.latest_control = None
         self.health = []          # every health message, in arrival order
@@ -108,8 +107,7 @@ class Bus:
             seq = msg.get("frame_seq")
             on_time = msg.get("reason") not in TIME_FAILSAFES
             if seq is not None and on_time:
-                self._controls.setdefault(seq, (msg, now))
-                self._ticks.setdefault(seq, []).append((msg, now))
+                self._controls.setdefault(seq, []).append((msg, now))
             self.latest_control = (msg, now)
             self._cv.notify_all()
 
@@ -132,7 +130,7 @@ class Bus:
         deadline = time.monotonic() + timeout_s
         with self._cv:
             while True:
-                for got in self._ticks.get(seq, []):
+                for got in self._controls.get(seq, []):
                     if state_after_ns is None or self._state_received_after(got[0], state_after_ns):
                         return got
                 left = deadline - time.monotonic()
@@ -154,14 +152,13 @@ class Bus:
 
     def received_for(self, seq: int):
         with self._cv:
-            return self._controls.get(seq)
+            got = self._controls.get(seq)
+            return got[0] if got else None
 
     def forget_before(self, seq: int):
         with self._cv:
             for k in [k for k in self._controls if k < seq]:
                 del self._controls[k]
-            for k in [k for k in self._ticks if k < seq]:
-                del self._ticks[k]
 
     def last_health(self):
         with self._cv:
