@@ -1,5 +1,5 @@
-//! int8 stride-1 convolutions read straight from the quantised input (an implicit matrix
-//! product): no im2col.
+//! int8 convolutions read straight from the quantised input (an implicit matrix product): no
+//! im2col.
 //!
 //! Why: im2col copies each input byte kh*kw times into B panels (9x the input on a 3x3
 //! convolution), and on a CPU with an 8-bit dot product that copy was a seventh of the int8
@@ -11,14 +11,23 @@
 //! missing channel is 128, a zero); for the VPMADDUBSW kernel it is the int8 value itself (its
 //! sign handled as on the packed path, once for the whole input). K is ordered (group, ky, kx,
 //! channel of the group), the weights reordered to match at load (a missing channel's weight is
-//! zero). Then the block of 4 k at (group, ky, kx) for output pixel q = y * pitch + x is the 4
-//! bytes of pixel q + ky * pitch + kx of the group's plane: 16 (8 on AVX2) consecutive output
-//! pixels are one 64-byte (32-byte) load at a fixed offset per block of 4 k. Output pixels are
-//! numbered over the pitch, so a tile runs on across the end of a row; the pitch - wo columns
-//! past each row's end are computed and not stored. With zero padding a row's right
-//! border is the next row's left one (pitch w + pad, one wasted column per row on a 3x3
-//! convolution, not two); a reflected border differs on each side, and a kernel narrower than
-//! the padding's two sides has outputs past w + pad (pitch w + 2 pad for both).
+//! zero). Then the block of 4 k at (group, ky, kx) for output pixel (y, x) is the 4 bytes of
+//! padded pixel (s y + ky, s x + kx) of the group's plane, at a fixed offset per block from the
+//! pixel's own.
+//!
+//! Two ways to put that on the vector lanes ([`Lanes`]):
+//! - **Channel lanes** (AVX-512 VNNI): 32 output channels' weights on the lanes, one output
+//!   pixel's 4 bytes broadcast per register, 8 pixels a tile. Only the output pixels are
+//!   computed, at any stride.
+//! - **Pixel lanes** (stride 1; VNNI and AVX2): 16 (8 on AVX2) consecutive output pixels are one
+//!   64-byte (32-byte) load per block of 4 k. Output pixels are numbered over the pitch, so a
+//!   tile runs on across the end of a row; the pitch - wo columns past each row's end are
+//!   computed and not stored.
+//!
+//! With zero padding a row's right border is the next row's left one (pitch w + pad: one wasted
+//! column per row on a 3x3 convolution, not two); a reflected border differs on each side, and a
+//! kernel narrower than the padding's two sides has outputs past w + pad (pitch w + 2 pad for
+//! both).
 
 use super::packing::{mirror_columns, mirror_rows};
 use super::Geometry;
@@ -27,7 +36,16 @@ use super::Geometry;
 /// before the plane's end.
 const SLACK: usize = 64;
 
-/// One stride-1 convolution's view of its quantised input.
+/// What a direct tile's vector lanes hold.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Lanes {
+    /// Consecutive output pixels (over the row pitch), one output channel per register.
+    Pixels,
+    /// 32 output channels, one output pixel per register (AVX-512 VNNI only).
+    Channels,
+}
+
+/// One convolution's view of its quantised input.
 pub(super) struct Direct {
     /// ceil(cin / 4): the input's channel groups.
     groups: usize,
@@ -40,18 +58,38 @@ pub(super) struct Direct {
     plane: usize,
     /// Per block of 4 k, the byte offset of its first pixel from output pixel 0's.
     pub(super) k_offsets: Vec<u32>,
+    pub(super) lanes: Lanes,
 }
 
 impl Direct {
-    /// Whether a convolution of this geometry reads its input directly with tiles of `nr`
-    /// pixels: stride 1, and the columns past each row's end (plus the last tile's padding) cost
-    /// fewer tiles than im2col would save. On Zen 5 the packing is about 5 % of a convolution's
-    /// time: with 16-pixel tiles ResNet's first and last stages pay (1.5 % and 0 % more tiles),
-    /// the second and third do not (4 %, 8 %).
-    pub(super) fn pays(g: &Geometry, nr: usize) -> bool {
+    /// Whether a convolution of this geometry reads its input directly, and with which lanes:
+    /// where the multiply-adds its tiles compute cost at most what im2col's panels of `nr`
+    /// pixels would (plus 3 % for pixel lanes: the packing, about 5 % of a convolution's time on
+    /// Zen 5). Channel lanes (`channel_lanes`: the kernel has them) round the pixels up to 8 and
+    /// the channels to 32, at any stride: every ResNet convolution but the stem (whose K grows
+    /// by a third in groups of 4 channels) and the strided 1x1 downsamples takes them, and
+    /// DepthNet's decoder down to 32 channels. Pixel lanes (stride 1 only) compute the columns
+    /// past each row's end and round up to `nr` pixels: the decoder's 16- and 1-channel
+    /// convolutions at full resolution take them, and without channel lanes ResNet's first
+    /// stage (1.5 % more than im2col; its last stage would cost 28 % more).
+    pub(super) fn lanes(g: &Geometry, cin: usize, cout: usize, nr: usize, channel_lanes: bool) -> Option<Lanes> {
         let (ho, wo) = g.out_hw();
-        let direct = ((ho - 1) * Self::pitch(g) + wo).div_ceil(nr);
-        g.stride == 1 && 100 * direct <= 103 * (ho * wo).div_ceil(nr)
+        let taps = g.kh * g.kw;
+        // Multiply-adds, K as each computes it: im2col pads it to 4, the direct path each
+        // channel group.
+        let (k_im2col, k_direct) = ((cin * taps).div_ceil(4) * 4, cin.div_ceil(4) * 4 * taps);
+        let im2col = cout.div_ceil(8) * 8 * (ho * wo).div_ceil(nr) * nr * k_im2col;
+        let channels = cout.div_ceil(32) * 32 * (ho * wo).div_ceil(8) * 8 * k_direct;
+        let pixels = cout.div_ceil(8) * 8 * ((ho - 1) * Self::pitch(g) + wo).div_ceil(nr) * nr * k_direct;
+        let stride1 = g.stride == 1;
+        // A strided 1x1 convolution reads a quarter of its input's pixels, and interleaving all
+        // of them costs more than its small im2col (ResNet's downsamples: +25 to +70 %).
+        let reads_all = stride1 || taps > 1;
+        if channel_lanes && reads_all && channels <= im2col && (!stride1 || channels <= pixels) {
+            Some(Lanes::Channels)
+        } else {
+            (stride1 && 100 * pixels <= 103 * im2col).then_some(Lanes::Pixels)
+        }
     }
 
     /// Pixels from one padded row to the next. A shared border needs every output column inside
@@ -65,8 +103,8 @@ impl Direct {
     }
 
     /// `offset`: the kernel reads each byte as the int8 value plus 128 (VNNI).
-    pub(super) fn new(cin: usize, g: &Geometry, offset: bool) -> Self {
-        debug_assert_eq!(g.stride, 1);
+    pub(super) fn new(cin: usize, g: &Geometry, offset: bool, lanes: Lanes) -> Self {
+        debug_assert!(g.stride == 1 || lanes == Lanes::Channels);
         let (hp, pitch) = (g.h + 2 * g.pad, Self::pitch(g));
         let groups = cin.div_ceil(4);
         let plane = 4 * (hp * pitch + g.pad);
@@ -78,7 +116,7 @@ impl Direct {
                 }
             }
         }
-        Direct { groups, offset, cin, pitch, plane, k_offsets }
+        Direct { groups, offset, cin, pitch, plane, k_offsets, lanes }
     }
 
     /// K as the kernel sees it: every group's 4 channels at each kernel position.
@@ -218,7 +256,7 @@ mod tests {
     use crate::fastconv::kernel::{ConvKernel, Precision};
     use crate::fastconv::reference::{f32s, values};
     use crate::fastconv::table::{self, Engine, KernelChoice};
-    use crate::fastconv::{Activation, ConvPath};
+    use crate::fastconv::{maddubs, Activation, ConvPath};
 
     /// The direct path gives im2col's bits on the same kernel, for each kernel that has one:
     /// zero and reflected borders, a shared border and a full one (a 1x1 kernel under padding 1),
@@ -239,14 +277,43 @@ mod tests {
     fn direct_matches_im2col(k: KernelChoice) {
         let Engine::Maddubs(width) = k.engine else { unreachable!("only our kernels read their input directly") };
         let geometry = |h, w, kh, kw, pad, reflect| Geometry { h, w, kh, kw, stride: 1, pad, batched: true, reflect };
+        // The lanes each case takes on VNNI and on AVX2 (none: not direct there).
+        use Lanes::{Channels, Pixels};
         let cases = [
-            (geometry(6, 47, 3, 3, 1, false), 7, 21, Activation::Relu, true),
-            (geometry(4, 300, 3, 3, 1, true), 16, 1, Activation::Elu, false),
-            (geometry(5, 33, 1, 1, 1, false), 12, 18, Activation::Identity, false),
-            (geometry(7, 20, 1, 1, 0, false), 64, 32, Activation::Relu, true),
+            (geometry(6, 47, 3, 3, 1, false), 31, 21, Activation::Relu, true, [Some(Pixels); 2]),
+            (geometry(4, 300, 3, 3, 1, true), 16, 1, Activation::Elu, false, [Some(Pixels); 2]),
+            (geometry(5, 33, 1, 1, 1, false), 12, 18, Activation::Identity, false, [Some(Pixels); 2]),
+            (geometry(7, 20, 1, 1, 0, false), 64, 32, Activation::Relu, true, [Some(Channels), Some(Pixels)]),
+            // ResNet's last stage in small: 50 pixels, a partial group, a last tile of 2 pixels.
+            (geometry(5, 10, 3, 3, 1, false), 15, 64, Activation::Relu, true, [Some(Channels), None]),
+            // A partial block of 32 channels, a reflected border.
+            (geometry(3, 7, 3, 3, 1, true), 11, 56, Activation::Elu, false, [Some(Channels), None]),
+            // Stride 2 (channel lanes only): a 3x3 convolution whose right taps reach the next
+            // row's left border; a strided 1x1 (a downsample) stays on im2col.
+            (
+                Geometry { stride: 2, ..geometry(10, 21, 3, 3, 1, false) },
+                12,
+                64,
+                Activation::Relu,
+                false,
+                [Some(Channels), None],
+            ),
+            (
+                Geometry { stride: 2, ..geometry(9, 14, 1, 1, 0, false) },
+                16,
+                64,
+                Activation::Identity,
+                false,
+                [None, None],
+            ),
         ];
-        for (i, &(g, cin, cout, activation, with_residual)) in cases.iter().enumerate() {
-            assert!(Direct::pays(&g, width.nr()), "case {i} should take the direct path");
+        let vnni = width == maddubs::Width::Vnni512;
+        for (i, &(g, cin, cout, activation, with_residual, lanes)) in cases.iter().enumerate() {
+            let lanes = lanes[usize::from(!vnni)];
+            assert_eq!(Direct::lanes(&g, cin, cout, width.nr(), vnni), lanes, "case {i}'s lanes");
+            if lanes.is_none() {
+                continue;
+            }
             let (ho, wo) = g.out_hw();
             let seed = 10 * i as u64;
             let mut x = values(cin * g.h * g.w, seed, 2.0);
@@ -282,7 +349,7 @@ mod tests {
             let g = Geometry { h: 5, w: 19, kh: 3, kw: 2, stride: 1, pad: 1, batched: true, reflect };
             let cin = 6;
             let input: Vec<f32> = (0..cin * g.h * g.w).map(|i| ((i * 37) % 255) as f32 - 127.0).collect();
-            let d = Direct::new(cin, &g, offset);
+            let d = Direct::new(cin, &g, offset, Lanes::Pixels);
             let mut buf = d.buffer();
             let groups = d.groups();
             d.quantize(&input, &mut buf[..groups * d.plane_bytes()], 0, &g, 1.0);

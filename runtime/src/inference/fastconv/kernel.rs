@@ -6,7 +6,7 @@ use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
 use super::activation::Elu;
-use super::direct::Direct;
+use super::direct::{Direct, Lanes};
 #[cfg(target_arch = "x86_64")]
 use super::maddubs;
 use super::packing::{
@@ -142,7 +142,7 @@ pub struct ConvKernel {
     team: Option<Arc<Team>>,
     pub(super) choice: KernelChoice,
     matmul: Matmul,
-    /// int8 stride-1 on a kernel that reads the quantised input itself: its layout.
+    /// int8 on a kernel that reads the quantised input itself (where it pays): its layout.
     pub(super) direct: Option<Direct>,
     b_panel_bytes: usize,
     bias: Tensor,
@@ -180,10 +180,9 @@ impl ConvKernel {
         };
         let direct = match choice.engine {
             #[cfg(target_arch = "x86_64")]
-            Engine::Maddubs(width)
-                if choice.direct && Direct::pays(&g, width.nr()) && matches!(precision, Precision::Int8 { .. }) =>
-            {
-                Some(Direct::new(cin, &g, width == maddubs::Width::Vnni512))
+            Engine::Maddubs(width) if choice.direct && matches!(precision, Precision::Int8 { .. }) => {
+                let vnni = width == maddubs::Width::Vnni512;
+                Direct::lanes(&g, cin, cout, width.nr(), vnni).map(|lanes| Direct::new(cin, &g, vnni, lanes))
             }
             _ => None,
         };
@@ -218,7 +217,11 @@ impl ConvKernel {
                     maddubs::VNNI_MAX_K
                 );
                 let kp = if direct.is_some() { k } else { padded_k(&choice, k) };
-                let a = maddubs::PackedA::new(q, cout, k, kp);
+                let height = match &direct {
+                    Some(d) if d.lanes == Lanes::Channels => maddubs::CH_LANES,
+                    _ => maddubs::MR,
+                };
+                let a = maddubs::PackedA::new(q, cout, k, kp, height);
                 (Matmul::Maddubs { width, a }, b_panel_bytes(&choice, width.nr(), None, k)?)
             }
         };
@@ -437,14 +440,15 @@ impl ConvKernel {
         let out_base = unsafe { out.as_ptr_unchecked::<f32>() as usize };
         let x = quantized.as_ptr() as usize;
         // Work is split by output rows; with fewer than 4 a part (ResNet's last stage), by
-        // blocks of 16 output channels instead.
-        let blocks = self.cout.div_ceil(16);
+        // blocks of 16 output channels (32 on channel lanes) instead.
+        let block = if direct.lanes == Lanes::Channels { 32 } else { 16 };
+        let blocks = self.cout.div_ceil(block);
         let t = parts.min(ho.max(blocks)).max(1);
         let split_m = t > 1 && ho < 4 * t && blocks >= 2 * t;
         let chunk_rows = (CHUNK_BYTES / (4 * self.cout * wo)).max(1);
         let work = |ti: usize| -> TractResult<()> {
             let (m0, m1, y0, y1) = if split_m {
-                (16 * (blocks * ti / t), (16 * (blocks * (ti + 1) / t)).min(self.cout), 0, ho)
+                (block * (blocks * ti / t), (block * (blocks * (ti + 1) / t)).min(self.cout), 0, ho)
             } else {
                 (0, self.cout, ho * ti / t, ho * (ti + 1) / t)
             };
@@ -456,6 +460,19 @@ impl ConvKernel {
                 unsafe {
                     #[cfg(target_arch = "x86_64")]
                     match &self.matmul {
+                        Matmul::Maddubs { a, .. } if direct.lanes == Lanes::Channels => {
+                            maddubs::matmul_direct_channels(
+                                a,
+                                m0,
+                                m1,
+                                x as *const u8,
+                                &direct.k_offsets,
+                                (ya * wo, yb * wo),
+                                (pitch, wo, g.stride),
+                                (out_base as *mut i32).add(m0 * n),
+                                n,
+                            )
+                        }
                         Matmul::Maddubs { width, a } => maddubs::matmul_direct(
                             *width,
                             a,

@@ -1,8 +1,9 @@
 //! Our int8 matrix kernels. For x86 CPUs without an 8-bit dot product (AVX2, or AVX-512 without
 //! VNNI: AMD Zen 2/3, Intel Skylake): VPMADDUBSW (u8 x s8 pairs to i16) then VPMADDWD by ones
 //! (i16 pairs to i32) stand in for VNNI's VPDPBUSD, over the same K4 layouts. With AVX-512 VNNI:
-//! VPDPBUSD itself, 16 rows x 16 columns, each activation byte read as the u8 b + 128 and the
-//! row's 128 x sum(w) taken off at the store: one instruction per row and 4 k whatever the signs.
+//! VPDPBUSD itself, tiles of 8 rows x 32 columns, each activation byte read as the u8 b + 128 and
+//! the row's 128 x sum(w) taken off at the store: one instruction per row, 16 columns and 4 k
+//! whatever the signs.
 //!
 //! Why it is exact: activations and weights are both in [-127, 127]. An activation block with no
 //! negative byte (every convolution fed by a ReLU) is the u8 operand as it is; otherwise the
@@ -16,7 +17,13 @@
 //! Layout: the vector lanes are output columns. B is the packer's K4 panel (per block of 4 k,
 //! each column's 4 bytes: 8 columns in a ymm, 16 in a zmm); A is packed here in panels of
 //! [`MR`] rows (per block of 4 k, each row's 4 bytes, broadcast one row at a time). A tile's row
-//! of accumulators is then a run of consecutive columns of one output channel, stored as is.
+//! of accumulators is then a run of consecutive columns of one output channel, stored as is. The
+//! direct path's channel lanes ([`matmul_direct_channels`]) swap the roles: 32 channels' weights
+//! on the lanes, one output pixel's input bytes broadcast.
+//!
+//! Why 8 x 32 on VNNI: each broadcast row feeds two VPDPBUSD, 10 loads for 16 of them where a
+//! 16 x 16 tile needs 17; in isolation on Zen 5 (data in L1) that shape ran at 430-450 GMAC/s
+//! against 370-410.
 
 use std::arch::x86_64::*;
 
@@ -25,37 +32,42 @@ pub(super) const MR: usize = 8;
 /// The longest K whose offset sums fit an i32 on VNNI (255 x 127 per term).
 pub(super) const VNNI_MAX_K: usize = i32::MAX as usize / (255 * 127);
 
-/// The A panels: weights [cout, k] as int8, rows padded to a multiple of [`MR`] and K to `kp` (a
-/// multiple of 4) with zeros. Panel p holds rows p*MR.. ; its bytes are [kb][row][4].
+/// The A panels: weights [cout, k] as int8, rows padded to a multiple of the panel height
+/// ([`MR`], or [`CH_LANES`] for [`matmul_direct_channels`]) and K to `kp` (a multiple of 4) with
+/// zeros. Panel p holds rows p*height.. ; its bytes are [kb][row][4].
 pub(super) struct PackedA {
     bytes: Vec<i32>,
     kp: usize,
-    /// Per row, 128 x the sum of its weights: what [`Width::Vnni512`]'s offset activations add.
+    height: usize,
+    /// Per row (padded rows 0), 128 x the sum of its weights: what [`Width::Vnni512`]'s offset
+    /// activations add.
     offsets: Vec<i32>,
 }
 
 impl PackedA {
-    pub(super) fn new(q: &[i8], cout: usize, k: usize, kp: usize) -> Self {
+    pub(super) fn new(q: &[i8], cout: usize, k: usize, kp: usize, height: usize) -> Self {
         debug_assert!(kp.is_multiple_of(4) && kp >= k && q.len() == cout * k);
-        let panels = cout.div_ceil(MR);
-        let mut bytes = vec![0i32; panels * MR * kp / 4];
+        let panels = cout.div_ceil(height);
+        let mut bytes = vec![0i32; panels * height * kp / 4];
         for (o, row) in q.chunks_exact(k).enumerate() {
-            let (p, r) = (o / MR, o % MR);
+            let (p, r) = (o / height, o % height);
             for kb in 0..kp / 4 {
                 let mut d = [0u8; 4];
                 for (i, byte) in d.iter_mut().enumerate() {
                     *byte = row.get(4 * kb + i).map_or(0, |&v| v as u8);
                 }
-                bytes[(p * kp / 4 + kb) * MR + r] = i32::from_le_bytes(d);
+                bytes[(p * kp / 4 + kb) * height + r] = i32::from_le_bytes(d);
             }
         }
-        let offsets = q.chunks_exact(k).map(|row| 128 * row.iter().map(|&v| v as i32).sum::<i32>()).collect();
-        PackedA { bytes, kp, offsets }
+        let mut offsets: Vec<i32> =
+            q.chunks_exact(k).map(|row| 128 * row.iter().map(|&v| v as i32).sum::<i32>()).collect();
+        offsets.resize(panels * height, 0);
+        PackedA { bytes, kp, height, offsets }
     }
 
     /// Panel `p`'s first dword.
     fn panel(&self, p: usize) -> *const i32 {
-        self.bytes[p * MR * self.kp / 4..].as_ptr()
+        self.bytes[p * self.height * self.kp / 4..].as_ptr()
     }
 }
 
@@ -98,7 +110,7 @@ pub(super) unsafe fn matmul(
     c: *mut i32,
     ldc: usize,
 ) {
-    debug_assert!(m0.is_multiple_of(MR));
+    debug_assert!(m0.is_multiple_of(MR) && a.height == MR);
     if width == Width::Vnni512 {
         return matmul_vnni512(a, m0, m1, b, b_panel_bytes, cols, c, ldc);
     }
@@ -224,8 +236,9 @@ unsafe fn tile_avx512<const SIGNED: bool>(
     }
 }
 
-/// [`matmul`] on AVX-512 VNNI: two A panels (16 rows) a tile, for each B load. No sign check:
-/// the offset covers every sign.
+/// [`matmul`] on AVX-512 VNNI: tiles of one A panel (8 rows) x up to [`VNNI_B`] B panels, B
+/// outermost, so a tile's B panels stay in L1 while every A panel passes over them. No sign
+/// check: the offset covers every sign.
 #[allow(clippy::too_many_arguments)]
 unsafe fn matmul_vnni512(
     a: &PackedA,
@@ -238,23 +251,31 @@ unsafe fn matmul_vnni512(
     ldc: usize,
 ) {
     let nr = Width::Vnni512.nr();
-    for p in (m0 / MR..m1.div_ceil(MR)).step_by(2) {
-        let rows = (m1 - p * MR).min(2 * MR);
-        let c_rows = c.add((p * MR - m0) * ldc);
-        let offsets = &a.offsets[p * MR..p * MR + rows];
-        for j in 0..cols.div_ceil(nr) {
-            let n = (cols - j * nr).min(nr);
-            let store = [Segment { mask: lanes16(0, n), shift: 0 }];
-            tile_vnni512::<false>(
+    let panels = cols.div_ceil(nr);
+    for p in m0 / MR..m1.div_ceil(MR) {
+        let rows = (m1 - p * MR).min(MR);
+        let c = c.add((p * MR - m0) * ldc);
+        let mut j = 0;
+        while j < panels {
+            let nb = (panels - j).min(VNNI_B);
+            let segments: [[Segment; 1]; VNNI_B] = std::array::from_fn(|v| {
+                [Segment { mask: lanes16(0, cols.saturating_sub((j + v) * nr).min(nr)), shift: 0 }]
+            });
+            let stores = segments.each_ref().map(|s| &s[..]);
+            let (b, c) = (b.add(j * b_panel_bytes), c.add(j * nr));
+            tile_vnni512_n::<false>(
+                nb,
                 a.panel(p),
-                offsets,
-                b.add(j * b_panel_bytes),
+                &a.offsets[p * MR..p * MR + rows],
+                b,
+                b_panel_bytes,
                 &[],
                 a.kp,
-                c_rows.add(j * nr),
+                c,
                 ldc,
-                &store,
+                &stores,
             );
+            j += nb;
         }
     }
 }
@@ -283,34 +304,212 @@ pub(super) unsafe fn matmul_direct(
     c: *mut i32,
     ldc: usize,
 ) {
-    debug_assert!(m0.is_multiple_of(MR) && 4 * k_offsets.len() == a.kp);
+    debug_assert!(m0.is_multiple_of(MR) && a.height == MR && 4 * k_offsets.len() == a.kp);
     let nr = width.nr();
-    // Two A panels a tile on VNNI (16 accumulators), one on AVX2.
-    let panels = if width == Width::Vnni512 { 2 } else { 1 };
-    let mut store = [Segment { mask: 0, shift: 0 }; 17];
-    for p in (m0 / MR..m1.div_ceil(MR)).step_by(panels) {
-        let rows = (m1 - p * MR).min(panels * MR);
-        let c_rows = c.add((p * MR - m0) * ldc);
-        for q in (q0..q1).step_by(nr) {
-            // The tile's pixels by output row: row y's stored ones go to y * wo + x = q - y (wp - wo).
-            let end = (q + nr).min(q1);
-            let mut segments = 0;
-            for y in q / wp..=(end - 1) / wp {
-                let (lo, hi) = (q.max(y * wp), end.min(y * wp + wo));
-                if lo < hi {
-                    store[segments] = Segment { mask: lanes16(lo - q, hi - q), shift: -((y * (wp - wo)) as isize) };
-                    segments += 1;
-                }
+    let tile = |p: usize, q: usize, nb: usize, stores: &[&[Segment]; VNNI_B]| {
+        let rows = (m1 - p * MR).min(MR);
+        let (b, c) = (x.add(4 * q), c.wrapping_add(q + (p * MR - m0) * ldc));
+        match (width, signed) {
+            (Width::Vnni512, _) => {
+                let offsets = &a.offsets[p * MR..p * MR + rows];
+                tile_vnni512_n::<true>(nb, a.panel(p), offsets, b, 4 * nr, k_offsets, a.kp, c, ldc, stores)
             }
-            let (b, c, store) = (x.add(4 * q), c_rows.wrapping_add(q), &store[..segments]);
-            match (width, signed) {
-                (Width::Vnni512, _) => {
-                    let offsets = &a.offsets[p * MR..p * MR + rows];
-                    tile_vnni512::<true>(a.panel(p), offsets, b, k_offsets, a.kp, c, ldc, store)
+            (Width::Avx2, true) => tile_avx2::<true, true>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, stores[0]),
+            (Width::Avx2, false) => tile_avx2::<false, true>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, stores[0]),
+            (Width::Avx512, _) => unreachable!("no direct path at {width:?}: the kernel table names none"),
+        }
+    };
+    // Per panel of a tile, its pixels by output row.
+    let mut segments = [[Segment { mask: 0, shift: 0 }; 17]; VNNI_B];
+    let mut counts = [0; VNNI_B];
+    let panels = m0 / MR..m1.div_ceil(MR);
+    if width == Width::Vnni512 && (m1 - m0) * a.kp <= PIXELS_OUTER_A_BYTES {
+        // Pixels outermost: a tile's two panels of input stay in L1 while every A panel passes
+        // (from L2: A is small).
+        let mut q = q0;
+        while q < q1 {
+            let nb = (q1 - q).div_ceil(nr).min(VNNI_B);
+            for v in 0..nb {
+                counts[v] = pixel_segments(q + v * nr, (q + (v + 1) * nr).min(q1), (wp, wo), &mut segments[v]);
+            }
+            let stores = std::array::from_fn(|v| &segments[v][..counts[v]]);
+            panels.clone().for_each(|p| tile(p, q, nb, &stores));
+            q += nb * nr;
+        }
+    } else {
+        // A outermost: one 8-row panel stays in L1 while the tiles pass over the input (in L2),
+        // and A (up to 2.4 MB in ResNet's last stage) is read once.
+        let group = if width == Width::Vnni512 { VNNI_B } else { 1 };
+        for p in panels {
+            let mut q = q0;
+            while q < q1 {
+                let nb = (q1 - q).div_ceil(nr).min(group);
+                for v in 0..nb {
+                    counts[v] = pixel_segments(q + v * nr, (q + (v + 1) * nr).min(q1), (wp, wo), &mut segments[v]);
                 }
-                (Width::Avx2, true) => tile_avx2::<true, true>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, store),
-                (Width::Avx2, false) => tile_avx2::<false, true>(a.panel(p), b, k_offsets, a.kp, c, ldc, rows, store),
-                (Width::Avx512, _) => unreachable!("no direct path at {width:?}: the kernel table names none"),
+                tile(p, q, nb, &std::array::from_fn(|v| &segments[v][..counts[v]]));
+                q += nb * nr;
+            }
+        }
+    }
+}
+
+/// The stores of a direct tile's panel of pixels [start, end) (numbered over the row pitch
+/// `wp`): per output row y it crosses, the lanes with x < wo, to y * wo + x = q - y (wp - wo).
+/// Returns how many it wrote.
+fn pixel_segments(start: usize, end: usize, (wp, wo): (usize, usize), out: &mut [Segment; 17]) -> usize {
+    let mut count = 0;
+    for y in start / wp..=(end - 1) / wp {
+        let (lo, hi) = (start.max(y * wp), end.min(y * wp + wo));
+        if lo < hi {
+            out[count] = Segment { mask: lanes16(lo - start, hi - start), shift: -((y * (wp - wo)) as isize) };
+            count += 1;
+        }
+    }
+    count
+}
+
+/// Output channels per tile of [`matmul_direct_channels`] (two zmm of i32 lanes), and so the
+/// height of its A panels.
+pub(super) const CH_LANES: usize = 32;
+/// Output pixels per tile of [`matmul_direct_channels`], each one broadcast register.
+const CH_PIXELS: usize = 8;
+
+/// The direct path with the output channels on the vector lanes (VNNI): tiles of [`CH_PIXELS`]
+/// output pixels x [`CH_LANES`] channels, each pixel's 4 bytes per block of 4 k broadcast against
+/// 32 channels' weights. No pixel is computed and thrown away (the pixel lanes compute the
+/// columns past each row's end and round the pixels up to 16), and a pixel's bytes can be
+/// anywhere: any stride. Rows [m0, m1) (m0 a multiple of 32) of `a` (panels of [`CH_LANES`]
+/// rows) times the interleaved input `x` (offset by 128, as [`matmul_direct`] reads it), for
+/// output pixels [n0, n1) (pixel n = y * wo + x at x + 4 stride (y * wp + x)); the i32 sums
+/// stored into `c` ([cout, ho * wo], row stride `ldc`, row 0 at `c`). Channels outermost: a
+/// panel of weights (up to 147 KB) is read from memory once, then from L2 for each tile of pixels.
+///
+/// # Safety
+/// `x` holds every byte the offsets reach from those pixels, `c` has the rows and pixels
+/// written, and the CPU has AVX-512 VNNI.
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn matmul_direct_channels(
+    a: &PackedA,
+    m0: usize,
+    m1: usize,
+    x: *const u8,
+    k_offsets: &[u32],
+    (n0, n1): (usize, usize),
+    (wp, wo, stride): (usize, usize, usize),
+    c: *mut i32,
+    ldc: usize,
+) {
+    debug_assert!(m0.is_multiple_of(CH_LANES) && a.height == CH_LANES && 4 * k_offsets.len() == a.kp);
+    for p in m0 / CH_LANES..m1.div_ceil(CH_LANES) {
+        let rows = (m1 - p * CH_LANES).min(CH_LANES);
+        let c = c.add((p * CH_LANES - m0) * ldc);
+        for t in (n0..n1).step_by(CH_PIXELS) {
+            let pixels = (n1 - t).min(CH_PIXELS);
+            // A partial tile repeats its last pixel (read, never stored).
+            let px = std::array::from_fn(|r| {
+                let n = t + r.min(pixels - 1);
+                x.add(4 * stride * (n / wo * wp + n % wo))
+            });
+            tile_vnni512_channels(
+                a.panel(p),
+                &a.offsets[p * CH_LANES..][..CH_LANES],
+                px,
+                k_offsets,
+                a.kp,
+                c.add(t),
+                ldc,
+                (rows, pixels),
+            );
+        }
+    }
+}
+
+/// One tile of [`matmul_direct_channels`]: pixel r's block kb at px[r] + k_offsets[kb], the
+/// weights' at `a` + 128 kb; stores `rows` channels x `pixels` pixels of it into `c` (channel
+/// row stride `ldc`), transposed: the lanes are channels, and a channel is an output row.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn tile_vnni512_channels(
+    a: *const i32,
+    offsets: &[i32],
+    px: [*const u8; CH_PIXELS],
+    k_offsets: &[u32],
+    kp: usize,
+    c: *mut i32,
+    ldc: usize,
+    (rows, pixels): (usize, usize),
+) {
+    let mut acc = [[_mm512_setzero_si512(); 2]; CH_PIXELS];
+    let a = a as *const u8;
+    for kb in 0..kp / 4 {
+        let at = *k_offsets.get_unchecked(kb) as usize;
+        let w = [_mm512_loadu_si512(a.add(128 * kb) as *const _), _mm512_loadu_si512(a.add(128 * kb + 64) as *const _)];
+        for (acc, px) in acc.iter_mut().zip(px) {
+            let b = _mm512_set1_epi32((px.add(at) as *const i32).read_unaligned());
+            acc[0] = _mm512_dpbusd_epi32(acc[0], b, w[0]);
+            acc[1] = _mm512_dpbusd_epi32(acc[1], b, w[1]);
+        }
+    }
+    for v in 0..2 {
+        let offset = _mm512_loadu_si512(offsets.as_ptr().add(16 * v) as *const _);
+        let sums: [__m512i; CH_PIXELS] = std::array::from_fn(|r| _mm512_sub_epi32(acc[r][v], offset));
+        let rows = rows.saturating_sub(16 * v).min(16);
+        store_transposed(&sums, c.add(16 * v * ldc), ldc, (rows, pixels));
+    }
+}
+
+/// `sums[r]` holds pixel r's 16 channels: channel o's pixels [0, pixels) go to c + o * ldc, for
+/// o < rows. A full tile is transposed in registers (two 8x8 blocks of dwords), a partial one
+/// through the stack.
+#[target_feature(enable = "avx512f")]
+unsafe fn store_transposed(sums: &[__m512i; CH_PIXELS], c: *mut i32, ldc: usize, (rows, pixels): (usize, usize)) {
+    if pixels < CH_PIXELS {
+        let mut lanes = [[0i32; 16]; CH_PIXELS];
+        for (l, s) in lanes.iter_mut().zip(sums) {
+            _mm512_storeu_si512(l.as_mut_ptr() as *mut _, *s);
+        }
+        for o in 0..rows {
+            for (r, l) in lanes.iter().enumerate().take(pixels) {
+                *c.add(o * ldc + r) = l[o];
+            }
+        }
+        return;
+    }
+    // Per 128-bit lane L (channels 4L..4L+4): t interleaves pixel pairs, u then holds channel
+    // 4L + j's pixels 0-3 (u[j]) and 4-7 (u[4 + j]).
+    let t: [__m512i; 8] = std::array::from_fn(|i| {
+        let (a, b) = (sums[2 * (i / 2) % 8], sums[2 * (i / 2) % 8 + 1]);
+        if i % 2 == 0 {
+            _mm512_unpacklo_epi32(a, b)
+        } else {
+            _mm512_unpackhi_epi32(a, b)
+        }
+    });
+    // t[0], t[1]: pixels 0,1 (lo, hi); t[2], t[3]: pixels 2,3; t[4..8]: pixels 4-7.
+    let half = |t0: __m512i, t1: __m512i, t2: __m512i, t3: __m512i| {
+        [
+            _mm512_unpacklo_epi64(t0, t2),
+            _mm512_unpackhi_epi64(t0, t2),
+            _mm512_unpacklo_epi64(t1, t3),
+            _mm512_unpackhi_epi64(t1, t3),
+        ]
+    };
+    let (lo, hi) = (half(t[0], t[1], t[2], t[3]), half(t[4], t[5], t[6], t[7]));
+    for j in 0..4 {
+        // [lo.L0, lo.L1, hi.L0, hi.L1] then [lo.L0, hi.L0, lo.L1, hi.L1]: channels j and 4 + j.
+        let a = _mm512_shuffle_i32x4::<0b01_00_01_00>(lo[j], hi[j]);
+        let a = _mm512_shuffle_i32x4::<0b11_01_10_00>(a, a);
+        let b = _mm512_shuffle_i32x4::<0b11_10_11_10>(lo[j], hi[j]);
+        let b = _mm512_shuffle_i32x4::<0b11_01_10_00>(b, b);
+        for (o, row) in [
+            (j, _mm512_castsi512_si256(a)),
+            (4 + j, _mm512_extracti64x4_epi64::<1>(a)),
+            (8 + j, _mm512_castsi512_si256(b)),
+            (12 + j, _mm512_extracti64x4_epi64::<1>(b)),
+        ] {
+            if o < rows {
+                _mm256_storeu_si256(c.add(o * ldc) as *mut __m256i, row);
             }
         }
     }
@@ -339,50 +538,82 @@ struct Segment {
     shift: isize,
 }
 
-/// One tile: up to 2 MR rows (two A panels) x 16 columns, `kp` deep; stores `offsets.len()` rows
-/// of it, each row's lanes as `store` says. Each activation byte b is read as the u8 b + 128, so
-/// one VPDPBUSD per row and block of 4 k covers every sign; the row's 128 x sum(w) is taken off
-/// at the store. B: a packed panel (block kb at b + 64 kb, flipped here), or, `DIRECT`, the
-/// interleaved input (block kb at b + k_offsets[kb], flipped already).
+/// B panels a VNNI tile multiplies at once: 2 x 16 columns x 8 rows is 16 accumulators.
+const VNNI_B: usize = 2;
+
+/// The most A bytes (rows x K) for which [`matmul_direct`] on VNNI puts the pixels outermost
+/// (every A panel read once per tile of pixels, from L2).
+const PIXELS_OUTER_A_BYTES: usize = 256 * 1024;
+
+/// [`tile_vnni512`] over `nb` (1 to [`VNNI_B`]) B panels.
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-unsafe fn tile_vnni512<const DIRECT: bool>(
+unsafe fn tile_vnni512_n<const DIRECT: bool>(
+    nb: usize,
     a: *const i32,
     offsets: &[i32],
     b: *const u8,
+    b_step: usize,
     k_offsets: &[u32],
     kp: usize,
     c: *mut i32,
     ldc: usize,
-    store: &[Segment],
+    stores: &[&[Segment]; VNNI_B],
+) {
+    if nb >= 2 {
+        tile_vnni512::<DIRECT, 2>(a, offsets, b, b_step, k_offsets, kp, c, ldc, [stores[0], stores[1]])
+    } else {
+        tile_vnni512::<DIRECT, 1>(a, offsets, b, b_step, k_offsets, kp, c, ldc, [stores[0]])
+    }
+}
+
+/// One tile: up to MR rows (one A panel) x NB panels of 16 columns, `kp` deep; stores
+/// `offsets.len()` rows of it, panel v's lanes of each row as `store[v]` says (shifts from the
+/// panel's column 0, 16 v from `c`). Each activation byte b is read as the u8 b + 128, so one
+/// VPDPBUSD per row, panel and block of 4 k covers every sign; the row's 128 x sum(w) is taken
+/// off at the store. B: packed panels `b_step` apart (block kb at + 64 kb, flipped here), or,
+/// `DIRECT`, the interleaved input (block kb at + k_offsets[kb], flipped already).
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn tile_vnni512<const DIRECT: bool, const NB: usize>(
+    a: *const i32,
+    offsets: &[i32],
+    b: *const u8,
+    b_step: usize,
+    k_offsets: &[u32],
+    kp: usize,
+    c: *mut i32,
+    ldc: usize,
+    store: [&[Segment]; NB],
 ) {
     let flip = _mm512_set1_epi8(-128);
-    let mut acc = [_mm512_setzero_si512(); 2 * MR];
-    // The second panel follows the first in memory (MR * kp bytes on). A last panel without a
-    // second (8 rows or fewer left) runs alone.
-    let second = offsets.len() > MR;
-    let a2 = a.add(MR * kp / 4);
+    let mut acc = [[_mm512_setzero_si512(); NB]; MR];
     for kb in 0..kp / 4 {
-        let ub = if DIRECT {
-            _mm512_loadu_si512(b.add(*k_offsets.get_unchecked(kb) as usize) as *const _)
-        } else {
-            _mm512_xor_si512(_mm512_loadu_si512(b.add(kb * 64) as *const _), flip)
-        };
+        let at = if DIRECT { *k_offsets.get_unchecked(kb) as usize } else { kb * 64 };
+        let ub: [__m512i; NB] = std::array::from_fn(|v| {
+            let bv = _mm512_loadu_si512(b.add(v * b_step + at) as *const _);
+            if DIRECT {
+                bv
+            } else {
+                _mm512_xor_si512(bv, flip)
+            }
+        });
         let ak = a.add(kb * MR);
-        for r in 0..MR {
-            acc[r] = _mm512_dpbusd_epi32(acc[r], ub, _mm512_set1_epi32(*ak.add(r)));
-        }
-        if second {
-            let ak = a2.add(kb * MR);
-            for r in 0..MR {
-                acc[MR + r] = _mm512_dpbusd_epi32(acc[MR + r], ub, _mm512_set1_epi32(*ak.add(r)));
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let w = _mm512_set1_epi32(*ak.add(r));
+            for (acc, &ub) in acc.iter_mut().zip(&ub) {
+                *acc = _mm512_dpbusd_epi32(*acc, ub, w);
             }
         }
     }
     for (r, (acc, &offset)) in acc.iter().zip(offsets).enumerate() {
-        let v = _mm512_sub_epi32(*acc, _mm512_set1_epi32(offset));
-        for s in store {
-            _mm512_mask_storeu_epi32(c.wrapping_offset((r * ldc) as isize + s.shift), s.mask, v);
+        let offset = _mm512_set1_epi32(offset);
+        for (v, (acc, segments)) in acc.iter().zip(store).enumerate() {
+            let v_acc = _mm512_sub_epi32(*acc, offset);
+            for s in segments {
+                let at = (r * ldc + 16 * v) as isize + s.shift;
+                _mm512_mask_storeu_epi32(c.wrapping_offset(at), s.mask, v_acc);
+            }
         }
     }
 }
@@ -408,7 +639,8 @@ mod tests {
             has.then_some(w)
         })
         .collect();
-        let (cout, k, cols): (usize, usize, usize) = (19, 37, 21);
+        // 37 columns: on VNNI a tile of two panels, then a lone and partial third.
+        let (cout, k, cols): (usize, usize, usize) = (19, 37, 37);
         let kp = k.div_ceil(4) * 4;
         let mut s = 7u64;
         let mut next = |lo: i32| {
@@ -422,7 +654,7 @@ mod tests {
             let want: Vec<i32> = (0..cout * cols)
                 .map(|i| (0..k).map(|kk| a[i / cols * k + kk] as i32 * bm[kk * cols + i % cols] as i32).sum())
                 .collect();
-            let packed = PackedA::new(&a, cout, k, kp);
+            let packed = PackedA::new(&a, cout, k, kp, MR);
             for &width in &widths {
                 let nr = width.nr();
                 let panels = cols.div_ceil(nr);

@@ -58,7 +58,7 @@ pub(super) struct KernelChoice {
     /// fp32: 3x3 stride-1 convolutions run as Winograd F(2x2, 3x3) on this kernel (`winograd`):
     /// where the kernel already runs near the core's sgemm rate and only fewer multiplies pay.
     pub winograd: bool,
-    /// int8: stride-1 convolutions read the quantised input itself, no im2col (`direct`).
+    /// int8: convolutions read the quantised input itself where it pays, no im2col (`direct`).
     pub direct: bool,
 }
 
@@ -110,8 +110,8 @@ fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
             (isa::amx_int8, entry("avx512amx_mmm_i32_16x16", 1, I8K4, Avx512, 64)),
             // Ours: one VPDPBUSD per row and 4 k, the activations' sign folded into the offsets
             // (`maddubs`); tract's 16x16 also sums each column for its offset and adds per row.
-            // Stride-1 convolutions without im2col (`direct`).
-            (dual_fma, maddubs("ppgeo_vnni_i32_16x16", Width::Vnni512, Avx512).with_direct()),
+            // Most convolutions without im2col (`direct`, channel and pixel lanes).
+            (dual_fma, maddubs("ppgeo_vnni_i32_8x32", Width::Vnni512, Avx512).with_direct()),
             (isa::avx512_vnni, entry("avx512vnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
             (isa::avx_vnni, entry("avxvnni_mmm_i32_8x8", 1, I8K4, Avx2, 1)),
             // No 8-bit dot product: ours, on VPMADDUBSW (tract's AVX2 int8 kernel widens to 16
@@ -208,7 +208,7 @@ mod tests {
             let int8_tier = if cap >= Tier::Amx && has("amx") {
                 "amx"
             } else if cap >= Tier::Avx512 && has("avx512") && has("avx512vnni") && dual_fma {
-                "ppgeo_vnni_i32_16x16"
+                "ppgeo_vnni_i32_8x32"
             } else if cap >= Tier::Avx512 && has("avx512") && has("avx512vnni") {
                 "avx512vnni"
             } else if cap >= Tier::AvxVnni && has("avxvnni") {
@@ -241,7 +241,7 @@ mod tests {
         for reflect in [false, true] {
             let g = geometry(reflect);
             let (x, w, b) = case(cin, cout, &g, 3, 2.0);
-            // A kernel that reads stride-1 inputs directly runs on im2col panels too.
+            // A kernel that reads its inputs directly runs on im2col panels too.
             let int8: Vec<_> = all_runnable(ConvPath::Int8)
                 .into_iter()
                 .flat_map(|k| if k.direct { vec![k, KernelChoice { direct: false, ..k }] } else { vec![k] })
