@@ -1,16 +1,22 @@
-"""onnxruntime latency on the exported models and their golden inputs, for `ppgeo-bench`.
+"""onnxruntime latency on the exported models and their golden inputs, served to `ppgeo-bench`.
 
-Times each fp32 network and, where the export wrote them, the u8s8 QDQ copies (`<net>.u8s8.onnx`:
-uint8 activations, int8 weights per channel, onnxruntime's fast x86 int8 layout), at 1 and 2
-threads, with onnxruntime's default thread spinning and with spinning off. "policy" is the policy
-tick (encoder + cilrs + planner + motion), "policy.u8s8" the same with the u8s8 encoder.
+The bench alternates short batches of onnxruntime runs (this process) with batches of its own
+runs of the same network, so that both sides see the same moments of a shared machine; the ratios
+it reports are of medians over all batches.
 
-Prints JSON on stdout: {"spin": {file: {"1": {"median_ms", "p99_ms"}, "2": {...}}, ...},
-"nospin": {...}}.
+Protocol, one line each way: the bench writes `time KEY THREADS SPIN RUNS` and reads back
+`{"ms": [...]}` (RUNS timed runs after 3 warm-up runs the first time that session is used; with
+spinning, sent once the pool has stopped spinning), or `{"error": "..."}`. KEY is a model file (`encoder.onnx`, or an export's u8s8 QDQ copy such as
+`encoder.u8s8.onnx`: uint8 activations, int8 weights per channel, onnxruntime's fast x86 int8
+layout), or `policy` / `policy.u8s8`: the policy tick (encoder + cilrs + planner + motion, with the
+fp32 or the u8s8 encoder). SPIN is 1 for onnxruntime's default thread spinning between runs, 0
+for spinning off. `quit` (or end of input) ends it.
 """
 import argparse
 import json
 import os
+import resource
+import sys
 import time
 
 import numpy as np
@@ -25,7 +31,7 @@ def golden_inputs(models):
     enc = fx["outputs"]["encoder"]
     image = read(fx["input"])
     feature = read(enc["feature"])
-    return {
+    ins = {
         "encoder.onnx": {"image": image},
         "depth.onnx": {"image": image},
         "motion.onnx": {"feature_map": read(enc["feature_map"])},
@@ -34,6 +40,11 @@ def golden_inputs(models):
                        "command": np.array([[0, 0, 0, 1]], np.float32)},
         "pose.onnx": {"image_pair": np.concatenate([image, read(fx1["input"])], 1)},
     }
+    for f in list(ins):
+        q = f[:-len(".onnx")] + ".u8s8.onnx"
+        if os.path.exists(os.path.join(models, q)):
+            ins[q] = ins[f]
+    return ins
 
 
 def session(path, threads, spin):
@@ -47,46 +58,91 @@ def session(path, threads, spin):
     return ort.InferenceSession(path, o, providers=["CPUExecutionProvider"])
 
 
-def timed(fn, runs):
-    for _ in range(3):
-        fn()
-    ms = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        fn()
-        ms.append((time.perf_counter() - t) * 1e3)
-    ms.sort()
-    return {"median_ms": ms[len(ms) // 2], "p99_ms": ms[round((len(ms) - 1) * 0.99)]}
+class Sessions:
+    """The sessions of the network being measured, for every thread count and spin setting: a
+    request for another network drops them (one network's copies in memory at a time)."""
+
+    def __init__(self, models):
+        self.models = models
+        self.ins = golden_inputs(models)
+        self.family = None
+        self.open = {}
+
+    def get(self, file, threads, spin):
+        key = (file, threads, spin)
+        if key not in self.open:
+            self.open[key] = session(os.path.join(self.models, file), threads, spin)
+        return self.open[key]
+
+    def runner(self, key, threads, spin):
+        """A function running KEY once, and whether its sessions are new (to warm up)."""
+        family = "policy" if key.startswith("policy") else key.split(".")[0]
+        if family != self.family:
+            self.open.clear()
+            self.family = family
+        fresh = len(self.open)
+        if key in ("policy", "policy.u8s8"):
+            encoder = "encoder.onnx" if key == "policy" else "encoder.u8s8.onnx"
+            if encoder not in self.ins:
+                raise KeyError(f"{key}: the export wrote no {encoder}")
+            enc, cilrs, planner, motion = (self.get(f, threads, spin) for f in
+                                           (encoder, "cilrs.onnx", "planner.onnx", "motion.onnx"))
+            ins = self.ins
+
+            def run():
+                feat, fmap = enc.run(None, ins["encoder.onnx"])
+                cilrs.run(None, {**ins["cilrs.onnx"], "feature": feat})
+                planner.run(None, {"feature": feat})
+                motion.run(None, {"feature_map": fmap})
+        else:
+            if key not in self.ins:
+                raise KeyError(f"{key}: no such model in {self.models}")
+            s, x = self.get(key, threads, spin), self.ins[key]
+
+            def run():
+                s.run(None, x)
+        return run, len(self.open) > fresh
+
+
+def quiesce(step=0.02, limit=1.0):
+    """Wait until this process is idle: a spinning pool keeps a core busy for about 50 ms after a
+    run, which would slow whatever is timed next (tract's batch, or onnxruntime's own without
+    spinning)."""
+    waited = 0.0
+    while waited < limit:
+        r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        time.sleep(step)
+        r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        waited += t1 - t0
+        if (r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime) < 0.05 * (t1 - t0):
+            return
 
 
 def main():
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--models", required=True)
-    p.add_argument("--runs", type=int, default=20)
     a = p.parse_args()
-    ins = golden_inputs(a.models)
-    for f in list(ins):
-        q = f[:-len(".onnx")] + ".u8s8.onnx"
-        if os.path.exists(os.path.join(a.models, q)):
-            ins[q] = ins[f]
-    out = {}
-    for mode, spin in (("spin", True), ("nospin", False)):
-        res = out[mode] = {}
-        for threads in (1, 2):
-            sess = {f: session(os.path.join(a.models, f), threads, spin) for f in ins}
-            for f, x in ins.items():
-                res.setdefault(f, {})[str(threads)] = timed(lambda: sess[f].run(None, x), a.runs)
-
-            def policy(encoder):
-                feat, fmap = sess[encoder].run(None, ins["encoder.onnx"])
-                sess["cilrs.onnx"].run(None, {**ins["cilrs.onnx"], "feature": feat})
-                sess["planner.onnx"].run(None, {"feature": feat})
-                sess["motion.onnx"].run(None, {"feature_map": fmap})
-            res.setdefault("policy", {})[str(threads)] = timed(lambda: policy("encoder.onnx"), a.runs)
-            if "encoder.u8s8.onnx" in sess:
-                res.setdefault("policy.u8s8", {})[str(threads)] = timed(lambda: policy("encoder.u8s8.onnx"), a.runs)
-            del sess
-    print(json.dumps(out))
+    sessions = Sessions(a.models)
+    for line in sys.stdin:
+        words = line.split()
+        if not words or words[0] == "quit":
+            break
+        try:
+            _, key, threads, spin, runs = words
+            run, fresh = sessions.runner(key, int(threads), spin == "1")
+            for _ in range(3 if fresh else 0):
+                run()
+            ms = []
+            for _ in range(int(runs)):
+                t = time.perf_counter()
+                run()
+                ms.append((time.perf_counter() - t) * 1e3)
+            if spin == "1":
+                quiesce()
+            reply = {"ms": ms}
+        except Exception as e:  # the bench reports it and stops
+            reply = {"error": f"{line.strip()}: {e}"}
+        print(json.dumps(reply), flush=True)
 
 
 if __name__ == "__main__":

@@ -235,7 +235,9 @@ fn run(config: &Config, args: Args) -> Result<(), String> {
     let (nets, accuracy) = match &ort_script {
         None => (vec![], vec![]),
         Some(script) => {
-            log::info!("part 1: per-network latency, onnxruntime then tract ({runs} timed runs each)");
+            log::info!(
+                "part 1: per-network latency, tract and onnxruntime in alternating batches ({runs} timed runs each)"
+            );
             (
                 networks::measure(conv, &manifest, models, runs, &python(&args), script)?,
                 networks::accuracy(&manifest, args.accuracy_frames.as_deref())?,

@@ -1,13 +1,16 @@
 //! Part 1 of `ppgeo-bench`: per-network latency of tract at 1 and 2 threads, on the convolution path
 //! the config resolves to on this CPU (`models.conv`, as the daemon loads it) and on every other
-//! path the CPU has (tract's own, the reference, last), and of onnxruntime on the same ONNX files and golden inputs
-//! measured in the same run (scripts/ort_bench.py), as ratios: against onnxruntime fp32, and against
-//! onnxruntime int8 (the export's u8s8 QDQ copies, onnxruntime's fast int8 layout) where the network
-//! has one, each at the faster of onnxruntime's two thread-pool settings (spinning on, its
-//! default, and off). Also the accuracy of each reduced-precision path against fp32
-//! (runtime/src/inference/accuracy.rs).
+//! path the CPU has (tract's own, the reference, last), and of onnxruntime on the same ONNX files
+//! and golden inputs (scripts/ort_bench.py, in batches alternating with tract's on the configured
+//! path), as ratios: against onnxruntime fp32, and against onnxruntime int8 (the export's u8s8 QDQ
+//! copies, onnxruntime's fast int8 layout) where the network has one, each at the faster of
+//! onnxruntime's two thread-pool settings (spinning on, its default, and off). Also the accuracy
+//! of each reduced-precision path against fp32 (runtime/src/inference/accuracy.rs).
 
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Write};
 use std::path::Path;
+use std::process::{Child, ChildStdin, ChildStdout, Stdio};
 use std::time::Instant;
 
 use ppgeo_runtime::accuracy::{compare, evaluation_frames, Accuracy, Bound};
@@ -91,59 +94,109 @@ fn inputs(index: &Index, file: &str) -> Result<Vec<NamedInput>, String> {
     })
 }
 
-/// (median, p99) ms of `f` over `runs` timed calls after 3 warm-up calls.
-fn timed(runs: usize, mut f: impl FnMut() -> Result<(), String>) -> Result<(f64, f64), String> {
+/// Batches each side's runs are split into, alternating between onnxruntime and tract: on a
+/// shared VM whose speed moves by up to 2x from one minute to the next, both sides then see the
+/// same moments, and their ratio holds where separate passes could differ by a third.
+const BATCHES: usize = 5;
+
+/// One network (or the policy tick) loaded on tract, with its inputs: one call, one run. Warmed
+/// up with 3 runs.
+type TractRun = Box<dyn FnMut() -> Result<(), String>>;
+
+fn tract_run(m: &Manifest, index: &Index, file: &str, compute: Compute) -> Result<TractRun, String> {
+    let mut run: TractRun = if file == "policy" {
+        let mut p = Policy::load(m, compute).map_err(|e| e.to_string())?;
+        p.image_mut().copy_from_slice(&index.read_f32(&index.fixtures[0].input).map_err(|e| e.to_string())?);
+        Box::new(move || p.run(5.0, NavCommand::LaneFollow).map(|_| ()).map_err(|e| e.to_string()))
+    } else {
+        let mut net = Network::load(m, file, compute).map_err(|e| e.to_string())?;
+        let ins = inputs(index, file)?;
+        let mut tensors: Vec<Option<TValue>> = vec![None; ins.len()];
+        for (name, shape, data) in &ins {
+            let mut t = InputTensor::zeros(shape);
+            t.as_mut_slice().copy_from_slice(data);
+            tensors[net.input_index(name).map_err(|e| e.to_string())?] = Some(t.value());
+        }
+        Box::new(move || {
+            let args = tensors.iter().map(|t| t.clone().expect("every input set")).collect::<TVec<_>>();
+            net.run(args).map(|_| ()).map_err(|e| e.to_string())
+        })
+    };
     for _ in 0..3 {
-        f()?;
+        run()?;
     }
-    let mut ms = Vec::with_capacity(runs);
-    for _ in 0..runs {
-        let t = Instant::now();
-        f()?;
-        ms.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    let s = stats(&ms).ok_or("--runs must be at least 1")?;
+    Ok(run)
+}
+
+/// ms of `runs` timed calls of `run`.
+fn timed(runs: usize, run: &mut TractRun) -> Result<Vec<f64>, String> {
+    (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            run()?;
+            Ok(t.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect()
+}
+
+/// (median, p99) of `ms`.
+fn summary(ms: &[f64]) -> Result<(f64, f64), String> {
+    let s = stats(ms).ok_or("--runs must be at least 1")?;
     Ok((s.median, s.p99))
 }
 
-fn time_tract(m: &Manifest, index: &Index, file: &str, compute: Compute, runs: usize) -> Result<(f64, f64), String> {
-    let mut net = Network::load(m, file, compute).map_err(|e| e.to_string())?;
-    let ins = inputs(index, file)?;
-    let mut tensors: Vec<Option<TValue>> = vec![None; ins.len()];
-    for (name, shape, data) in &ins {
-        let mut t = InputTensor::zeros(shape);
-        t.as_mut_slice().copy_from_slice(data);
-        tensors[net.input_index(name).map_err(|e| e.to_string())?] = Some(t.value());
+/// onnxruntime in a Python child (scripts/ort_bench.py) that times what it is asked, one batch at
+/// a time.
+struct Ort {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+}
+
+impl Ort {
+    fn spawn(python: &Path, script: &Path, models: &Path) -> Result<Self, String> {
+        let mut child = std::process::Command::new(python)
+            .arg(script)
+            .arg("--models")
+            .arg(models)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .map_err(|e| format!("cannot run {} (needed for the onnxruntime figures): {e}", python.display()))?;
+        let (stdin, stdout) = (child.stdin.take().expect("piped"), child.stdout.take().expect("piped"));
+        Ok(Ort { child, stdin, stdout: BufReader::new(stdout) })
     }
-    timed(runs, || {
-        let args = tensors.iter().map(|t| t.clone().expect("every input set")).collect::<TVec<_>>();
-        net.run(args).map(|_| ()).map_err(|e| e.to_string())
-    })
-}
 
-fn time_policy(m: &Manifest, index: &Index, compute: Compute, runs: usize) -> Result<(f64, f64), String> {
-    let mut p = Policy::load(m, compute).map_err(|e| e.to_string())?;
-    p.image_mut().copy_from_slice(&index.read_f32(&index.fixtures[0].input).map_err(|e| e.to_string())?);
-    timed(runs, || p.run(5.0, NavCommand::LaneFollow).map(|_| ()).map_err(|e| e.to_string()))
-}
-
-fn ort(python: &Path, script: &Path, models: &Path, runs: usize) -> Result<Value, String> {
-    let out = std::process::Command::new(python)
-        .arg(script)
-        .arg("--models")
-        .arg(models)
-        .arg("--runs")
-        .arg(runs.to_string())
-        .output()
-        .map_err(|e| format!("cannot run {} (needed for the onnxruntime figures): {e}", python.display()))?;
-    if !out.status.success() {
-        return Err(format!("onnxruntime bench failed: {}", String::from_utf8_lossy(&out.stderr)));
+    /// ms of `runs` runs of `key` (a model file, or "policy" / "policy.u8s8").
+    fn time(&mut self, key: &str, threads: usize, spin: bool, runs: usize) -> Result<Vec<f64>, String> {
+        let failed = |e: String| format!("onnxruntime bench: {e}");
+        writeln!(self.stdin, "time {key} {threads} {} {runs}", u8::from(spin)).map_err(|e| failed(e.to_string()))?;
+        let mut line = String::new();
+        if self.stdout.read_line(&mut line).map_err(|e| failed(e.to_string()))? == 0 {
+            return Err(failed("its process ended (its error is above)".into()));
+        }
+        let reply: Value = serde_json::from_str(&line).map_err(|e| failed(format!("{e} in {line:?}")))?;
+        if let Some(e) = reply["error"].as_str() {
+            return Err(failed(e.into()));
+        }
+        reply["ms"]
+            .as_array()
+            .and_then(|v| v.iter().map(Value::as_f64).collect())
+            .ok_or_else(|| failed(format!("no timings in {line:?}")))
     }
-    serde_json::from_slice(&out.stdout).map_err(|e| format!("onnxruntime bench output: {e}"))
 }
 
-/// Measure onnxruntime (a Python child), then tract, one network at a time: on `configured` (the
-/// path the config resolves to) first.
+impl Drop for Ort {
+    fn drop(&mut self) {
+        let _ = writeln!(self.stdin, "quit");
+        let _ = self.child.wait();
+    }
+}
+
+/// Measure tract and onnxruntime one network at a time: on `configured` (the path the config
+/// resolves to) first, in batches alternating with onnxruntime's fp32 and u8s8 copies (each at
+/// both spin settings), then tract alone on every other path the CPU has, against those
+/// onnxruntime figures.
 pub fn measure(
     configured: ConvPath,
     m: &Manifest,
@@ -153,19 +206,16 @@ pub fn measure(
     ort_script: &Path,
 ) -> Result<Vec<Row>, String> {
     let index = Index::load(models).map_err(|e| e.to_string())?;
-    let ort = ort(python, ort_script, models, runs)?;
-    let ort_of = |key: &str, threads: usize| -> Option<Peer> {
-        let at = |mode: &str| {
-            let o = &ort[mode][key][threads.to_string()];
-            Some((o["median_ms"].as_f64()?, o["p99_ms"].as_f64()?))
-        };
-        Some(Peer { spin: at("spin")?, nospin: at("nospin")? })
-    };
-    let ort_fp32 = |key: &str, threads: usize| {
-        ort_of(key, threads).ok_or_else(|| format!("onnxruntime bench output has no {key} at {threads} threads"))
-    };
+    let mut ort = Ort::spawn(python, ort_script, models)?;
+    let per_batch = runs.div_ceil(BATCHES);
+    // (network, key of its file or of the policy tick), in table order.
+    let networks: Vec<(&str, &str)> = NETWORKS.iter().map(|f| (*f, *f)).chain([("policy tick", "policy")]).collect();
     let u8s8_key =
         |key: &str| key.strip_suffix(".onnx").map_or(format!("{key}.u8s8"), |stem| format!("{stem}.u8s8.onnx"));
+    let has_u8s8 = |key: &str| {
+        let file = if key == "policy" { "encoder.u8s8.onnx".to_string() } else { u8s8_key(key) };
+        models.join(file).is_file()
+    };
     // The path the daemon runs first, then every other one this CPU has (tract's own last).
     let mut paths = vec![configured];
     paths.extend(
@@ -173,27 +223,51 @@ pub fn measure(
             .into_iter()
             .filter(|p| *p != configured && p.available()),
     );
+    let mut peers: HashMap<(&str, usize), (Peer, Option<Peer>)> = HashMap::new();
     let mut rows = vec![];
     for conv in paths {
         let name = conv.name().to_string();
         for threads in [1, 2] {
             let compute = Compute { threads: Threads(threads), conv };
-            let row = |network: &str, key: &str, tract| -> Result<Row, String> {
-                Ok(Row {
+            for &(network, key) in &networks {
+                log::info!("tract {network}, {threads} thread(s), conv {name}");
+                let mut run = tract_run(m, &index, key, compute)?;
+                let mut tract = vec![];
+                if conv == configured {
+                    let keys: Vec<String> =
+                        [key.to_string()].into_iter().chain(has_u8s8(key).then(|| u8s8_key(key))).collect();
+                    let mut theirs: HashMap<(usize, bool), Vec<f64>> = HashMap::new();
+                    for _ in 0..BATCHES {
+                        tract.extend(timed(per_batch, &mut run)?);
+                        for (i, k) in keys.iter().enumerate() {
+                            for spin in [true, false] {
+                                theirs.entry((i, spin)).or_default().extend(ort.time(k, threads, spin, per_batch)?);
+                            }
+                        }
+                    }
+                    let peer = |i: usize| -> Result<Option<Peer>, String> {
+                        match (theirs.get(&(i, true)), theirs.get(&(i, false))) {
+                            (Some(spin), Some(nospin)) => {
+                                Ok(Some(Peer { spin: summary(spin)?, nospin: summary(nospin)? }))
+                            }
+                            _ => Ok(None),
+                        }
+                    };
+                    peers.insert((key, threads), (peer(0)?.expect("fp32 measured"), peer(1)?));
+                } else {
+                    tract = timed(runs, &mut run)?;
+                }
+                let (ort, ort_u8s8) = peers[&(key, threads)];
+                rows.push(Row {
                     network: network.into(),
                     threads,
                     conv: name.clone(),
                     kernel: conv.kernel().unwrap_or("-").into(),
-                    tract,
-                    ort: ort_fp32(key, threads)?,
-                    ort_u8s8: ort_of(&u8s8_key(key), threads),
-                })
-            };
-            for file in NETWORKS {
-                log::info!("tract {file}, {threads} thread(s), conv {name}");
-                rows.push(row(file, file, time_tract(m, &index, file, compute, runs)?)?);
+                    tract: summary(&tract)?,
+                    ort,
+                    ort_u8s8,
+                });
             }
-            rows.push(row("policy tick", "policy", time_policy(m, &index, compute, runs)?)?);
         }
     }
     Ok(rows)
