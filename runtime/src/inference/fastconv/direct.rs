@@ -36,6 +36,12 @@ use super::Geometry;
 /// before the plane's end.
 const SLACK: usize = 64;
 
+/// What packing one byte of a strided convolution's im2col panels costs, in multiply-adds of
+/// the tiles: so that the stems (7x7 stride 2 over 3 or 6 channels) take channel lanes even with
+/// K grown by a third in groups of 4 channels. On Zen 5 that made the encoder's stem 0.90 -> 0.71
+/// ms and PoseNet's 1.38 -> 1.10 (the fastest of 40 interleaved runs each).
+const STRIDED_PACK_MACS: usize = 32;
+
 /// What a direct tile's vector lanes hold.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) enum Lanes {
@@ -66,9 +72,9 @@ impl Direct {
     /// where the multiply-adds its tiles compute cost at most what im2col's panels of `nr`
     /// pixels would (plus 3 % for pixel lanes: the packing, about 5 % of a convolution's time on
     /// Zen 5). Channel lanes (`channel_lanes`: the kernel has them) round the pixels up to 8 and
-    /// the channels to 32, at any stride: every ResNet convolution but the stem (whose K grows
-    /// by a third in groups of 4 channels) and the strided 1x1 downsamples takes them, and
-    /// DepthNet's decoder down to 32 channels. Pixel lanes (stride 1 only) compute the columns
+    /// the channels to 32, at any stride (a strided im2col's gathers counted too,
+    /// [`STRIDED_PACK_MACS`]): every ResNet convolution but the strided 1x1 downsamples takes
+    /// them, and DepthNet's decoder down to 32 channels. Pixel lanes (stride 1 only) compute the columns
     /// past each row's end and round up to `nr` pixels: the decoder's 16- and 1-channel
     /// convolutions at full resolution take them, and without channel lanes ResNet's first
     /// stage (1.5 % more than im2col; its last stage would cost 28 % more).
@@ -82,10 +88,13 @@ impl Direct {
         let channels = cout.div_ceil(32) * 32 * (ho * wo).div_ceil(8) * 8 * k_direct;
         let pixels = cout.div_ceil(8) * 8 * ((ho - 1) * Self::pitch(g) + wo).div_ceil(nr) * nr * k_direct;
         let stride1 = g.stride == 1;
+        // A strided im2col gathers its panels: worth about STRIDED_PACK_MACS multiply-adds a
+        // packed byte.
+        let strided_packing = if stride1 { 0 } else { STRIDED_PACK_MACS * (ho * wo).div_ceil(nr) * nr * k_im2col };
         // A strided 1x1 convolution reads a quarter of its input's pixels, and interleaving all
         // of them costs more than its small im2col (ResNet's downsamples: +25 to +70 %).
         let reads_all = stride1 || taps > 1;
-        if channel_lanes && reads_all && channels <= im2col && (!stride1 || channels <= pixels) {
+        if channel_lanes && reads_all && channels <= im2col + strided_packing && (!stride1 || channels <= pixels) {
             Some(Lanes::Channels)
         } else {
             (stride1 && 100 * pixels <= 103 * im2col).then_some(Lanes::Pixels)
@@ -289,10 +298,19 @@ mod tests {
             // A partial block of 32 channels, a reflected border.
             (geometry(3, 7, 3, 3, 1, true), 11, 56, Activation::Elu, false, [Some(Channels), None]),
             // Stride 2 (channel lanes only): a 3x3 convolution whose right taps reach the next
-            // row's left border; a strided 1x1 (a downsample) stays on im2col.
+            // row's left border; a stem (7x7 over 3 channels, K grown by a third); a strided 1x1
+            // (a downsample) stays on im2col.
             (
                 Geometry { stride: 2, ..geometry(10, 21, 3, 3, 1, false) },
                 12,
+                64,
+                Activation::Relu,
+                false,
+                [Some(Channels), None],
+            ),
+            (
+                Geometry { stride: 2, ..geometry(20, 30, 7, 7, 3, false) },
+                3,
                 64,
                 Activation::Relu,
                 false,
