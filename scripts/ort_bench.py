@@ -8,8 +8,8 @@ Protocol, one line each way: the bench writes `time KEY THREADS SPIN RUNS` and r
 `{"ms": [...]}` (RUNS timed runs after 3 warm-up runs the first time that session is used; with
 spinning, sent once the pool has stopped spinning), or `{"error": "..."}`. KEY is a model file (`encoder.onnx`, or an export's u8s8 QDQ copy such as
 `encoder.u8s8.onnx`: uint8 activations, int8 weights per channel, onnxruntime's fast x86 int8
-layout), or `policy` / `policy.u8s8`: the policy tick (encoder + cilrs + planner + motion, with the
-fp32 or the u8s8 encoder). SPIN is 1 for onnxruntime's default thread spinning between runs, 0
+layout), or `policy` / `policy.u8s8`: the policy tick (encoder + cilrs + planner + motion, all fp32, or with
+the u8s8 copies of the encoder and of the motion head where the export wrote them). SPIN is 1 for onnxruntime's default thread spinning between runs, 0
 for spinning off. `quit` (or end of input) ends it.
 """
 import argparse
@@ -82,11 +82,15 @@ class Sessions:
             self.family = family
         fresh = len(self.open)
         if key in ("policy", "policy.u8s8"):
-            encoder = "encoder.onnx" if key == "policy" else "encoder.u8s8.onnx"
+            # The u8s8 tick takes every u8s8 copy the export wrote (the encoder's, the motion
+            # head's): what a user of onnxruntime's int8 would run.
+            u8s8 = lambda f: f.replace(".onnx", ".u8s8.onnx") if key == "policy.u8s8" else f
+            encoder = u8s8("encoder.onnx")
             if encoder not in self.ins:
                 raise KeyError(f"{key}: the export wrote no {encoder}")
+            motion = u8s8("motion.onnx") if u8s8("motion.onnx") in self.ins else "motion.onnx"
             enc, cilrs, planner, motion = (self.get(f, threads, spin) for f in
-                                           (encoder, "cilrs.onnx", "planner.onnx", "motion.onnx"))
+                                           (encoder, "cilrs.onnx", "planner.onnx", motion))
             ins = self.ins
 
             def run():

@@ -317,7 +317,7 @@ pub fn table(rows: &[Row], runs: usize) -> Table {
              (models.conv as resolved on this CPU first, then the others), on {}; medians; ort = onnxruntime \
              with its thread pool spinning (its default) and not; tract/ort = our median over the faster of the \
              two; ort u8s8 = onnxruntime on the export's QDQ copy with uint8 activations and int8 per-channel \
-             weights (policy tick: u8s8 encoder)",
+             weights (policy tick: the u8s8 encoder and motion head)",
             kernels(rows)
         ),
     }
@@ -370,6 +370,7 @@ pub fn accuracy_table(rows: &[(String, Accuracy)], b: &Bound) -> Table {
             "waypoints max abs diff m",
             "depth median rel",
             "PoseNet motion max abs diff",
+            "motion head max abs diff",
             "within bound",
         ]
         .map(String::from)
@@ -384,13 +385,15 @@ pub fn accuracy_table(rows: &[(String, Accuracy)], b: &Bound) -> Table {
                     format!("{:.2e}", a.waypoints_m),
                     format!("{:.2e}", a.depth_median_rel),
                     format!("{:.2e}", a.motion),
+                    format!("{:.2e}", a.motion_head),
                     if a.within(b) { "yes" } else { "NO" }.into(),
                 ]
             })
             .collect(),
         note: format!(
-            "bound: control {}, waypoints {} m, depth {} median relative; frames = the --accuracy-frames \
-                       images the int8 calibration did not see (without them, the golden frames)",
+            "bound: control {}, waypoints {} m, depth {} median relative (the motions are reported, not \
+                       bounded); frames = the --accuracy-frames images the int8 calibration did not see (without \
+                       them, the golden frames)",
             b.control, b.waypoints_m, b.depth_median_rel
         ),
     }

@@ -5,7 +5,8 @@ A `Judge` runs the fp32 file once per frame and keeps its outputs; `worst(copy)`
 int8 copy (a path or serialised ONNX) on the same frames and returns the worst difference per
 quantity. The encoder is judged through the policy heads (fp32 CILRS and planner: the control
 under each of the four commands, and the waypoints), DepthNet by its median relative depth error,
-PoseNet by its motion (reported, not bounded). The held-out check of the export and the choice of
+PoseNet by its motion and the policy's motion head (fed the fp32 encoder's feature map) by its
+own (both reported, not bounded). The held-out check of the export and the choice of
 the convolutions int8 keeps in float both judge through here.
 """
 from __future__ import annotations
@@ -20,7 +21,13 @@ from .ort import ort_session
 
 #: The networks the export quantises, and the quantities each is judged by.
 JUDGED = {"encoder.onnx": ("control", "waypoints_m"), "depth.onnx": ("depth_median_rel",),
-          "pose.onnx": ("motion",)}
+          "pose.onnx": ("motion",), "motion.onnx": ("motion_head",)}
+
+
+def feature_maps(out_dir: str, xs: list[np.ndarray]) -> list[np.ndarray]:
+    """The fp32 encoder's feature map of each image tensor: what the motion head sees."""
+    encoder = ort_session(os.path.join(out_dir, "encoder.onnx"))
+    return [encoder.run(["feature_map"], {"image": x})[0] for x in xs]
 
 
 class Judge:
@@ -35,6 +42,8 @@ class Judge:
             # Each frame with the one before it (the first with itself), as the runtime pairs them.
             self.inputs = [{"image_pair": np.concatenate([xs[i - 1] if i else x, x], axis=1)}
                            for i, x in enumerate(xs)]
+        elif file == "motion.onnx":
+            self.inputs = [{"feature_map": f} for f in feature_maps(out_dir, xs)]
         else:
             self.inputs = [{"image": x} for x in xs]
         if file == "encoder.onnx":
@@ -69,11 +78,12 @@ class Judge:
                 rel = float(np.median(np.abs(got[0] - ref[0]) / ref[0]))
                 worst["depth_median_rel"] = max(worst["depth_median_rel"], rel)
             else:
-                worst["motion"] = max(worst["motion"], *(float(np.abs(a - b).max()) for a, b in zip(ref, got)))
+                q = self.quantities[0]
+                worst[q] = max(worst[q], *(float(np.abs(a - b).max()) for a, b in zip(ref, got)))
         return worst
 
     def bounded(self) -> bool:
-        """Whether the bound speaks of this network's outputs (PoseNet's motion is only reported)."""
+        """Whether the bound speaks of this network's outputs (the motions are only reported)."""
         return any(q in BOUND for q in self.quantities)
 
 

@@ -29,7 +29,7 @@ from onnx import numpy_helper
 from . import float_convs, preprocess, qdq
 from .accuracy import BOUND, within_bound
 from .checkpoints import sha256_file
-from .judge import JUDGED, Judge
+from .judge import JUDGED, Judge, feature_maps
 
 SCHEME = ("onnxruntime quantize_static, QDQ, MinMax calibration; activations int8 symmetric per "
           "tensor, weights int8 symmetric per output channel; Conv only")
@@ -37,14 +37,20 @@ SCHEME_U8S8 = ("onnxruntime quantize_static, QDQ, MinMax calibration; activation
                "tensor, weights int8 symmetric per output channel; Conv only")
 
 
-def calibration_inputs(file: str, frames: list[tuple[str, np.ndarray]]) -> list[dict[str, np.ndarray]] | None:
-    """The inputs each network sees on `frames` (consecutive pairs for PoseNet); None for the
-    head networks, whose inputs are features rather than images."""
+def calibration_inputs(file: str, frames: list[tuple[str, np.ndarray]],
+                       out_dir: str | None = None) -> list[dict[str, np.ndarray]] | None:
+    """The inputs each network with convolutions sees on `frames` (consecutive pairs for PoseNet;
+    the fp32 encoder's feature maps, from `out_dir`, for the motion head); None for the CILRS and
+    planner heads, which have none."""
     xs = [preprocess.to_tensor(rgb) for _, rgb in frames]
     if file in ("encoder.onnx", "depth.onnx"):
         return [{"image": x} for x in xs]
     if file == "pose.onnx":
         return [{"image_pair": np.concatenate([a, b], axis=1)} for a, b in zip(xs, xs[1:])]
+    if file == "motion.onnx":
+        if out_dir is None:
+            raise ValueError("the motion head's calibration inputs need the exported encoder (out_dir)")
+        return [{"feature_map": f} for f in feature_maps(out_dir, xs)]
     return None
 
 
@@ -123,7 +129,7 @@ def calibrate_int8(out_dir: str, files: dict, frames: list[tuple[str, np.ndarray
     every convolution in int8 would be too far from fp32 on these frames, the ones to keep in float
     are chosen first (float_convs), and both copies leave them in float."""
     for file in list(files):
-        inputs = calibration_inputs(file, frames)
+        inputs = calibration_inputs(file, frames, out_dir)
         if inputs is None:
             continue
         t = time.monotonic()

@@ -61,7 +61,7 @@ def test_calibration_and_held_out_frames_are_disjoint():
 
 def test_int8_copies_are_recorded_with_their_precision(calibrated):
     out, files, calibration, _ = calibrated
-    for f in ("encoder.onnx", "depth.onnx", "pose.onnx"):
+    for f in ("encoder.onnx", "depth.onnx", "pose.onnx", "motion.onnx"):
         ref = files[f]["int8"]["reference"]
         assert ref == f.replace(".onnx", ".int8.onnx")
         e = files[ref]
@@ -86,7 +86,7 @@ def test_int8_copies_are_recorded_with_their_precision(calibrated):
 def test_u8s8_copies_have_asymmetric_uint8_activations(calibrated):
     """The bench's onnxruntime int8 peer: uint8 activations with zero points, int8 weights."""
     out, files, _, _ = calibrated
-    for f in ("encoder.onnx", "depth.onnx", "pose.onnx"):
+    for f in ("encoder.onnx", "depth.onnx", "pose.onnx", "motion.onnx"):
         copy = f.replace(".onnx", ".u8s8.onnx")
         e = files[copy]
         assert e["precision"] == "u8s8" and e["quantized_from"] == f
@@ -105,9 +105,9 @@ def test_activation_scales_are_the_calibration_frames_max_abs(calibrated):
     """Independent of onnxruntime's quantiser: run the fp32 file, take each convolution input's
     max |x| over the calibration frames, and compare with the recorded symmetric scale."""
     out, files, calibration, _ = calibrated
-    for f in ("encoder.onnx", "pose.onnx"):
+    for f in ("encoder.onnx", "pose.onnx", "motion.onnx"):
         scales = files[f]["int8"]["activation_scales"]
-        maxabs = conv_inputs(os.path.join(out, f), quantize.calibration_inputs(f, calibration))
+        maxabs = conv_inputs(os.path.join(out, f), quantize.calibration_inputs(f, calibration, out))
         assert set(scales) == set(maxabs), f
         for conv, s in scales.items():
             # Symmetric int8 in [-127, 127]: scale = max|x| / 127 (the runtime clamps to the same range).

@@ -37,6 +37,9 @@ pub struct Accuracy {
     pub depth_median_rel: f32,
     /// max |delta| of PoseNet's translation and axis-angle (reported, not bounded).
     pub motion: f32,
+    /// max |delta| of the policy's motion head, translation and axis-angle (reported, not
+    /// bounded).
+    pub motion_head: f32,
 }
 
 impl Accuracy {
@@ -97,6 +100,7 @@ struct FrameOutputs {
     waypoints: Trajectory,
     depth: Vec<f32>,
     motion: Option<EgoMotion>,
+    motion_head: Option<EgoMotion>,
 }
 
 /// The policy and the PoseNet/DepthNet lane on every frame. Frame i is paired with frame i-1
@@ -115,9 +119,20 @@ fn run(m: &Manifest, compute: Compute, inputs: &[Vec<f32>]) -> Result<Vec<FrameO
                 .trajectory
                 .map_err(|_| Error::tract("planner.onnx", "a trajectory did not decode (non-finite?)"))?;
             let motion = lane.run(&inputs[i.saturating_sub(1)], x)?.motion.ok();
-            Ok(FrameOutputs { control, waypoints, depth: lane.depth_map().to_vec(), motion })
+            let motion_head = out.motion.ok();
+            Ok(FrameOutputs { control, waypoints, depth: lane.depth_map().to_vec(), motion, motion_head })
         })
         .collect()
+}
+
+/// max |delta| of two motions' translation and axis-angle (0 where either did not decode).
+fn motion_difference(a: Option<EgoMotion>, b: Option<EgoMotion>) -> f32 {
+    let (Some(a), Some(b)) = (a, b) else { return 0.0 };
+    a.translation
+        .iter()
+        .chain(&a.axisangle)
+        .zip(b.translation.iter().chain(&b.axisangle))
+        .fold(0f32, |m, (p, q)| m.max((p - q).abs()))
 }
 
 /// Each of `candidates` against fp32 (tract's own convolutions, run once at the first
@@ -142,13 +157,8 @@ pub fn compare(m: &Manifest, candidates: &[Compute], inputs: &[Vec<f32>]) -> Res
                 let mut rel: Vec<f32> = a.depth.iter().zip(&b.depth).map(|(p, q)| (p - q).abs() / p).collect();
                 rel.sort_by(|p, q| p.total_cmp(q));
                 acc.depth_median_rel = acc.depth_median_rel.max(rel[rel.len() / 2]);
-                if let (Some(ma), Some(mb)) = (a.motion, b.motion) {
-                    for (p, q) in
-                        ma.translation.iter().chain(&ma.axisangle).zip(mb.translation.iter().chain(&mb.axisangle))
-                    {
-                        acc.motion = acc.motion.max((p - q).abs());
-                    }
-                }
+                acc.motion = acc.motion.max(motion_difference(a.motion, b.motion));
+                acc.motion_head = acc.motion_head.max(motion_difference(a.motion_head, b.motion_head));
             }
             Ok(acc)
         })

@@ -12,7 +12,10 @@
 //! apart, and waking a parked thread costs about as much again (a futex wake, and on a VM the
 //! hypervisor's wake of an idle vCPU). So after a job the workers, and the caller waiting for
 //! them, spin for up to `SPIN` (200 µs) watching the state's atomic mirror before they park on the
-//! condvar; past that (between ticks) they sleep and cost nothing.
+//! condvar; past that (between ticks) they sleep and cost nothing. A spinner yields its CPU every
+//! few dozen checks: when the scheduler has put the caller and a worker on one CPU (it does, now
+//! and then, on a 2-vCPU VM), a spinner that never yields holds the CPU the other needs, and a
+//! 0.2 ms network took 2 ms for as long as they stayed there.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -23,7 +26,8 @@ use std::time::{Duration, Instant};
 /// How long a worker watches for the next job, and the caller for the parts' end, before parking.
 const SPIN: Duration = Duration::from_micros(200);
 
-/// Spin until `done()` or [`SPIN`] has passed (the caller then checks the state under the lock).
+/// Spin until `done()` or [`SPIN`] has passed (the caller then checks the state under the lock),
+/// yielding the CPU every 64 checks.
 fn spin_until(done: impl Fn() -> bool) {
     let start = Instant::now();
     while start.elapsed() <= SPIN {
@@ -33,6 +37,7 @@ fn spin_until(done: impl Fn() -> bool) {
             }
             std::hint::spin_loop();
         }
+        std::thread::yield_now();
     }
 }
 
