@@ -49,7 +49,7 @@ fn bf16_convolutions_meet_the_accuracy_bound() {
 #[test]
 fn int8_convolutions_meet_the_accuracy_bound() {
     let m = Manifest::load(&common::models_dir()).unwrap();
-    for file in ["encoder.onnx", "depth.onnx", "pose.onnx"] {
+    for file in ["encoder.onnx", "depth.onnx", "pose.onnx", "motion.onnx"] {
         assert!(
             m.entry(file).unwrap().int8.is_some(),
             "{file}: no int8 calibration in the manifest (export with --calibration-frames)"

@@ -256,13 +256,15 @@ fn logs_as_json_lines_and_with_journald_priorities_when_stderr_is_the_journal() 
     use std::os::unix::fs::MetadataExt;
     let _g = serial();
     let env = TestEnv::new("logformat", 17483, &[]);
-    let out = env.ppgeo(&["--log-format", "json", "check"]).output().unwrap();
+    // At debug level `check` always logs (which networks have no convolution to lower, at least),
+    // whatever the models and the CPU.
+    let out = env.ppgeo(&["--log-format", "json", "--log", "debug", "check"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stderr)
         .lines()
         .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not a JSON line ({e}): {l}")))
         .collect();
-    assert!(!lines.is_empty(), "check logs its warnings about the untrained networks");
+    assert!(!lines.is_empty(), "check logs at debug level");
     for l in &lines {
         assert!(l["ts_ns"].as_u64().unwrap() > 1_600_000_000_000_000_000, "{l}");
         assert!(["error", "warn", "info", "debug"].contains(&l["level"].as_str().unwrap()), "{l}");
@@ -275,7 +277,7 @@ fn logs_as_json_lines_and_with_journald_priorities_when_stderr_is_the_journal() 
     let file = std::fs::File::create(&log).unwrap();
     let meta = file.metadata().unwrap();
     let status = env
-        .ppgeo(&["check"])
+        .ppgeo(&["--log", "debug", "check"])
         .env("JOURNAL_STREAM", format!("{}:{}", meta.dev(), meta.ino()))
         .stdout(std::process::Stdio::null())
         .stderr(file)
@@ -283,12 +285,13 @@ fn logs_as_json_lines_and_with_journald_priorities_when_stderr_is_the_journal() 
         .unwrap();
     assert!(status.success());
     let text = std::fs::read_to_string(&log).unwrap();
+    let priority = ["<4>[ppgeo warn] ", "<6>[ppgeo info] ", "<7>[ppgeo debug] "];
     assert!(
-        !text.is_empty()
-            && text.lines().all(|l| l.starts_with("<4>[ppgeo warn] ") || l.starts_with("<6>[ppgeo info] ")),
+        text.lines().any(|l| l.starts_with(priority[2]))
+            && text.lines().all(|l| priority.iter().any(|p| l.starts_with(p))),
         "{text}"
     );
     // A JOURNAL_STREAM that is not stderr (a wrapper redirected it) gives plain lines.
-    let out = env.ppgeo(&["check"]).env("JOURNAL_STREAM", "1:1").output().unwrap();
+    let out = env.ppgeo(&["--log", "debug", "check"]).env("JOURNAL_STREAM", "1:1").output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).lines().all(|l| l.starts_with("[ppgeo ")));
 }
