@@ -74,10 +74,10 @@ impl Direct {
     /// Zen 5). Channel lanes (`channel_lanes`: the kernel has them) round the pixels up to 8 and
     /// the channels to 32, at any stride (a strided im2col's gathers counted too,
     /// [`STRIDED_PACK_MACS`]): every ResNet convolution but the strided 1x1 downsamples takes
-    /// them, and DepthNet's decoder down to 32 channels. Pixel lanes (stride 1 only) compute the columns
-    /// past each row's end and round up to `nr` pixels: the decoder's 16- and 1-channel
-    /// convolutions at full resolution take them, and without channel lanes ResNet's first
-    /// stage (1.5 % more than im2col; its last stage would cost 28 % more).
+    /// them, and DepthNet's decoder down to 32 channels. Pixel lanes (stride 1 only) compute
+    /// the columns past each row's end and round up to `nr` pixels: the decoder's 16- and
+    /// 1-channel convolutions at full resolution take them, and without channel lanes ResNet's
+    /// first stage (1.5 % more than im2col; its last stage would cost 28 % more).
     pub(super) fn lanes(g: &Geometry, cin: usize, cout: usize, nr: usize, channel_lanes: bool) -> Option<Lanes> {
         let (ho, wo) = g.out_hw();
         let taps = g.kh * g.kw;
