@@ -207,7 +207,9 @@ pub fn measure(
 ) -> Result<Vec<Row>, String> {
     let index = Index::load(models).map_err(|e| e.to_string())?;
     let mut ort = Ort::spawn(python, ort_script, models)?;
-    let per_batch = runs.div_ceil(BATCHES);
+    // `runs` in all on each side, batch b taking its share (fewer batches than 5 for fewer runs).
+    let batches = BATCHES.min(runs.max(1));
+    let batch = |b: usize| runs * (b + 1) / batches - runs * b / batches;
     // (network, key of its file or of the policy tick), in table order.
     let networks: Vec<(&str, &str)> = NETWORKS.iter().map(|f| (*f, *f)).chain([("policy tick", "policy")]).collect();
     let u8s8_key =
@@ -237,11 +239,11 @@ pub fn measure(
                     let keys: Vec<String> =
                         [key.to_string()].into_iter().chain(has_u8s8(key).then(|| u8s8_key(key))).collect();
                     let mut theirs: HashMap<(usize, bool), Vec<f64>> = HashMap::new();
-                    for _ in 0..BATCHES {
-                        tract.extend(timed(per_batch, &mut run)?);
+                    for b in 0..batches {
+                        tract.extend(timed(batch(b), &mut run)?);
                         for (i, k) in keys.iter().enumerate() {
                             for spin in [true, false] {
-                                theirs.entry((i, spin)).or_default().extend(ort.time(k, threads, spin, per_batch)?);
+                                theirs.entry((i, spin)).or_default().extend(ort.time(k, threads, spin, batch(b))?);
                             }
                         }
                     }
