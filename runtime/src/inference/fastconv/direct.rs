@@ -42,6 +42,12 @@ const SLACK: usize = 64;
 /// ms and PoseNet's 1.38 -> 1.10 (the fastest of 40 interleaved runs each).
 const STRIDED_PACK_MACS: usize = 32;
 
+/// Output channels per tile on channel lanes (two zmm of i32 lanes), and so the height of its
+/// weights' panels and the block a team part takes.
+pub(super) const CHANNEL_LANES: usize = 32;
+/// Output pixels per tile on channel lanes, each one broadcast register.
+pub(super) const CHANNEL_TILE_PIXELS: usize = 8;
+
 /// What a direct tile's vector lanes hold.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) enum Lanes {
@@ -85,7 +91,11 @@ impl Direct {
         // channel group.
         let (k_im2col, k_direct) = ((cin * taps).div_ceil(4) * 4, cin.div_ceil(4) * 4 * taps);
         let im2col = cout.div_ceil(8) * 8 * (ho * wo).div_ceil(nr) * nr * k_im2col;
-        let channels = cout.div_ceil(32) * 32 * (ho * wo).div_ceil(8) * 8 * k_direct;
+        let channels = cout.div_ceil(CHANNEL_LANES)
+            * CHANNEL_LANES
+            * (ho * wo).div_ceil(CHANNEL_TILE_PIXELS)
+            * CHANNEL_TILE_PIXELS
+            * k_direct;
         let pixels = cout.div_ceil(8) * 8 * ((ho - 1) * Self::pitch(g) + wo).div_ceil(nr) * nr * k_direct;
         let stride1 = g.stride == 1;
         // A strided im2col gathers its panels: worth about STRIDED_PACK_MACS multiply-adds a

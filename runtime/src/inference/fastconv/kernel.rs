@@ -6,7 +6,7 @@ use std::fmt;
 use std::sync::{Arc, Barrier, Mutex};
 
 use super::activation::Elu;
-use super::direct::{Direct, Lanes};
+use super::direct::{Direct, Lanes, CHANNEL_LANES};
 #[cfg(target_arch = "x86_64")]
 use super::maddubs;
 use super::packing::{
@@ -218,7 +218,7 @@ impl ConvKernel {
                 );
                 let kp = if direct.is_some() { k } else { padded_k(&choice, k) };
                 let height = match &direct {
-                    Some(d) if d.lanes == Lanes::Channels => maddubs::CH_LANES,
+                    Some(d) if d.lanes == Lanes::Channels => CHANNEL_LANES,
                     _ => maddubs::MR,
                 };
                 let a = maddubs::PackedA::new(q, cout, k, kp, height);
@@ -441,7 +441,7 @@ impl ConvKernel {
         let x = quantized.as_ptr() as usize;
         // Work is split by output rows; with fewer than 4 a part (ResNet's last stage), by
         // blocks of 16 output channels (32 on channel lanes) instead.
-        let block = if direct.lanes == Lanes::Channels { 32 } else { 16 };
+        let block = if direct.lanes == Lanes::Channels { CHANNEL_LANES } else { 16 };
         let blocks = self.cout.div_ceil(block);
         let t = parts.min(ho.max(blocks)).max(1);
         let split_m = t > 1 && ho < 4 * t && blocks >= 2 * t;

@@ -27,14 +27,16 @@
 
 use std::arch::x86_64::*;
 
+use super::direct::{CHANNEL_LANES, CHANNEL_TILE_PIXELS};
+
 /// Output channels per A panel (accumulator registers per tile).
 pub(super) const MR: usize = 8;
 /// The longest K whose offset sums fit an i32 on VNNI (255 x 127 per term).
 pub(super) const VNNI_MAX_K: usize = i32::MAX as usize / (255 * 127);
 
 /// The A panels: weights [cout, k] as int8, rows padded to a multiple of the panel height
-/// ([`MR`], or [`CH_LANES`] for [`matmul_direct_channels`]) and K to `kp` (a multiple of 4) with
-/// zeros. Panel p holds rows p*height.. ; its bytes are [kb][row][4].
+/// ([`MR`], or [`CHANNEL_LANES`] for [`matmul_direct_channels`]) and K to `kp` (a multiple of 4)
+/// with zeros. Panel p holds rows p*height.. ; its bytes are [kb][row][4].
 pub(super) struct PackedA {
     bytes: Vec<i32>,
     kp: usize,
@@ -236,8 +238,8 @@ unsafe fn tile_avx512<const SIGNED: bool>(
     }
 }
 
-/// [`matmul`] on AVX-512 VNNI: tiles of one A panel (8 rows) x up to [`VNNI_B`] B panels, B
-/// outermost, so a tile's B panels stay in L1 while every A panel passes over them. No sign
+/// [`matmul`] on AVX-512 VNNI: tiles of one A panel (8 rows) x up to [`VNNI_B`] B panels, A
+/// outermost, so an A panel stays in L1 while the tiles pass over the B chunk (in L2). No sign
 /// check: the offset covers every sign.
 #[allow(clippy::too_many_arguments)]
 unsafe fn matmul_vnni512(
@@ -306,7 +308,7 @@ pub(super) unsafe fn matmul_direct(
 ) {
     debug_assert!(m0.is_multiple_of(MR) && a.height == MR && 4 * k_offsets.len() == a.kp);
     let nr = width.nr();
-    let tile = |p: usize, q: usize, nb: usize, stores: &[&[Segment]; VNNI_B]| {
+    let tile = |p: usize, q: usize, nb: usize, stores: &Stores| {
         let rows = (m1 - p * MR).min(MR);
         let (b, c) = (x.add(4 * q), c.wrapping_add(q + (p * MR - m0) * ldc));
         match (width, signed) {
@@ -319,37 +321,31 @@ pub(super) unsafe fn matmul_direct(
             (Width::Avx512, _) => unreachable!("no direct path at {width:?}: the kernel table names none"),
         }
     };
-    // Per panel of a tile, its pixels by output row.
+    // Each tile of pixels in turn: at q, over nb panels of nr pixels (up to VNNI_B on VNNI, one
+    // on AVX2), with each panel's stores by output row.
+    let group = if width == Width::Vnni512 { VNNI_B } else { 1 };
     let mut segments = [[Segment { mask: 0, shift: 0 }; 17]; VNNI_B];
-    let mut counts = [0; VNNI_B];
+    let mut each_tile = |f: &mut dyn FnMut(usize, usize, &Stores)| {
+        let mut q = q0;
+        while q < q1 {
+            let (nb, mut counts) = ((q1 - q).div_ceil(nr).min(group), [0; VNNI_B]);
+            for v in 0..nb {
+                counts[v] = pixel_segments(q + v * nr, (q + (v + 1) * nr).min(q1), (wp, wo), &mut segments[v]);
+            }
+            f(q, nb, &std::array::from_fn(|v| &segments[v][..counts[v]]));
+            q += nb * nr;
+        }
+    };
     let panels = m0 / MR..m1.div_ceil(MR);
     if width == Width::Vnni512 && (m1 - m0) * a.kp <= PIXELS_OUTER_A_BYTES {
         // Pixels outermost: a tile's two panels of input stay in L1 while every A panel passes
         // (from L2: A is small).
-        let mut q = q0;
-        while q < q1 {
-            let nb = (q1 - q).div_ceil(nr).min(VNNI_B);
-            for v in 0..nb {
-                counts[v] = pixel_segments(q + v * nr, (q + (v + 1) * nr).min(q1), (wp, wo), &mut segments[v]);
-            }
-            let stores = std::array::from_fn(|v| &segments[v][..counts[v]]);
-            panels.clone().for_each(|p| tile(p, q, nb, &stores));
-            q += nb * nr;
-        }
+        each_tile(&mut |q, nb, stores| panels.clone().for_each(|p| tile(p, q, nb, stores)));
     } else {
         // A outermost: one 8-row panel stays in L1 while the tiles pass over the input (in L2),
         // and A (up to 2.4 MB in ResNet's last stage) is read once.
-        let group = if width == Width::Vnni512 { VNNI_B } else { 1 };
         for p in panels {
-            let mut q = q0;
-            while q < q1 {
-                let nb = (q1 - q).div_ceil(nr).min(group);
-                for v in 0..nb {
-                    counts[v] = pixel_segments(q + v * nr, (q + (v + 1) * nr).min(q1), (wp, wo), &mut segments[v]);
-                }
-                tile(p, q, nb, &std::array::from_fn(|v| &segments[v][..counts[v]]));
-                q += nb * nr;
-            }
+            each_tile(&mut |q, nb, stores| tile(p, q, nb, stores));
         }
     }
 }
@@ -369,17 +365,11 @@ fn pixel_segments(start: usize, end: usize, (wp, wo): (usize, usize), out: &mut 
     count
 }
 
-/// Output channels per tile of [`matmul_direct_channels`] (two zmm of i32 lanes), and so the
-/// height of its A panels.
-pub(super) const CH_LANES: usize = 32;
-/// Output pixels per tile of [`matmul_direct_channels`], each one broadcast register.
-const CH_PIXELS: usize = 8;
-
-/// The direct path with the output channels on the vector lanes (VNNI): tiles of [`CH_PIXELS`]
-/// output pixels x [`CH_LANES`] channels, each pixel's 4 bytes per block of 4 k broadcast against
+/// The direct path with the output channels on the vector lanes (VNNI): tiles of [`CHANNEL_TILE_PIXELS`]
+/// output pixels x [`CHANNEL_LANES`] channels, each pixel's 4 bytes per block of 4 k broadcast against
 /// 32 channels' weights. No pixel is computed and thrown away (the pixel lanes compute the
 /// columns past each row's end and round the pixels up to 16), and a pixel's bytes can be
-/// anywhere: any stride. Rows [m0, m1) (m0 a multiple of 32) of `a` (panels of [`CH_LANES`]
+/// anywhere: any stride. Rows [m0, m1) (m0 a multiple of 32) of `a` (panels of [`CHANNEL_LANES`]
 /// rows) times the interleaved input `x` (offset by 128, as [`matmul_direct`] reads it), for
 /// output pixels [n0, n1) (pixel n = y * wo + x at x + 4 stride (y * wp + x)); the i32 sums
 /// stored into `c` ([cout, ho * wo], row stride `ldc`, row 0 at `c`). Channels outermost: a
@@ -400,12 +390,12 @@ pub(super) unsafe fn matmul_direct_channels(
     c: *mut i32,
     ldc: usize,
 ) {
-    debug_assert!(m0.is_multiple_of(CH_LANES) && a.height == CH_LANES && 4 * k_offsets.len() == a.kp);
-    for p in m0 / CH_LANES..m1.div_ceil(CH_LANES) {
-        let rows = (m1 - p * CH_LANES).min(CH_LANES);
-        let c = c.add((p * CH_LANES - m0) * ldc);
-        for t in (n0..n1).step_by(CH_PIXELS) {
-            let pixels = (n1 - t).min(CH_PIXELS);
+    debug_assert!(m0.is_multiple_of(CHANNEL_LANES) && a.height == CHANNEL_LANES && 4 * k_offsets.len() == a.kp);
+    for p in m0 / CHANNEL_LANES..m1.div_ceil(CHANNEL_LANES) {
+        let rows = (m1 - p * CHANNEL_LANES).min(CHANNEL_LANES);
+        let c = c.add((p * CHANNEL_LANES - m0) * ldc);
+        for t in (n0..n1).step_by(CHANNEL_TILE_PIXELS) {
+            let pixels = (n1 - t).min(CHANNEL_TILE_PIXELS);
             // A partial tile repeats its last pixel (read, never stored).
             let px = std::array::from_fn(|r| {
                 let n = t + r.min(pixels - 1);
@@ -413,7 +403,7 @@ pub(super) unsafe fn matmul_direct_channels(
             });
             tile_vnni512_channels(
                 a.panel(p),
-                &a.offsets[p * CH_LANES..][..CH_LANES],
+                &a.offsets[p * CHANNEL_LANES..][..CHANNEL_LANES],
                 px,
                 k_offsets,
                 a.kp,
@@ -433,14 +423,14 @@ pub(super) unsafe fn matmul_direct_channels(
 unsafe fn tile_vnni512_channels(
     a: *const i32,
     offsets: &[i32],
-    px: [*const u8; CH_PIXELS],
+    px: [*const u8; CHANNEL_TILE_PIXELS],
     k_offsets: &[u32],
     kp: usize,
     c: *mut i32,
     ldc: usize,
     (rows, pixels): (usize, usize),
 ) {
-    let mut acc = [[_mm512_setzero_si512(); 2]; CH_PIXELS];
+    let mut acc = [[_mm512_setzero_si512(); 2]; CHANNEL_TILE_PIXELS];
     let a = a as *const u8;
     for kb in 0..kp / 4 {
         let at = *k_offsets.get_unchecked(kb) as usize;
@@ -453,7 +443,7 @@ unsafe fn tile_vnni512_channels(
     }
     for v in 0..2 {
         let offset = _mm512_loadu_si512(offsets.as_ptr().add(16 * v) as *const _);
-        let sums: [__m512i; CH_PIXELS] = std::array::from_fn(|r| _mm512_sub_epi32(acc[r][v], offset));
+        let sums: [__m512i; CHANNEL_TILE_PIXELS] = std::array::from_fn(|r| _mm512_sub_epi32(acc[r][v], offset));
         let rows = rows.saturating_sub(16 * v).min(16);
         store_transposed(&sums, c.add(16 * v * ldc), ldc, (rows, pixels));
     }
@@ -463,9 +453,14 @@ unsafe fn tile_vnni512_channels(
 /// o < rows. A full tile is transposed in registers (two 8x8 blocks of dwords), a partial one
 /// through the stack.
 #[target_feature(enable = "avx512f")]
-unsafe fn store_transposed(sums: &[__m512i; CH_PIXELS], c: *mut i32, ldc: usize, (rows, pixels): (usize, usize)) {
-    if pixels < CH_PIXELS {
-        let mut lanes = [[0i32; 16]; CH_PIXELS];
+unsafe fn store_transposed(
+    sums: &[__m512i; CHANNEL_TILE_PIXELS],
+    c: *mut i32,
+    ldc: usize,
+    (rows, pixels): (usize, usize),
+) {
+    if pixels < CHANNEL_TILE_PIXELS {
+        let mut lanes = [[0i32; 16]; CHANNEL_TILE_PIXELS];
         for (l, s) in lanes.iter_mut().zip(sums) {
             _mm512_storeu_si512(l.as_mut_ptr() as *mut _, *s);
         }
@@ -541,6 +536,9 @@ struct Segment {
 /// B panels a VNNI tile multiplies at once: 2 x 16 columns x 8 rows is 16 accumulators.
 const VNNI_B: usize = 2;
 
+/// Per B panel of a tile, how its rows are stored.
+type Stores<'a> = [&'a [Segment]; VNNI_B];
+
 /// The most A bytes (rows x K) for which [`matmul_direct`] on VNNI puts the pixels outermost
 /// (every A panel read once per tile of pixels, from L2).
 const PIXELS_OUTER_A_BYTES: usize = 256 * 1024;
@@ -558,7 +556,7 @@ unsafe fn tile_vnni512_n<const DIRECT: bool>(
     kp: usize,
     c: *mut i32,
     ldc: usize,
-    stores: &[&[Segment]; VNNI_B],
+    stores: &Stores,
 ) {
     if nb >= 2 {
         tile_vnni512::<DIRECT, 2>(a, offsets, b, b_step, k_offsets, kp, c, ldc, [stores[0], stores[1]])
