@@ -65,7 +65,23 @@ def _common(p: argparse.ArgumentParser, epochs: int, batch: int) -> None:
     p.add_argument("--log-every", type=float, default=30.0, metavar="S", help="progress line every S seconds (default 30)")
 
 
+def _blur(text: str) -> tuple[float, int]:
+    try:
+        start, steps = text.split(",")
+        start, steps = float(start), int(steps)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected SIGMA,STEPS (sigma as a fraction of the image width), "
+                                         f"e.g. 0.03,400, not {text!r}") from None
+    if not 0 < start < 0.5 or steps <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: sigma must be in (0, 0.5) of the width and steps positive")
+    return start, steps
+
+
 def _triplet_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--coarse-to-fine", type=_blur, metavar="SIGMA,STEPS",
+                   help="blur the frames the photometric loss compares by a Gaussian of SIGMA x the image "
+                        "width, fading linearly to none at step STEPS (default: none, PPGeo's loss): "
+                        "lets PoseNet find rotations larger than the texture's detail")
     p.add_argument("--interval", type=int, default=1, metavar="D",
                    help="frames between the triplet's (t-D, t, t+D) (default 1)")
     p.add_argument("--min-speed", type=float, default=1.0, metavar="M/S",
@@ -177,14 +193,18 @@ def _job(args):
     if args.command in ("stage1", "stage2"):
         dataset = Triplets(seqs, args.size, args.interval, not args.no_augment, args.seed, args.min_speed)
         meta = _meta(args, interval=args.interval, min_speed=args.min_speed)
+        from .warp import Blur
+        blur = Blur(*args.coarse_to_fine) if args.coarse_to_fine else None
+        if blur:
+            meta["coarse_to_fine"] = list(args.coarse_to_fine)
         if args.command == "stage1":
             from .stage1 import Stage1
             meta["intrinsics"] = list(args.intrinsics) if args.intrinsics else None
-            return Stage1(args.intrinsics), dataset, meta
+            return Stage1(args.intrinsics, blur), dataset, meta
         from .stage1 import load_stage1
         from .stage2 import Stage2
         meta["stage1"] = os.path.abspath(args.stage1)
-        return Stage2(load_stage1(args.stage1)), dataset, meta
+        return Stage2(load_stage1(args.stage1), blur), dataset, meta
     from .bc import Policy, load_encoder
     dataset = ExpertSteps(seqs, args.size, not args.no_augment, args.seed)
     encoder = None if args.random_encoder else load_encoder(args.encoder)

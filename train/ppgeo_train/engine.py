@@ -302,6 +302,8 @@ def train(job: nn.Module, dataset, cfg: TrainConfig, out: str, world: World, met
                                              num_workers=cfg.workers)
         for batch in loader:
             t_step = time.monotonic()
+            if hasattr(job, "set_step"):  # a loss with a schedule of its own (coarse-to-fine)
+                job.set_step(step)
             loss, metrics = model(_to(batch, world.device))
             optimiser.zero_grad(set_to_none=True)
             loss.backward()

@@ -4,7 +4,8 @@ For the triplet (-1, 0, +1), DepthNet predicts the disparity of frame 0 at four 
 predicts, for the pairs [-1, 0] and [0, +1], the motion and the camera's intrinsics (averaged over
 the two pairs). Frames -1 and +1 are warped into frame 0 with each scale's depth upsampled to
 full resolution; the loss is the auto-masked per-pixel minimum of 0.85 SSIM + 0.15 L1, plus
-1e-3 / 2^s edge-aware smoothness, averaged over the scales (PPGeo's model.py).
+1e-3 / 2^s edge-aware smoothness, averaged over the scales (PPGeo's model.py). Optionally the
+compared frames start blurred (`warp.Blur`, coarse-to-fine).
 
 The module's attributes are PPGeo's `Monodepth`'s, so its state dict under `model.` is the
 Lightning checkpoint the export loads (`lightning-stage1`).
@@ -29,10 +30,13 @@ SMOOTHNESS = 1e-3
 class Stage1(nn.Module):
     """`intrinsics`: a known camera's (fx, fy, cx, cy) in pixels at 320x160, used in place of the
     heads' K (which then get no gradient): for a calibrated camera, and to check whether depth
-    and motion converge when K is right. None (PPGeo's recipe): the heads learn K."""
+    and motion converge when K is right. None (PPGeo's recipe): the heads learn K.
+    `blur`: the coarse-to-fine schedule of the compared frames (None: PPGeo's loss throughout)."""
 
-    def __init__(self, intrinsics: tuple[float, float, float, float] | None = None):
+    def __init__(self, intrinsics: tuple[float, float, float, float] | None = None,
+                 blur: warp.Blur | None = None):
         super().__init__()
+        self.blur, self.step = blur, 0
         depth, pose = DepthNet(), PoseNet()
         self.depth_encoder, self.depth_decoder = depth.depth_encoder, depth.depth_decoder
         self.pose_encoder, self.pose_decoder = pose.pose_encoder, pose.pose_decoder
@@ -49,16 +53,22 @@ class Stage1(nn.Module):
         size = batch["cur"].shape[2:]
         disps = self.depth_decoder(self.depth_encoder(batch["cur_aug"]))
         K, T = self.intrinsics_and_motion(batch["prev_aug"], batch["cur_aug"], batch["next_aug"])
-        identity = identity_losses(batch)
+        sigma = blur_sigma(self.blur, self.step, size)
+        compared = compared_frames(batch, sigma)
+        identity = identity_losses(compared)
         total, photometric, kept = 0.0, None, None
         for s in SCALES:
-            error, frac = photometric_terms(batch, identity, upsampled_depth(disps[s], size), K, T)
+            error, frac = photometric_terms(compared, identity, upsampled_depth(disps[s], size), K, T)
             colour = batch["cur"] if s == 0 else F.interpolate(batch["cur"], disps[s].shape[2:], mode="area")
             total = total + error.mean() + SMOOTHNESS * warp.smoothness(disps[s], colour) / 2 ** s
             if s == 0:
                 photometric, kept = error.mean(), frac
         return total / len(SCALES), {"photometric": photometric.detach(), "automask_kept": kept,
-                                     **intrinsics_fractions(K.detach(), size)}
+                                     "blur_px": sigma, **intrinsics_fractions(K.detach(), size)}
+
+    def set_step(self, step: int) -> None:
+        """The training step about to run (the blur's schedule)."""
+        self.step = step
 
     def trainable(self) -> nn.Module:
         return self
@@ -86,6 +96,15 @@ class Stage1(nn.Module):
         K = (warp.intrinsics(f1, o1, h, w) + warp.intrinsics(f2, o2, h, w)) / 2
         return K, {-1: warp.transformation_from_parameters(aa1, t1, invert=True),
                    1: warp.transformation_from_parameters(aa2, t2)}
+
+
+def blur_sigma(blur: warp.Blur | None, step: int, size) -> float:
+    return blur.sigma(step, size[1]) if blur else 0.0
+
+
+def compared_frames(batch: dict, sigma: float) -> dict:
+    """The clean frames the photometric losses compare, blurred by `sigma` pixels (0: as they are)."""
+    return {k: warp.gaussian_blur(batch[k], sigma) for k in ("prev", "cur", "next")}
 
 
 def photometric_terms(batch: dict, identity: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, T: dict):

@@ -4,7 +4,8 @@ ego-motion through the photometric warp of the frozen stage 1.
 MotionNet sees one frame: frame -1 gives the motion from -1 to 0, frame 0 the motion from 0 to
 +1. Depth (DepthNet on the clean frame 0) and intrinsics (PoseNet's heads on the clean pairs)
 come from stage 1, frozen and in eval mode. The loss is stage 1's auto-masked photometric error at
-full resolution; the smoothness term has no gradient here and is left out.
+full resolution (optionally coarse-to-fine, as stage 1's); the smoothness term has no gradient
+here and is left out.
 
 The module's attributes are PPGeo's `PPGeoEngine`'s (`model`, `motionnet`), so its state dict is
 the Lightning checkpoint the export loads (`lightning-stage2`): the visual encoder's weights are
@@ -18,12 +19,14 @@ from torch import nn
 from ppgeo_export.pose import MotionNet
 
 from . import warp
-from .stage1 import Stage1, identity_losses, intrinsics_fractions, photometric_terms, upsampled_depth
+from .stage1 import (Stage1, blur_sigma, compared_frames, identity_losses, intrinsics_fractions,
+                     photometric_terms, upsampled_depth)
 
 
 class Stage2(nn.Module):
-    def __init__(self, stage1: Stage1):
+    def __init__(self, stage1: Stage1, blur: warp.Blur | None = None):
         super().__init__()
+        self.blur, self.step = blur, 0
         self.model = stage1
         self.motionnet = MotionNet()
         for p in self.model.parameters():
@@ -41,14 +44,21 @@ class Stage2(nn.Module):
             disp = self.model.depth_decoder(self.model.depth_encoder(batch["cur"]))[0]
             K, _ = self.model.intrinsics_and_motion(batch["prev"], batch["cur"], batch["next"])
             depth = upsampled_depth(disp, size)
-            identity = identity_losses(batch)
+            sigma = blur_sigma(self.blur, self.step, size)
+            compared = compared_frames(batch, sigma)
+            identity = identity_losses(compared)
         aa1, t1 = self.motionnet(batch["prev_aug"])
         aa2, t2 = self.motionnet(batch["cur_aug"])
         T = {-1: warp.transformation_from_parameters(aa1[:, 0], t1[:, 0], invert=True),
              1: warp.transformation_from_parameters(aa2[:, 0], t2[:, 0])}
-        error, kept = photometric_terms(batch, identity, depth, K, T)
+        error, kept = photometric_terms(compared, identity, depth, K, T)
         loss = error.mean()
-        return loss, {"photometric": loss.detach(), "automask_kept": kept, **intrinsics_fractions(K, size)}
+        return loss, {"photometric": loss.detach(), "automask_kept": kept, "blur_px": sigma,
+                      **intrinsics_fractions(K, size)}
+
+    def set_step(self, step: int) -> None:
+        """The training step about to run (the blur's schedule)."""
+        self.step = step
 
     def trainable(self) -> nn.Module:
         return self.motionnet

@@ -9,8 +9,13 @@ photometric check is tested against), over a batch and differentiable:
   reprojection loss             0.85 * SSIM + 0.15 * L1, channel mean
   auto-masking                  per-pixel min over [identity losses + 1e-5, reprojection losses]
   smoothness                    edge-aware, on the mean-normalised disparity
+  coarse-to-fine (optional)     the frames the losses compare blurred by a Gaussian that fades
+                                out over the first steps (`Blur`); off, the loss is PPGeo's
 """
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -123,3 +128,37 @@ def smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     ix = (image[..., :, :-1] - image[..., :, 1:]).abs().mean(1, True)
     iy = (image[..., :-1, :] - image[..., 1:, :]).abs().mean(1, True)
     return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
+
+
+@dataclass(frozen=True)
+class Blur:
+    """Coarse-to-fine photometric loss: the frames the losses compare (never the networks' inputs)
+    are blurred by a Gaussian whose sigma starts at `start` x the image width and falls linearly
+    to none at step `steps`; from then on the loss is PPGeo's.
+
+    Why: the photometric error of a textured image has its minimum in a basin about as wide as
+    the texture's finest detail, while the motion between frames (a car turning a few degrees)
+    moves the image further. From random weights the gradient then only says how to match the
+    nearest wrong texture, and PoseNet settles on no rotation at all. Blur widens the basin,
+    as the image pyramid of classical direct alignment does."""
+    start: float
+    steps: int
+
+    def sigma(self, step: int, width: int) -> float:
+        """sigma in pixels at `width`: 0 (no blur) once under half a pixel."""
+        s = self.start * width * max(0.0, 1.0 - step / self.steps) if self.steps > 0 else 0.0
+        return s if s >= 0.5 else 0.0
+
+
+def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B, C, H, W) blurred by a separable Gaussian of `sigma` pixels (reflected borders, radius
+    3 sigma, at most the image's), the identity for sigma 0."""
+    if sigma <= 0:
+        return x
+    c, h, w = x.shape[1:]
+    radius = max(1, min(math.ceil(3 * sigma), h - 1, w - 1))
+    taps = torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device)
+    g = torch.exp(-0.5 * (taps / sigma) ** 2)
+    g = g / g.sum()
+    x = F.conv2d(F.pad(x, (radius, radius, 0, 0), mode="reflect"), g.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
+    return F.conv2d(F.pad(x, (0, 0, radius, radius), mode="reflect"), g.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)

@@ -84,3 +84,69 @@ def test_known_intrinsics_replace_the_heads_and_reach_stage2(folder, tmp_path):
     again = load_stage1(str(tmp_path / "stage1.ckpt"))
     K2, _ = again.intrinsics_and_motion(batch["prev"], batch["cur"], batch["next"])
     torch.testing.assert_close(K2, K)
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def test_coarse_to_fine_finds_rotations_plain_descent_does_not(folder):
+    """Why stage 1 has `--coarse-to-fine`: fitting only the rotation of T(0, +1) by gradient
+    descent on the photometric error, with the true depth, K and translation, from no rotation.
+    Where the frames turn by more than the texture's detail (over 3 degrees here), plain descent
+    stays in the basin of no rotation, while the loss on blurred frames (the blur fading out)
+    finds the true rotation; small rotations both find."""
+    import torch.nn.functional as F
+    K_true, pose_of, depth_of = ground_truth(folder)
+    seqs, size = load_sequences(folder), (64, 128)
+    data = Triplets(seqs, size, augment=False)
+    K = torch.from_numpy(K_true).float()
+    K[:2] *= 128 / 320
+
+    def fit(b, depth, T, blur):
+        aa = torch.full((1, 3), 1e-4, requires_grad=True)  # exactly 0 has no gradient
+        opt = torch.optim.Adam([aa], lr=2e-3)
+        for step in range(200):
+            sigma = blur.sigma(step, size[1]) if blur else 0.0
+            cur, nxt = (warp.gaussian_blur(b[k][None], sigma) for k in ("cur", "next"))
+            moved = warp.transformation_from_parameters(aa, T[None, :3, 3])
+            loss = warp.reprojection_loss(warp.warp(nxt, depth, K[None], moved), cur).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        R = warp.rot_from_axisangle(aa.detach())[0, :3, :3].numpy()
+        return _angle_deg(R.T @ T[:3, :3].numpy())
+
+    large = 0
+    for i in range(len(data)):
+        s, t = data.items[i]
+        T = torch.from_numpy(pose_of(seqs[s], t, 1)).float()
+        depth = F.interpolate(torch.from_numpy(depth_of(seqs[s], t))[None, None], size, mode="area")
+        turn = _angle_deg(T[:3, :3].numpy())
+        plain, coarse = fit(data[i], depth, T, None), fit(data[i], depth, T, warp.Blur(0.03, 150))
+        assert coarse < 0.2, (i, turn, coarse)
+        if turn > 3:
+            large += 1
+            assert plain > 0.75 * turn, (i, turn, plain)
+        elif turn < 2:
+            assert plain < 0.2, (i, turn, plain)
+    assert large >= 1  # the fixture has a turn plain descent misses
+
+
+def test_once_its_blur_has_faded_the_loss_is_ppgeos(folder):
+    """Stage 1 with `--coarse-to-fine` compares blurred frames at first and, from the schedule's
+    last step on, computes exactly PPGeo's loss."""
+    from ppgeo_train.stage1 import Stage1
+    batch = {k: v[None] for k, v in Triplets(load_sequences(folder), size=(64, 128), augment=False)[0].items()}
+    torch.manual_seed(0)
+    plain = Stage1().eval()
+    blurred = Stage1(blur=warp.Blur(0.03, 10)).eval()
+    blurred.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        expected, _ = plain(batch)
+        blurred.set_step(0)
+        early, metrics = blurred(batch)
+        assert metrics["blur_px"] == pytest.approx(0.03 * 128) and not torch.equal(early, expected)
+        blurred.set_step(10)
+        late, metrics = blurred(batch)
+    assert metrics["blur_px"] == 0.0 and torch.equal(late, expected)

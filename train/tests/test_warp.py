@@ -67,3 +67,29 @@ def test_warp_and_automask_match_reference_on_true_geometry(seq):
     assert abs(float(kept) - float(m["keep"].float().mean())) < 1e-3
     # The true geometry explains the frames: warped error well under the unwarped one.
     assert float(loss.mean()) < 0.5 * float(identity.min(1).values.mean())
+
+
+def test_gaussian_blur_matches_a_direct_convolution():
+    """The separable blur against the 2-D Gaussian summed directly over reflected borders."""
+    g = torch.Generator().manual_seed(2)
+    x = torch.rand(2, 3, 12, 20, generator=g, dtype=torch.float64)
+    for sigma in (0.7, 1.5, 4.0):  # 4.0: the radius is cut to the image's height - 1
+        r = max(1, min(int(np.ceil(3 * sigma)), 11))
+        taps = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+        kernel = np.outer(taps, taps) / taps.sum() ** 2
+        padded = np.pad(x.numpy(), ((0, 0), (0, 0), (r, r), (r, r)), mode="reflect")
+        expected = np.zeros_like(x.numpy())
+        for dy in range(2 * r + 1):
+            for dx in range(2 * r + 1):
+                expected += kernel[dy, dx] * padded[:, :, dy:dy + 12, dx:dx + 20]
+        np.testing.assert_allclose(warp.gaussian_blur(x, sigma).numpy(), expected, atol=1e-12, rtol=0)
+    assert warp.gaussian_blur(x, 0.0) is x
+
+
+def test_blur_fades_out_linearly_to_none():
+    blur = warp.Blur(0.03, 400)
+    assert blur.sigma(0, 128) == pytest.approx(3.84)
+    assert blur.sigma(200, 128) == pytest.approx(1.92)
+    assert blur.sigma(200, 320) == pytest.approx(4.8)  # a fraction of the width: the same at any size
+    assert blur.sigma(395, 128) == 0.0  # under half a pixel: none
+    assert blur.sigma(400, 128) == 0.0 and blur.sigma(10_000, 128) == 0.0
