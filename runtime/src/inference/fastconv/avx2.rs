@@ -259,6 +259,62 @@ pub(super) unsafe fn dequantize_row(
     }
 }
 
+/// A max pool's rows: o[i] = VMAXPS(v[i], o[i]), i.e. `if o < v { v }` (NaN skipped, ties keep o).
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn max_into(o: &mut [f32], v: &[f32]) {
+    let n = o.len().min(v.len());
+    let mut i = 0;
+    while i + 8 <= n {
+        let p = o.as_mut_ptr().add(i);
+        _mm256_storeu_ps(p, _mm256_max_ps(_mm256_loadu_ps(v.as_ptr().add(i)), _mm256_loadu_ps(p)));
+        i += 8;
+    }
+    for (o, &v) in o[i..n].iter_mut().zip(&v[i..n]) {
+        *o = if *o < v { v } else { *o };
+    }
+}
+
+/// A max pool's stride-2 row: out[ox] = the fold of row[2 ox + kx - pad] over kx = 0..kw, from
+/// f32::MIN with `if m < v { v }` (VMAXPS(v, m): NaN taps skipped, ties keep the first), padded
+/// taps read as f32::MIN (masked loads at the borders: no lane outside `row` is read). Always true.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn max_row_stride2(row: &[f32], pad: usize, kw: usize, out: &mut [f32]) -> bool {
+    let (idx, min) = (_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_ps(f32::MIN));
+    let w = row.len() as isize;
+    // The 8 values from row[start], lanes outside the row f32::MIN.
+    let load = |start: isize| {
+        if start >= 0 && start + 8 <= w {
+            return _mm256_loadu_ps(row.as_ptr().offset(start));
+        }
+        let valid = _mm256_and_si256(
+            _mm256_cmpgt_epi32(idx, _mm256_set1_epi32((-start - 1).clamp(-1, 8) as i32)),
+            _mm256_cmpgt_epi32(_mm256_set1_epi32((w - start).clamp(0, 8) as i32), idx),
+        );
+        let v = _mm256_maskload_ps(row.as_ptr().wrapping_offset(start), valid);
+        _mm256_blendv_ps(min, v, _mm256_castsi256_ps(valid))
+    };
+    for ox in (0..out.len()).step_by(8) {
+        let mut m = min;
+        for kx in (0..kw).step_by(2) {
+            let start = (2 * ox + kx) as isize - pad as isize;
+            let (even, odd) = even_odd(load(start), load(start + 8));
+            m = _mm256_max_ps(even, m);
+            if kx + 1 < kw {
+                m = _mm256_max_ps(odd, m);
+            }
+        }
+        let n = (out.len() - ox).min(8);
+        if n == 8 {
+            _mm256_storeu_ps(out.as_mut_ptr().add(ox), m);
+        } else {
+            let mut tail = [0f32; 8];
+            _mm256_storeu_ps(tail.as_mut_ptr(), m);
+            out[ox..].copy_from_slice(&tail[..n]);
+        }
+    }
+    true
+}
+
 /// Deinterleaves 16 floats (two vectors) into their even and odd positions.
 #[inline(always)]
 unsafe fn even_odd(a: __m256, b: __m256) -> (__m256, __m256) {

@@ -119,3 +119,52 @@ pub(super) unsafe fn dequantize_row(
         i += 16;
     }
 }
+
+/// A max pool's rows: o[i] = VMAXPS(v[i], o[i]), i.e. `if o < v { v }` (NaN skipped, ties keep o).
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn max_into(o: &mut [f32], v: &[f32]) {
+    let n = o.len().min(v.len());
+    let mut i = 0;
+    while i + 16 <= n {
+        let p = o.as_mut_ptr().add(i);
+        _mm512_storeu_ps(p, _mm512_max_ps(_mm512_loadu_ps(v.as_ptr().add(i)), _mm512_loadu_ps(p)));
+        i += 16;
+    }
+    for (o, &v) in o[i..n].iter_mut().zip(&v[i..n]) {
+        *o = if *o < v { v } else { *o };
+    }
+}
+
+/// A max pool's stride-2 row: out[ox] = the fold of row[2 ox + kx - pad] over kx = 0..kw, from
+/// f32::MIN with `if m < v { v }` (VMAXPS(v, m): NaN taps skipped, ties keep the first), padded
+/// taps read as f32::MIN (masked loads at the borders: no lane outside `row` is read). Always true.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn max_row_stride2(row: &[f32], pad: usize, kw: usize, out: &mut [f32]) -> bool {
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
+    let min = _mm512_set1_ps(f32::MIN);
+    let w = row.len() as isize;
+    // The 16 values from row[start], lanes outside the row f32::MIN.
+    let load = |start: isize| {
+        if start >= 0 && start + 16 <= w {
+            return _mm512_loadu_ps(row.as_ptr().offset(start));
+        }
+        let (lo, hi) = ((-start).clamp(0, 16), (w - start).clamp(0, 16));
+        let valid = ((1u32 << hi) - 1) as u16 & !(((1u32 << lo) - 1) as u16);
+        _mm512_mask_loadu_ps(min, valid, row.as_ptr().wrapping_offset(start))
+    };
+    for ox in (0..out.len()).step_by(16) {
+        let mut m = min;
+        for kx in (0..kw).step_by(2) {
+            let start = (2 * ox + kx) as isize - pad as isize;
+            let (a, b) = (load(start), load(start + 16));
+            m = _mm512_max_ps(_mm512_permutex2var_ps(a, even, b), m);
+            if kx + 1 < kw {
+                m = _mm512_max_ps(_mm512_permutex2var_ps(a, odd, b), m);
+            }
+        }
+        let n = (out.len() - ox).min(16);
+        _mm512_mask_storeu_ps(out.as_mut_ptr().add(ox), ((1u32 << n) - 1) as u16, m);
+    }
+    true
+}

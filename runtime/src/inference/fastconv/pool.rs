@@ -3,16 +3,19 @@
 //!
 //! Why: on the int8 path the stem's pool took 5-6 % of the encoder, all of it on one thread,
 //! between two convolutions that use every thread. Here each thread takes a share of the
-//! channels, and a stride-2 row is split once into its even and odd columns so that every tap
-//! is a contiguous run the compiler vectorises.
+//! channels. Each input row is folded along its columns once (a stride-2 row through even/odd
+//! deinterleaving at the CPU's vector width), and each output row folds the kh rows of those.
 //!
-//! The result is tract's bit for bit: each output starts at `f32::MIN` and takes the window's
-//! taps in tract's order (rows, then columns) with tract's comparison (`if out < v { v }`), so
-//! NaN taps are skipped and ties keep the first tap, as there.
+//! The result is tract's bit for bit: tract starts each output at `f32::MIN` and takes the
+//! window's taps in order (rows, then columns) with `if out < v { v }`, so NaN taps are skipped
+//! and ties (+0 and -0) keep the first tap. That fold keeps the first of the maximal taps, so
+//! folding each row from `f32::MIN` and then the rows in order keeps the same one. The vector
+//! folds read a padded tap as `f32::MIN` (masked loads): a no-op for the fold, as skipping it is.
 
 use std::fmt;
 use std::sync::{Arc, Mutex};
 
+use super::table::Simd;
 use super::team::{run_parts, Team};
 use super::Geometry;
 
@@ -25,16 +28,18 @@ pub struct MaxPool2d {
     channels: usize,
     g: Geometry,
     team: Option<Arc<Team>>,
-    /// Per part: one input plane split by column phase (stride 1: unused).
-    phases: Vec<Mutex<Vec<f32>>>,
+    /// The widest vectors the CPU has within `PPGEO_ISA` (None: the portable fold only).
+    simd: Option<Simd>,
+    /// Per part: every input row of a plane folded along its columns.
+    scratch: Vec<Mutex<Vec<f32>>>,
 }
 
 impl MaxPool2d {
     pub(super) fn new(channels: usize, g: Geometry, team: Option<Arc<Team>>) -> Self {
         let parts = team.as_ref().map_or(1, |t| t.size());
-        let plane = if g.stride > 1 { g.w.div_ceil(g.stride) * g.stride * g.h } else { 0 };
-        let phases = (0..parts).map(|_| Mutex::new(vec![0.0; plane])).collect();
-        MaxPool2d { channels, g, team, phases }
+        let (_, wo) = g.out_hw();
+        let scratch = (0..parts).map(|_| Mutex::new(vec![0.0; g.h * wo])).collect();
+        MaxPool2d { channels, g, team, simd: widest_simd(), scratch }
     }
 
     /// `input`: [1, channels, h, w] (or without the batch axis). Returns the pooled tensor.
@@ -49,13 +54,13 @@ impl MaxPool2d {
         );
         let out = unsafe { Tensor::uninitialized::<f32>(&g.out_shape(self.channels))? };
         let out_base = unsafe { out.as_ptr_unchecked::<f32>() as usize };
-        let parts = self.phases.len().min(self.channels).max(1);
+        let parts = self.scratch.len().min(self.channels).max(1);
         let work = |part: usize| -> TractResult<()> {
-            let mut phases = self.phases[part].lock().unwrap_or_else(|p| p.into_inner());
+            let mut scratch = self.scratch[part].lock().unwrap_or_else(|p| p.into_inner());
             for c in self.channels * part / parts..self.channels * (part + 1) / parts {
                 // SAFETY: each part writes the output planes of its own channels only.
                 let plane = unsafe { std::slice::from_raw_parts_mut((out_base as *mut f32).add(c * ho * wo), ho * wo) };
-                pool_plane(&input[c * plane_in..][..plane_in], plane, &g, &mut phases);
+                pool_plane(self.simd, &input[c * plane_in..][..plane_in], plane, &g, &mut scratch);
             }
             Ok(())
         };
@@ -64,59 +69,96 @@ impl MaxPool2d {
     }
 }
 
-/// One channel: `out` [ho, wo] from `x` [h, w]. `phases`: room for the plane split by column
-/// phase (stride > 1).
-fn pool_plane(x: &[f32], out: &mut [f32], g: &Geometry, phases: &mut [f32]) {
-    let (_, wo) = g.out_hw();
-    let s = g.stride;
-    // Phase r of row y holds its columns r, r + s, r + 2s, ..., at phases[(r * h + y) * len..].
-    let len = g.w.div_ceil(s);
-    let phase_len = |r: usize| g.w.saturating_sub(r).div_ceil(s);
-    if s > 1 {
-        split_phases(x, phases, g.w, s, len);
-    }
-    for (oy, orow) in out.chunks_exact_mut(wo).enumerate() {
-        orow.fill(f32::MIN);
-        for ky in 0..g.kh {
-            let Some(iy) = (oy * s + ky).checked_sub(g.pad).filter(|&iy| iy < g.h) else { continue };
-            for kx in 0..g.kw {
-                // Tap kx of output column ox is input column ox * s + t: column ox + q of phase r.
-                let t = kx as isize - g.pad as isize;
-                let (q, r) = (t.div_euclid(s as isize), t.rem_euclid(s as isize) as usize);
-                let taps: &[f32] =
-                    if s == 1 { &x[iy * g.w..][..g.w] } else { &phases[(r * g.h + iy) * len..][..phase_len(r)] };
-                let lo = (-q).max(0) as usize;
-                let hi = (taps.len() as isize - q).clamp(0, wo as isize) as usize;
-                if lo >= hi {
-                    continue;
-                }
-                let taps = &taps[(lo as isize + q) as usize..];
-                for (o, &v) in orow[lo..hi].iter_mut().zip(taps) {
-                    *o = if *o < v { v } else { *o };
-                }
-            }
-        }
+fn widest_simd() -> Option<Simd> {
+    if crate::inference::isa::avx512() {
+        Some(Simd::Avx512)
+    } else if crate::inference::isa::avx2() {
+        Some(Simd::Avx2)
+    } else {
+        None
     }
 }
 
-/// Every row of `x` (rows of `w`) split by column phase: phase r of row y at (r * h + y) * len.
-fn split_phases(x: &[f32], phases: &mut [f32], w: usize, s: usize, len: usize) {
-    let h = x.len() / w;
-    for (y, row) in x.chunks_exact(w).enumerate() {
-        if s == 2 {
-            // The stem's pool: pairs, which the compiler turns into shuffles.
-            let (even, odd) = phases.split_at_mut(h * len);
-            let (e, o) = (&mut even[y * len..][..len], &mut odd[y * len..][..len]);
-            for ((e, o), pair) in e.iter_mut().zip(o.iter_mut()).zip(row.chunks_exact(2)) {
-                (*e, *o) = (pair[0], pair[1]);
+/// One channel: `out` [ho, wo] from `x` [h, w], at the CPU's vector width: the portable code
+/// compiled for AVX-512 or AVX2 (the crate's baseline is SSE2), with their stride-2 row folds.
+fn pool_plane(simd: Option<Simd>, x: &[f32], out: &mut [f32], g: &Geometry, scratch: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+        unsafe fn wide(x: &[f32], out: &mut [f32], g: &Geometry, scratch: &mut [f32]) {
+            // SAFETY: the caller checked the CPU has AVX-512 F/BW.
+            pool_plane_with(
+                x,
+                out,
+                g,
+                scratch,
+                |row, o| unsafe { super::avx512::max_row_stride2(row, g.pad, g.kw, o) },
+                |o, v| unsafe { super::avx512::max_into(o, v) },
+            )
+        }
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn narrow(x: &[f32], out: &mut [f32], g: &Geometry, scratch: &mut [f32]) {
+            // SAFETY: the caller checked the CPU has AVX2.
+            pool_plane_with(
+                x,
+                out,
+                g,
+                scratch,
+                |row, o| unsafe { super::avx2::max_row_stride2(row, g.pad, g.kw, o) },
+                |o, v| unsafe { super::avx2::max_into(o, v) },
+            )
+        }
+        // SAFETY: `simd` is what the CPU has (`widest_simd`).
+        match simd {
+            Some(Simd::Avx512) => return unsafe { wide(x, out, g, scratch) },
+            Some(Simd::Avx2) => return unsafe { narrow(x, out, g, scratch) },
+            None => {}
+        }
+    }
+    let _ = simd;
+    pool_plane_with(x, out, g, scratch, |_, _| false, max_into)
+}
+
+/// o[i] = the fold of (o[i], v[i]): `if o < v { v }`.
+fn max_into(o: &mut [f32], v: &[f32]) {
+    for (o, &v) in o.iter_mut().zip(v) {
+        *o = if *o < v { v } else { *o };
+    }
+}
+
+/// The pool of one plane. `stride2(row, out)` folds an input row's stride-2 windows into `out`
+/// where it can (true); otherwise they are folded here, alike. `rows(o, v)` is [`max_into`].
+#[inline(always)]
+fn pool_plane_with(
+    x: &[f32],
+    out: &mut [f32],
+    g: &Geometry,
+    folded: &mut [f32],
+    stride2: impl Fn(&[f32], &mut [f32]) -> bool,
+    rows: impl Fn(&mut [f32], &[f32]),
+) {
+    let (_, wo) = g.out_hw();
+    // Each input row folded along its columns: folded[y * wo + ox] over row y's window at ox.
+    for (row, cols) in x.chunks_exact(g.w).zip(folded.chunks_exact_mut(wo)) {
+        if g.stride == 2 && stride2(row, cols) {
+            continue;
+        }
+        for (ox, c) in cols.iter_mut().enumerate() {
+            let mut m = f32::MIN;
+            for kx in 0..g.kw {
+                if let Some(&v) = (ox * g.stride + kx).checked_sub(g.pad).and_then(|ix| row.get(ix)) {
+                    m = if m < v { v } else { m };
+                }
             }
-            if w % 2 == 1 {
-                e[len - 1] = row[w - 1];
-            }
-        } else {
-            for (i, &v) in row.iter().enumerate() {
-                phases[((i % s) * h + y) * len + i / s] = v;
-            }
+            *c = m;
+        }
+    }
+    // Each output row: its window's folded rows, in order.
+    for (oy, orow) in out.chunks_exact_mut(wo).enumerate() {
+        orow.fill(f32::MIN);
+        for ky in 0..g.kh {
+            let Some(iy) = (oy * g.stride + ky).checked_sub(g.pad).filter(|&iy| iy < g.h) else { continue };
+            rows(orow, &folded[iy * wo..][..wo]);
         }
     }
 }
@@ -202,14 +244,36 @@ mod tests {
         out
     }
 
-    /// Bit for bit against the naive pool: the stem's 3x3/2 pad 1 at odd and even sizes, 2x2/2,
-    /// 3x3/1, stride 3, NaN and -0.0 taps, one and two threads.
+    /// The portable fold and each vector width the CPU has (within `PPGEO_ISA`); the widths it
+    /// lacks are said to be skipped.
+    fn widths() -> Vec<Option<Simd>> {
+        let (avx2, avx512) = (crate::inference::isa::avx2(), crate::inference::isa::avx512());
+        for (has, name) in [(avx2, "AVX2"), (avx512, "AVX-512")] {
+            if !has {
+                eprintln!("SKIPPED: the {name} max pool (not on this CPU, or above PPGEO_ISA)");
+            }
+        }
+        [(true, None), (avx2, Some(Simd::Avx2)), (avx512, Some(Simd::Avx512))]
+            .into_iter()
+            .filter_map(|(has, s)| has.then_some(s))
+            .collect()
+    }
+
+    /// Bit for bit against the naive pool, portable and at each vector width: the stem's 3x3/2
+    /// pad 1 at odd and even sizes (wider than one vector too), 2x2/2, 3x3/1, stride 3, NaN and
+    /// -0.0 taps, one and two threads.
     #[test]
     fn matches_the_naive_pool_bit_for_bit() {
         let team = Some(Arc::new(Team::new(2).unwrap()));
-        for (c, h, w, k, stride, pad) in
-            [(5, 12, 16, 3, 2, 1), (3, 9, 11, 3, 2, 1), (4, 8, 8, 2, 2, 0), (2, 7, 9, 3, 1, 1), (3, 10, 13, 3, 3, 1)]
-        {
+        let widths = widths();
+        for (c, h, w, k, stride, pad) in [
+            (5, 12, 16, 3, 2, 1),
+            (3, 9, 11, 3, 2, 1),
+            (2, 6, 75, 3, 2, 1),
+            (4, 8, 8, 2, 2, 0),
+            (2, 7, 9, 3, 1, 1),
+            (3, 10, 13, 3, 3, 1),
+        ] {
             let g = Geometry { h, w, kh: k, kw: k, stride, pad, batched: true, reflect: false };
             let mut x = values(c * h * w, 7, 1.0);
             x[3] = f32::NAN;
@@ -217,11 +281,15 @@ mod tests {
             x[w + 2] = 0.0;
             let want = naive(&x, c, &g);
             for t in [None, team.clone()] {
-                let got = MaxPool2d::new(c, g, t).run(&x).unwrap();
-                let got = f32s(&got);
-                assert_eq!(got.len(), want.len());
-                for (i, (a, e)) in got.iter().zip(&want).enumerate() {
-                    assert_eq!(a.to_bits(), e.to_bits(), "{g:?} at {i}: {a} vs {e}");
+                for &simd in &widths {
+                    let mut pool = MaxPool2d::new(c, g, t.clone());
+                    pool.simd = simd;
+                    let got = pool.run(&x).unwrap();
+                    let got = f32s(&got);
+                    assert_eq!(got.len(), want.len());
+                    for (i, (a, e)) in got.iter().zip(&want).enumerate() {
+                        assert_eq!(a.to_bits(), e.to_bits(), "{g:?} {simd:?} at {i}: {a} vs {e}");
+                    }
                 }
             }
         }
