@@ -31,7 +31,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let input = match net.input_names()[0].as_str() {
         "image_pair" => image(6),
         "image" => image(3),
-        other => return Err(format!("{file}: input {other} is not an image").into()),
+        // The motion head reads the encoder's last feature map: any values do for timing.
+        "feature_map" => {
+            let mut t = InputTensor::zeros(&[1, 512, 5, 10]);
+            t.as_mut_slice().iter_mut().zip(x.iter().cycle()).for_each(|(v, &x)| *v = x);
+            t.value()
+        }
+        other => return Err(format!("{file}: input {other} is neither an image nor a feature map").into()),
     };
     let runs: usize = rest.get(1).map(|r| r.parse()).transpose()?.unwrap_or(5);
     let mut times: BTreeMap<(usize, String, String), Vec<f64>> = BTreeMap::new();
