@@ -166,3 +166,36 @@ fn preprocessing_matches_the_python_reference() {
     }
     eprintln!("preprocessing: worst |rust - PIL| = {worst} (tolerance {tol})");
 }
+
+/// Every ONNX convolution of every network runs on our lowering, on each of our paths the CPU
+/// has: none is left to tract as a matrix product, whichever way tract's declutter moved a batch
+/// axis of one around a 1x1 convolution (the motion head's first and last). Counted against the
+/// ONNX graph's own Conv nodes.
+#[test]
+fn every_convolution_runs_on_our_lowering() {
+    use tract_onnx::prelude::Framework;
+    let dir = common::models_dir();
+    let m = Manifest::load(&dir).unwrap();
+    for conv in [ConvPath::Fp32, ConvPath::Int8] {
+        if common::lacks(conv) {
+            continue;
+        }
+        for (file, shape) in [
+            ("encoder.onnx", [1, 3, 160, 320]),
+            ("motion.onnx", [1, 512, 5, 10]),
+            ("depth.onnx", [1, 3, 160, 320]),
+            ("pose.onnx", [1, 6, 160, 320]),
+        ] {
+            let proto = tract_onnx::onnx().proto_model_for_path(dir.join(file)).unwrap();
+            let convs = proto.graph.as_ref().unwrap().node.iter().filter(|n| n.op_type == "Conv").count();
+            let mut net = Network::load(&m, file, Compute { threads: Threads(1), conv }).unwrap();
+            let ours = net
+                .profile(std::iter::once(InputTensor::zeros(&shape).value()).collect())
+                .unwrap()
+                .iter()
+                .filter(|(_, op, _)| op.starts_with("PpgeoConv"))
+                .count();
+            assert_eq!(ours, convs, "{file} on {conv:?}: {ours} of its {convs} convolutions lowered");
+        }
+    }
+}

@@ -170,7 +170,7 @@ fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>
         let prod = model.node(add.inputs[slot].node);
         let Some(einsum) = prod.op_as::<EinSum>() else { continue };
         let axes = einsum.axes.to_string();
-        let Some((x_axes, w_axes)) = pointwise_axes(&axes) else { continue };
+        let Some((x_axes, w_axes, batched_out)) = pointwise_axes(&axes) else { continue };
         let batched = x_axes == "NIHW";
         let single = sole_reader(model, add.inputs[slot])?.is_some();
         let (Some(w), Some(b)) = (f32_const(model, prod.inputs[1])?, f32_const(model, add.inputs[other])?) else {
@@ -222,20 +222,23 @@ fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>
             continue;
         }
         let (h, w_) = (shape[spatial[0]], shape[spatial[1]]);
-        let geometry = Geometry { h, w: w_, kh: 1, kw: 1, stride, pad, batched, reflect: pad > 0 };
+        // The output keeps or drops the batch axis as tract's product did (the data are the same).
+        let geometry = Geometry { h, w: w_, kh: 1, kw: 1, stride, pad, batched: batched_out, reflect: pad > 0 };
         let name = add.name.clone();
         return Ok(Some(Found { input, last: id, name, weights: w, bias, cin, cout, geometry }));
     }
     Ok(None)
 }
 
-/// A pointwise convolution's EinSum axes, `x,w->y`: (x's, w's) where x is `NIHW` or `IHW`, y
-/// the same with O for I, and w `OI`, or `I` or `O` where the other has one channel, or neither.
-fn pointwise_axes(axes: &str) -> Option<(&str, &str)> {
+/// A pointwise convolution's EinSum axes, `x,w->y`: (x's, w's, whether y has the batch axis)
+/// where x is `NIHW` or `IHW`, y `NOHW` or `OHW` (tract's declutter moves the batch axis of a
+/// batch of one in or out of the product), and w `OI`, or `I` or `O` where the other has one
+/// channel, or neither.
+fn pointwise_axes(axes: &str) -> Option<(&str, &str, bool)> {
     let (inputs, y) = axes.split_once("->")?;
     let (x, w) = inputs.split_once(',')?;
-    let ok = matches!(x, "NIHW" | "IHW") && y == x.replace('I', "O") && matches!(w, "OI" | "I" | "O" | "");
-    ok.then_some((x, w))
+    let ok = matches!(x, "NIHW" | "IHW") && matches!(y, "NOHW" | "OHW") && matches!(w, "OI" | "I" | "O" | "");
+    ok.then_some((x, w, y == "NOHW"))
 }
 
 /// The constant f32 tensor at `outlet`, if it is one.
