@@ -11,7 +11,7 @@
 //!   DepthNet's ELU runs over each block the kernel has just written (`activation`);
 //! - the 1x1 convolutions that tract's declutter turns into matrix products (ResNet's
 //!   downsample, after a Downsample of each axis) are taken back as strided convolutions, and
-//!   max pools run on the same team;
+//!   max pools and the input normalisation run on the same team;
 //! - work is split by output columns (or rows, when there are few columns) over the network's
 //!   worker [`Team`](team::Team). Each output element is one kernel dot product over the full K in a fixed
 //!   order, whatever the split, so results are bit-identical for any thread count.
@@ -43,6 +43,7 @@
 //! - `quant`: int8 quantisation (weights per channel, activations per tensor) and requantisation
 //! - `op`: [`FastConv`], the tract op standing in for a lowered convolution
 //! - `pool`: [`FastMaxPool`], max pooling over the same team (tract's runs on one thread)
+//! - `normalize`: [`FastNormalize`], the input normalisation over the same team
 //! - [`team`]: the worker threads a network's convolutions are split over
 
 mod activation;
@@ -54,6 +55,7 @@ mod direct;
 mod kernel;
 #[cfg(target_arch = "x86_64")]
 mod maddubs;
+mod normalize;
 mod op;
 mod packing;
 mod pool;
@@ -69,6 +71,7 @@ mod proptest;
 mod reference;
 
 pub use kernel::ConvKernel;
+pub use normalize::FastNormalize;
 pub use op::FastConv;
 pub use pool::FastMaxPool;
 pub use rewrite::lower_convolutions;

@@ -69,7 +69,8 @@ impl MaxPool2d {
     }
 }
 
-fn widest_simd() -> Option<Simd> {
+/// The widest vectors the CPU has within `PPGEO_ISA`, for the passes outside the matrix kernels.
+pub(super) fn widest_simd() -> Option<Simd> {
     if crate::inference::isa::avx512() {
         Some(Simd::Avx512)
     } else if crate::inference::isa::avx2() {

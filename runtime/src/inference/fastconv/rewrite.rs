@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use super::kernel::{ConvKernel, Precision};
+use super::normalize::{FastNormalize, Normalize};
 use super::op::{FastConv, Lowered};
 use super::pool::{FastMaxPool, MaxPool2d};
 use super::table;
@@ -52,7 +53,8 @@ pub fn lower_convolutions(
         }
     }
     if replaced > 0 {
-        lower_max_pools(model, team)?;
+        lower_max_pools(model, team.clone())?;
+        lower_normalizations(model, team)?;
         *model = std::mem::take(model).into_compact()?;
     }
     Ok(replaced)
@@ -255,6 +257,64 @@ fn per_channel(b: &Tensor, cout: usize) -> TractResult<Option<Vec<f32>>> {
         1 => Some(vec![b[0]; cout]),
         _ => None,
     })
+}
+
+/// Replace each per-channel normalisation (a Sub, then a Mul, by constants that broadcast along
+/// the channel axis only, over an f32 [1, C, H, W] or [C, H, W]: the networks' input
+/// normalisation) with [`FastNormalize`] on `team`. Returns how many were replaced.
+pub(super) fn lower_normalizations(model: &mut TypedModel, team: Option<Arc<Team>>) -> TractResult<usize> {
+    use tract_onnx::tract_core::ops::math::{Mul, Sub};
+    let muls: Vec<usize> = model
+        .nodes()
+        .iter()
+        .filter(|n| n.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Mul>()) && n.inputs.len() == 2)
+        .map(|n| n.id)
+        .collect();
+    let mut replaced = 0;
+    for id in muls {
+        let mul = model.node(id);
+        let Some(sub) = binary_at::<Sub>(model, mul.inputs[0])? else { continue };
+        let x = sub.inputs[0];
+        let (Some(mean), Some(recip)) = (f32_const(model, sub.inputs[1])?, f32_const(model, mul.inputs[1])?) else {
+            continue;
+        };
+        let fact = model.outlet_fact(x)?;
+        let Some(shape) = fact.shape.as_concrete().map(TVec::from) else { continue };
+        let axis = match shape.len() {
+            4 if shape[0] == 1 => 1,
+            3 => 0,
+            _ => continue,
+        };
+        let same_out = model.outlet_fact(OutletId::new(id, 0))?.shape.as_concrete() == Some(&shape[..]);
+        if fact.datum_type != f32::datum_type() || fact.konst.is_some() || !same_out {
+            continue;
+        }
+        let c = shape[axis];
+        let (Some(mean), Some(recip)) =
+            (along_channels(&mean, shape.len(), axis, c)?, along_channels(&recip, shape.len(), axis, c)?)
+        else {
+            continue;
+        };
+        let op = FastNormalize { norm: Arc::new(Normalize::new(shape, mean, recip, team.clone())) };
+        let mut patch = TypedModelPatch::default();
+        let tap = patch.tap_model(model, x)?;
+        let y = patch.wire_node(format!("{}.ppgeo_normalize", mul.name), op, &[tap])?[0];
+        patch.shunt_outside(model, OutletId::new(id, 0), y)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    Ok(replaced)
+}
+
+/// A constant that broadcasts along `axis` (of `c`) of a rank-`rank` tensor and no other axis,
+/// as one value per channel.
+fn along_channels(k: &Tensor, rank: usize, axis: usize, c: usize) -> TractResult<Option<Vec<f32>>> {
+    let Some(offset) = rank.checked_sub(k.rank()) else { return Ok(None) };
+    let ok = k.shape().iter().enumerate().all(|(i, &d)| d == 1 || (i + offset == axis && d == c));
+    if !ok {
+        return Ok(None);
+    }
+    per_channel(k, c)
 }
 
 /// Replace every f32 max pool (NCHW, no index output, no dilation, square stride, symmetric
