@@ -57,15 +57,9 @@ impl Elu {
 
 #[cfg(test)]
 mod tests {
-    use crate::fastconv::reference::{conv_model, lacks, values, wire_activation, Spec};
+    use crate::fastconv::reference::{conv_model, lacks, run_model as run, values, wire_activation, Spec};
     use crate::fastconv::{lower_convolutions, Activation, ActivationScales, ConvPath};
     use tract_onnx::prelude::*;
-
-    fn run(model: TypedModel, x: Tensor) -> Vec<f32> {
-        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
-        let out = plan.run(tvec![x.into_tvalue()]).unwrap();
-        out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
-    }
 
     /// The fused ELU gives the bits of tract's own four ops run on the unfused convolution's
     /// output: on every path this CPU has, with one and two threads, over a DepthNet decoder's

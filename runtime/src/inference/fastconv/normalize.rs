@@ -139,15 +139,9 @@ impl TypedOp for FastNormalize {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fastconv::reference::values;
+    use crate::fastconv::reference::{run_model as run, values};
     use crate::fastconv::rewrite::lower_normalizations;
     use tract_onnx::tract_core::ops::math;
-
-    fn run(model: TypedModel, x: Tensor) -> Vec<f32> {
-        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
-        let out = plan.run(tvec![x.into_tvalue()]).unwrap();
-        out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
-    }
 
     /// The network's Sub then Mul by per-channel constants, as tract's declutter leaves them.
     fn normalisation(c: usize, h: usize, w: usize, mean: &[f32], recip: &[f32]) -> TypedModel {

@@ -106,6 +106,13 @@ pub(super) fn case(
     (values(cin * g.h * g.w, seed, input_scale), values(cout * cin * 9, seed + 1, 0.5), values(cout, seed + 2, 0.1))
 }
 
+/// `model` optimised by tract and run once on `x`: its first output.
+pub(super) fn run_model(model: TypedModel, x: Tensor) -> Vec<f32> {
+    let plan = model.into_optimized().unwrap().into_runnable().unwrap();
+    let out = plan.run(tvec![x.into_tvalue()]).unwrap();
+    out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
+}
+
 pub(super) fn f32s(t: &Tensor) -> &[f32] {
     t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap()
 }
