@@ -12,7 +12,7 @@
 use std::fmt;
 use std::sync::Arc;
 
-use super::table::Simd;
+use super::table::{self, Simd};
 use super::team::{run_parts, Team};
 
 use tract_onnx::prelude::*;
@@ -29,7 +29,7 @@ pub struct Normalize {
 
 impl Normalize {
     pub(super) fn new(shape: TVec<usize>, mean: Vec<f32>, recip: Vec<f32>, team: Option<Arc<Team>>) -> Self {
-        Normalize { shape, mean, recip, team, simd: super::pool::widest_simd() }
+        Normalize { shape, mean, recip, team, simd: table::widest_simd() }
     }
 
     pub(super) fn run(&self, input: &[f32]) -> TractResult<Tensor> {
@@ -76,7 +76,7 @@ fn normalize_plane(simd: Option<Simd>, x: &[f32], out: &mut [f32], mean: f32, re
         unsafe fn narrow(x: &[f32], out: &mut [f32], mean: f32, recip: f32) {
             any(x, out, mean, recip)
         }
-        // SAFETY: `simd` is what the CPU has (`pool::widest_simd`).
+        // SAFETY: `simd` is what the CPU has (`table::widest_simd`).
         match simd {
             Some(Simd::Avx512) => return unsafe { wide(x, out, mean, recip) },
             Some(Simd::Avx2) => return unsafe { narrow(x, out, mean, recip) },

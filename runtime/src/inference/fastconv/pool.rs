@@ -15,7 +15,7 @@
 use std::fmt;
 use std::sync::{Arc, Mutex};
 
-use super::table::Simd;
+use super::table::{self, Simd};
 use super::team::{run_parts, Team};
 use super::Geometry;
 
@@ -39,7 +39,7 @@ impl MaxPool2d {
         let parts = team.as_ref().map_or(1, |t| t.size());
         let (_, wo) = g.out_hw();
         let scratch = (0..parts).map(|_| Mutex::new(vec![0.0; g.h * wo])).collect();
-        MaxPool2d { channels, g, team, simd: widest_simd(), scratch }
+        MaxPool2d { channels, g, team, simd: table::widest_simd(), scratch }
     }
 
     /// `input`: [1, channels, h, w] (or without the batch axis). Returns the pooled tensor.
@@ -66,17 +66,6 @@ impl MaxPool2d {
         };
         run_parts(self.team.as_deref(), parts, &work)?;
         Ok(out)
-    }
-}
-
-/// The widest vectors the CPU has within `PPGEO_ISA`, for the passes outside the matrix kernels.
-pub(super) fn widest_simd() -> Option<Simd> {
-    if crate::inference::isa::avx512() {
-        Some(Simd::Avx512)
-    } else if crate::inference::isa::avx2() {
-        Some(Simd::Avx2)
-    } else {
-        None
     }
 }
 
@@ -109,7 +98,7 @@ fn pool_plane(simd: Option<Simd>, x: &[f32], out: &mut [f32], g: &Geometry, scra
                 |o, v| unsafe { super::avx2::max_into(o, v) },
             )
         }
-        // SAFETY: `simd` is what the CPU has (`widest_simd`).
+        // SAFETY: `simd` is what the CPU has (`table::widest_simd`).
         match simd {
             Some(Simd::Avx512) => return unsafe { wide(x, out, g, scratch) },
             Some(Simd::Avx2) => return unsafe { narrow(x, out, g, scratch) },

@@ -129,6 +129,17 @@ fn candidates(_: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
     vec![]
 }
 
+/// The widest vectors the CPU has within `PPGEO_ISA`, for the passes outside the matrix kernels.
+pub(super) fn widest_simd() -> Option<Simd> {
+    if crate::inference::isa::avx512() {
+        Some(Simd::Avx512)
+    } else if crate::inference::isa::avx2() {
+        Some(Simd::Avx2)
+    } else {
+        None
+    }
+}
+
 /// The kernel `path` uses on this CPU, if it has one. The CPU and the cap do not change while
 /// the process runs: the table is read once.
 pub(super) fn choose(path: ConvPath) -> Option<KernelChoice> {
