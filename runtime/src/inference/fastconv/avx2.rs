@@ -276,9 +276,9 @@ pub(super) unsafe fn max_into(o: &mut [f32], v: &[f32]) {
 
 /// A max pool's stride-2 row: out[ox] = the fold of row[2 ox + kx - pad] over kx = 0..kw, from
 /// f32::MIN with `if m < v { v }` (VMAXPS(v, m): NaN taps skipped, ties keep the first), padded
-/// taps read as f32::MIN (masked loads at the borders: no lane outside `row` is read). Always true.
+/// taps read as f32::MIN (masked loads at the borders: no lane outside `row` is read).
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn max_row_stride2(row: &[f32], pad: usize, kw: usize, out: &mut [f32]) -> bool {
+pub(super) unsafe fn max_row_stride2(row: &[f32], pad: usize, kw: usize, out: &mut [f32]) {
     let (idx, min) = (_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_ps(f32::MIN));
     let w = row.len() as isize;
     // The 8 values from row[start], lanes outside the row f32::MIN.
@@ -312,7 +312,6 @@ pub(super) unsafe fn max_row_stride2(row: &[f32], pad: usize, kw: usize, out: &m
             out[ox..].copy_from_slice(&tail[..n]);
         }
     }
-    true
 }
 
 /// Deinterleaves 16 floats (two vectors) into their even and odd positions.

@@ -137,9 +137,9 @@ pub(super) unsafe fn max_into(o: &mut [f32], v: &[f32]) {
 
 /// A max pool's stride-2 row: out[ox] = the fold of row[2 ox + kx - pad] over kx = 0..kw, from
 /// f32::MIN with `if m < v { v }` (VMAXPS(v, m): NaN taps skipped, ties keep the first), padded
-/// taps read as f32::MIN (masked loads at the borders: no lane outside `row` is read). Always true.
+/// taps read as f32::MIN (masked loads at the borders: no lane outside `row` is read).
 #[target_feature(enable = "avx512f")]
-pub(super) unsafe fn max_row_stride2(row: &[f32], pad: usize, kw: usize, out: &mut [f32]) -> bool {
+pub(super) unsafe fn max_row_stride2(row: &[f32], pad: usize, kw: usize, out: &mut [f32]) {
     let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
     let odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
     let min = _mm512_set1_ps(f32::MIN);
@@ -166,5 +166,4 @@ pub(super) unsafe fn max_row_stride2(row: &[f32], pad: usize, kw: usize, out: &m
         let n = (out.len() - ox).min(16);
         _mm512_mask_storeu_ps(out.as_mut_ptr().add(ox), ((1u32 << n) - 1) as u16, m);
     }
-    true
 }

@@ -139,7 +139,7 @@ impl TypedOp for FastNormalize {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fastconv::reference::{run_model as run, values};
+    use crate::fastconv::reference::{run_model as run, simd_widths, values};
     use crate::fastconv::rewrite::lower_normalizations;
     use tract_onnx::tract_core::ops::math;
 
@@ -177,16 +177,7 @@ mod tests {
             let mut lowered = normalisation(c, h, w, &mean, &recip);
             assert_eq!(lower_normalizations(&mut lowered, team.clone()).unwrap(), 1);
             check(&run(lowered, input.clone()), "lowered");
-            for simd in [None, Some(Simd::Avx2), Some(Simd::Avx512)] {
-                let available = match simd {
-                    Some(Simd::Avx2) => crate::inference::isa::avx2(),
-                    Some(Simd::Avx512) => crate::inference::isa::avx512(),
-                    None => true,
-                };
-                if !available {
-                    eprintln!("SKIPPED: the {simd:?} normalisation (not on this CPU, or above PPGEO_ISA)");
-                    continue;
-                }
+            for simd in simd_widths("normalisation") {
                 let mut norm = Normalize::new(tvec![1, c, h, w], mean.clone(), recip.clone(), team.clone());
                 norm.simd = simd;
                 let out = norm.run(&x).unwrap();

@@ -82,7 +82,10 @@ fn pool_plane(simd: Option<Simd>, x: &[f32], out: &mut [f32], g: &Geometry, scra
                 out,
                 g,
                 scratch,
-                |row, o| unsafe { super::avx512::max_row_stride2(row, g.pad, g.kw, o) },
+                |row, o| {
+                    unsafe { super::avx512::max_row_stride2(row, g.pad, g.kw, o) };
+                    true
+                },
                 |o, v| unsafe { super::avx512::max_into(o, v) },
             )
         }
@@ -94,7 +97,10 @@ fn pool_plane(simd: Option<Simd>, x: &[f32], out: &mut [f32], g: &Geometry, scra
                 out,
                 g,
                 scratch,
-                |row, o| unsafe { super::avx2::max_row_stride2(row, g.pad, g.kw, o) },
+                |row, o| {
+                    unsafe { super::avx2::max_row_stride2(row, g.pad, g.kw, o) };
+                    true
+                },
                 |o, v| unsafe { super::avx2::max_into(o, v) },
             )
         }
@@ -206,7 +212,7 @@ impl TypedOp for FastMaxPool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fastconv::reference::{f32s, values};
+    use crate::fastconv::reference::{f32s, simd_widths, values};
 
     /// The window's maximum the way tract takes it: from f32::MIN, taps in order, `out < v`.
     fn naive(x: &[f32], c: usize, g: &Geometry) -> Vec<f32> {
@@ -234,28 +240,13 @@ mod tests {
         out
     }
 
-    /// The portable fold and each vector width the CPU has (within `PPGEO_ISA`); the widths it
-    /// lacks are said to be skipped.
-    fn widths() -> Vec<Option<Simd>> {
-        let (avx2, avx512) = (crate::inference::isa::avx2(), crate::inference::isa::avx512());
-        for (has, name) in [(avx2, "AVX2"), (avx512, "AVX-512")] {
-            if !has {
-                eprintln!("SKIPPED: the {name} max pool (not on this CPU, or above PPGEO_ISA)");
-            }
-        }
-        [(true, None), (avx2, Some(Simd::Avx2)), (avx512, Some(Simd::Avx512))]
-            .into_iter()
-            .filter_map(|(has, s)| has.then_some(s))
-            .collect()
-    }
-
     /// Bit for bit against the naive pool, portable and at each vector width: the stem's 3x3/2
     /// pad 1 at odd and even sizes (wider than one vector too), 2x2/2, 3x3/1, stride 3, NaN and
     /// -0.0 taps, one and two threads.
     #[test]
     fn matches_the_naive_pool_bit_for_bit() {
         let team = Some(Arc::new(Team::new(2).unwrap()));
-        let widths = widths();
+        let widths = simd_widths("max pool");
         for (c, h, w, k, stride, pad) in [
             (5, 12, 16, 3, 2, 1),
             (3, 9, 11, 3, 2, 1),

@@ -106,6 +106,22 @@ pub(super) fn case(
     (values(cin * g.h * g.w, seed, input_scale), values(cout * cin * 9, seed + 1, 0.5), values(cout, seed + 2, 0.1))
 }
 
+/// The portable code (None) and each vector width the CPU has within `PPGEO_ISA`, for a test of
+/// `what` at every width; the widths it lacks are said to be skipped.
+pub(super) fn simd_widths(what: &str) -> Vec<Option<super::table::Simd>> {
+    use super::table::Simd;
+    let (avx2, avx512) = (crate::inference::isa::avx2(), crate::inference::isa::avx512());
+    for (has, name) in [(avx2, "AVX2"), (avx512, "AVX-512")] {
+        if !has {
+            eprintln!("SKIPPED: the {name} {what} (not on this CPU, or above PPGEO_ISA)");
+        }
+    }
+    [(true, None), (avx2, Some(Simd::Avx2)), (avx512, Some(Simd::Avx512))]
+        .into_iter()
+        .filter_map(|(has, s)| has.then_some(s))
+        .collect()
+}
+
 /// `model` optimised by tract and run once on `x`: its first output.
 pub(super) fn run_model(model: TypedModel, x: Tensor) -> Vec<f32> {
     let plan = model.into_optimized().unwrap().into_runnable().unwrap();

@@ -184,13 +184,9 @@ fn pointwise_conv_at(model: &TypedModel, id: usize) -> TractResult<Option<Found>
         let dim = |axis| w_axes.find(axis).map_or(1, |i| w.shape()[i]);
         let (cout, cin) = (dim('O'), dim('I'));
         let w = Arc::new(w.as_ref().clone().into_shape(&[cout, cin])?);
-        // The bias broadcasts along the channel axis only (third from the end), or is one value.
-        let r = b.rank();
-        let along_channels = r >= 3 && b.shape().iter().enumerate().all(|(i, &d)| d == 1 || (i == r - 3 && d == cout));
-        if !(along_channels || b.len() == 1) {
-            continue;
-        }
-        let Some(bias) = per_channel(&b, cout)? else { continue };
+        // The bias broadcasts along the output's channel axis only (third from the end).
+        let out_rank = if batched_out { 4 } else { 3 };
+        let Some(bias) = along_channels(&b, out_rank, out_rank - 3, cout)? else { continue };
         // Downsamples of both spatial axes by one stride, each read only by the next.
         let spatial = if batched { [2, 3] } else { [1, 2] };
         let (mut input, mut stride, mut axes) = (prod.inputs[0], 1, vec![]);
