@@ -66,6 +66,11 @@ log "[3/8] stage 2: the visual encoder's ego-motion through the frozen stage 1"
 log "[4/8] behaviour cloning: CILRS + planner on the PPGeo encoder, and on a random one"
 "${train[@]}" bc --data "$data" --encoder "$out/stage2/stage2.ckpt" --out "$out/bc-ppgeo" "${bc[@]}" "${size[@]}"
 "${train[@]}" bc --data "$data" --random-encoder --out "$out/bc-random" "${bc[@]}" "${size[@]}"
+for init in ppgeo random; do  # open loop on the held-out maps, against the best constant
+    [[ -f "$out/policy-$init.json" ]] && continue
+    "$PY" -m ppgeo_train eval-policy --data "$out/data-heldout" --cilrs "$out/bc-$init/cilrs.ckpt" \
+        --planner "$out/bc-$init/planner.ckpt" --out "$out/policy-$init.json"
+done
 
 log "[5/8] export (fp32 and int8: calibrated on the training episodes, checked on a held-out map)"
 # int8's scales are measured on frames spread over every training episode (one folder of links,

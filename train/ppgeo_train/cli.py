@@ -14,6 +14,7 @@ EPILOG = """recipe (docs/training.md):
   python -m ppgeo_train stage1 --data data/metadrive --out runs/stage1
   python -m ppgeo_train stage2 --data data/metadrive --stage1 runs/stage1/stage1.ckpt --out runs/stage2
   python -m ppgeo_train bc --data data/metadrive --encoder runs/stage2/stage2.ckpt --out runs/bc
+  python -m ppgeo_train eval-policy --data data/heldout --cilrs runs/bc/cilrs.ckpt --planner runs/bc/planner.ckpt
   python -m ppgeo_export -c runs/stage2/stage2.ckpt -c runs/bc/cilrs.ckpt -c runs/bc/planner.ckpt --out models
 
 Exit status: 0 on success, 1 when training fails (bad data, a diverging loss), 2 on bad arguments.
@@ -128,6 +129,14 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--interval", type=int, default=1, metavar="D")
     ev.add_argument("--max-triplets", type=int, default=200, metavar="N", help="evenly spread (default 200)")
     ev.add_argument("--out", metavar="FILE", help="write the report as JSON")
+    ep = sub.add_parser("eval-policy", help="a trained policy's control and waypoints against the expert's, "
+                                            "open loop, beside the best constant")
+    ep.add_argument("--cilrs", required=True, metavar="CKPT", help="behaviour cloning's cilrs.ckpt")
+    ep.add_argument("--planner", metavar="CKPT", help="behaviour cloning's planner.ckpt (waypoints)")
+    ep.add_argument("--data", action="append", required=True, metavar="DIR",
+                    help="held-out simulator episodes (`python -m ppgeo_sim collect`; repeatable)")
+    ep.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    ep.add_argument("--out", metavar="FILE", help="write the report as JSON")
     return p
 
 
@@ -165,6 +174,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "eval-geometry":
             from .geometry import evaluate
             evaluate(args, log=_log)
+            return 0
+        if args.command == "eval-policy":
+            from .policy_eval import evaluate as evaluate_policy
+            evaluate_policy(args, log=_log)
             return 0
         world = init_world(args.device)
         torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world.size))
