@@ -24,7 +24,7 @@ case "$recipe" in
         s1=(--max-steps 6 --batch-size 2); s2=(--max-steps 6 --batch-size 2); bc=(--max-steps 6 --batch-size 4)
         eval_episodes=1; eval_steps=20; eval_rate=5; calib_count=4 ;;
     cpu)
-        episodes=12; ep_steps=300; heldout=2; size=(); interval=3
+        episodes=12; ep_steps=300; heldout=10; size=(); interval=3
         s1=(--size 128x256 --epochs 1 --batch-size 4 --lr-cycle-steps 400)
         s2=(--epochs 1 --batch-size 4 --max-steps 600 --lr-cycle-steps 300)
         bc=(--epochs 2 --batch-size 8 --lr-cycle-steps 400)
@@ -32,7 +32,7 @@ case "$recipe" in
         # has both cores: at 5 Hz an fp32 or int8 tick fits on a 2-core Xeon or EPYC
         eval_episodes=10; eval_steps=300; eval_rate=5; calib_count=48 ;;
     gpu)
-        episodes=200; ep_steps=600; heldout=5; size=(); interval=3
+        episodes=200; ep_steps=600; heldout=10; size=(); interval=3
         s1=(--epochs 20 --batch-size 32 --workers 4); s2=(--epochs 20 --batch-size 32 --workers 4)
         bc=(--epochs 20 --batch-size 64 --workers 4)
         eval_episodes=10; eval_steps=600; eval_rate=10; calib_count=64

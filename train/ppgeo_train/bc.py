@@ -45,10 +45,15 @@ class Policy(nn.Module):
             self.encoder.eval()
         return self
 
-    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+    def control(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The shared feature, the control in the units ppgeo-rt publishes (steer 2 o - 1 from the
+        sigmoid, throttle, brake) and the speed head's prediction."""
         feature = self.encoder(batch["image"])[-1].mean((2, 3))
         out, pred_speed = self.cilrs(feature, batch["speed"], batch["command"])
-        control = torch.cat([2 * out[:, :1] - 1, out[:, 1:]], 1)
+        return feature, torch.cat([2 * out[:, :1] - 1, out[:, 1:]], 1), pred_speed
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        feature, control, pred_speed = self.control(batch)
         control_l1 = (control - batch["control"]).abs().mean(0)
         speed_l1 = ((pred_speed - batch["speed"]) / SPEED_SCALE).abs().mean()
         waypoints = self.planner(feature)

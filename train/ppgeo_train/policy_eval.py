@@ -54,9 +54,8 @@ def predict(policy: Policy, dataset: ExpertSteps, batch_size: int = 16) -> dict[
     for start in range(0, len(dataset), batch_size):
         batch = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
         b = {k: torch.stack([s[k] for s in batch]) for k in batch[0]}
-        feature = policy.encoder(b["image"])[-1].mean((2, 3))
-        out, _ = policy.cilrs(feature, b["speed"], b["command"])
-        rows["control"].append(torch.cat([2 * out[:, :1] - 1, out[:, 1:]], 1))
+        feature, control, _ = policy.control(b)
+        rows["control"].append(control)
         rows["label"].append(b["control"])
         rows["command"].append(b["command"].argmax(1))
         rows["has_waypoints"].append(b["has_waypoints"])

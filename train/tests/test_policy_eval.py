@@ -34,6 +34,15 @@ def _episode(root, n_steps=40, perturbed_at=10):
     return root
 
 
+def _saved(policy, tmp_path) -> dict[str, str]:
+    """The checkpoints behaviour cloning writes for `policy`, by file name."""
+    paths = {}
+    for name, obj in policy.checkpoints({"test": True}).items():
+        paths[name] = str(tmp_path / name)
+        torch.save(obj, paths[name])
+    return paths
+
+
 def test_loaded_policy_predicts_what_the_trained_one_does(tmp_path):
     data = _episode(tmp_path / "data", n_steps=6)
     torch.manual_seed(3)
@@ -41,10 +50,7 @@ def test_loaded_policy_predicts_what_the_trained_one_does(tmp_path):
     with torch.no_grad():  # moved off the initialisation, so a loader falling back to one would show
         for p in policy.parameters():
             p.add_(torch.randn_like(p) * 0.01)
-    paths = {}
-    for name, obj in policy.checkpoints({"test": True}).items():
-        paths[name] = str(tmp_path / name)
-        torch.save(obj, paths[name])
+    paths = _saved(policy, tmp_path)
     loaded = load_policy(paths["cilrs.ckpt"], paths["planner.ckpt"])
     dataset = ExpertSteps(load_sequences(str(data)), augment=False)
     got = predict(loaded, dataset, batch_size=4)
@@ -89,11 +95,7 @@ def test_report_sets_the_policy_beside_the_best_constant():
 
 def test_eval_policy_command_reports_and_writes_json(tmp_path, capsys):
     data = _episode(tmp_path / "data", n_steps=12, perturbed_at=4)
-    policy = Policy()
-    paths = {}
-    for name, obj in policy.checkpoints({"test": True}).items():
-        paths[name] = str(tmp_path / name)
-        torch.save(obj, paths[name])
+    paths = _saved(Policy(), tmp_path)
     args = types.SimpleNamespace(data=[str(data)], cilrs=paths["cilrs.ckpt"], planner=None, threads=1,
                                  out=str(tmp_path / "r.json"))
     r = evaluate(args, log=lambda s: None)
