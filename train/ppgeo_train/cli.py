@@ -144,11 +144,6 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _sequences(dirs):
-    from .data import load_sequences
-    return [s for d in dirs for s in load_sequences(d)]
-
-
 def _meta(args, **extra) -> dict:
     return {"data": [os.path.abspath(d) for d in args.data], "size": list(args.size),
             "augment": not args.no_augment, **extra}
@@ -201,8 +196,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _job(args):
-    from .data import ExpertSteps, Triplets
-    seqs = _sequences(args.data)
+    from .data import ExpertSteps, Triplets, load_all
+    seqs = load_all(args.data)
     if args.command in ("stage1", "stage2"):
         dataset = Triplets(seqs, args.size, args.interval, not args.no_augment, args.seed, args.min_speed)
         meta = _meta(args, interval=args.interval, min_speed=args.min_speed)

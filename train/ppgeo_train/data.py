@@ -77,6 +77,11 @@ def load_sequences(root: str) -> list[Sequence]:
     return seqs
 
 
+def load_all(roots: list[str]) -> list[Sequence]:
+    """The sequences of several data folders, in order."""
+    return [s for root in roots for s in load_sequences(root)]
+
+
 def _sim_episodes(root: str) -> list[Sequence]:
     with open(os.path.join(root, "index.json")) as f:
         index = json.load(f)

@@ -20,7 +20,7 @@ from ppgeo_export.encoders import ResnetEncoder
 from ppgeo_export.policy import COMMANDS, WaypointPlanner
 
 from .bc import Policy
-from .data import DataError, ExpertSteps, load_sequences
+from .data import ExpertSteps, load_all
 
 CONTROLS = ("steer", "throttle", "brake")
 
@@ -123,10 +123,8 @@ def format_table(r: dict) -> str:
 
 
 def evaluate(args, log=print) -> dict:
-    seqs = [s for d in args.data for s in load_sequences(d)]
-    if not any(s.steps for s in seqs):
-        raise DataError(f"{args.data}: no labelled simulator steps (`python -m ppgeo_sim collect`)")
-    dataset = ExpertSteps([s for s in seqs if s.steps], augment=False)
+    seqs = load_all(args.data)
+    dataset = ExpertSteps(seqs, augment=False)  # raises DataError where no step is labelled
     policy = load_policy(args.cilrs, args.planner)
     if args.threads:
         torch.set_num_threads(args.threads)
