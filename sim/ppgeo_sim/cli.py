@@ -40,6 +40,22 @@ def add_world_args(p, seed_start: int):
     p.add_argument("--out", required=True, help="output folder")
 
 
+def add_driver_args(p):
+    """What the policy drivers (daemon, torch, ort) need."""
+    p.add_argument("--models", default="models", help="the exported models folder (default models)")
+    p.add_argument("--checkpoint", action="append", default=[],
+                   help="torch: the checkpoints the models were exported from (as given to ppgeo_export)")
+    p.add_argument("--torch-python", default=os.path.join(REPO, ".venv", "bin", "python"),
+                   help="torch: a Python with torch and ppgeo_export (default the repository's .venv)")
+    p.add_argument("--ppgeo", default=os.environ.get("PPGEO_BIN", DEFAULT_PPGEO), help="the ppgeo binary")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep: the sim waits for each frame's control (deterministic); realtime: it does not")
+    p.add_argument("--rate-hz", type=float, default=10.0, help="the daemon's tick rate (default 10)")
+    p.add_argument("--conv", default="auto", help="the daemon's models.conv: auto, int8, bf16, fp32, tract")
+    p.add_argument("--threads", type=int, default=1, help="the daemon's models.threads (default 1)")
+    p.add_argument("--lane-every", type=int, default=0, help="the daemon's loop.lane_every (default 0: off)")
+
+
 def make_world(a):
     from .world import PHYSICS_DT_S, World, WorldConfig
     t0 = time.monotonic()
@@ -114,9 +130,18 @@ def cmd_eval(a) -> int:
 
 
 def cmd_collect(a) -> int:
+    from . import drivers
     from .collect import collect
-    collect(make_world(a), seeds_of(a), a.out, noise_prob=a.noise_prob, noise_steps=a.noise_steps,
-            noise_std=a.noise_std, log=log)
+    driver = None
+    if a.driver != "expert":
+        driver = drivers.make(a.driver, a, os.path.join(report.ensure_dir(a.out), f"driver-{a.driver}"),
+                              a.width, a.height)
+    try:
+        collect(make_world(a), seeds_of(a), a.out, noise_prob=a.noise_prob, noise_steps=a.noise_steps,
+                noise_std=a.noise_std, driver=driver, takeover_m=a.takeover_m, log=log)
+    finally:
+        if driver is not None:
+            driver.close()
     return 0
 
 
@@ -149,18 +174,7 @@ def main(argv=None) -> int:
                    help="daemon: ppgeo-rt over iceoryx2 + zenoh; torch: the export's torch networks, no daemon; "
                         "ort: the fp32 ONNX files on onnxruntime, no daemon; expert: MetaDrive's IDM. "
                         "Repeat for several (default daemon)")
-    e.add_argument("--models", default="models", help="the exported models folder (default models)")
-    e.add_argument("--checkpoint", action="append", default=[],
-                   help="torch: the checkpoints the models were exported from (as given to ppgeo_export)")
-    e.add_argument("--torch-python", default=os.path.join(REPO, ".venv", "bin", "python"),
-                   help="torch: a Python with torch and ppgeo_export (default the repository's .venv)")
-    e.add_argument("--ppgeo", default=os.environ.get("PPGEO_BIN", DEFAULT_PPGEO), help="the ppgeo binary")
-    e.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
-                   help="lockstep: the sim waits for each frame's control (deterministic); realtime: it does not")
-    e.add_argument("--rate-hz", type=float, default=10.0, help="the daemon's tick rate (default 10)")
-    e.add_argument("--conv", default="auto", help="the daemon's models.conv: auto, int8, bf16, fp32, tract")
-    e.add_argument("--threads", type=int, default=1, help="the daemon's models.threads (default 1)")
-    e.add_argument("--lane-every", type=int, default=0, help="the daemon's loop.lane_every (default 0: off)")
+    add_driver_args(e)
     e.add_argument("--plots", type=int, default=2, help="episodes per driver with pictures (default 2)")
     e.add_argument("--strip-every", type=int, default=15, help="steps between the strip's frames (default 15)")
     c = sub.add_parser("collect", help="record the IDM expert's episodes as a training dataset")
@@ -169,6 +183,15 @@ def main(argv=None) -> int:
                    help="chance per step to start a steering perturbation (default 0.05)")
     c.add_argument("--noise-steps", type=int, default=5, help="steps a perturbation lasts (default 5)")
     c.add_argument("--noise-std", type=float, default=0.2, help="perturbation steer, standard deviation (default 0.2)")
+    c.add_argument("--driver", choices=["expert", "daemon", "torch", "ort"], default="expert",
+                   help="who drives while the expert labels every step (default expert). A policy's driver "
+                        "records the states the policy itself reaches, labelled with the expert's action "
+                        "there (DAgger); the expert takes over beyond --takeover-m")
+    c.add_argument("--takeover-m", type=float, default=0.5,
+                   help="a policy driver: the expert drives from this lateral offset from the lane centre "
+                        "until the car is back within a quarter of it (default 0.5: on the outer lane the car "
+                        "leaves the road at about 0.9)")
+    add_driver_args(c)
     m = sub.add_parser("compare", help="one table and plot over several eval folders")
     m.add_argument("--eval", action="append", required=True, metavar="POLICY=FOLDER",
                    help="an eval run's output folder and the policy's name in the table (repeatable)")

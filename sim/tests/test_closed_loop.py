@@ -172,7 +172,7 @@ def test_collect_writes_frames_labels_and_the_true_camera(world, tmp_path):
     again = collect(world, [3, 4], str(tmp_path), noise_prob=0.5, noise_steps=3, noise_std=0.1, log=said.append)
     assert again["episodes"] == index["episodes"] and again["frames"] == 60
     assert any("seeds [3, 4] are done" in m for m in said)
-    with pytest.raises(ValueError, match="other noise settings"):
+    with pytest.raises(ValueError, match="other settings"):
         collect(world, [5], str(tmp_path), noise_prob=0.1, log=lambda m: None)
     cam = json.load(open(tmp_path / "camera.json"))["native"]
     from panda3d.core import Point2, Point3
@@ -183,6 +183,42 @@ def test_collect_writes_frames_labels_and_the_true_camera(world, tmp_path):
     v = cam["cy"] + cam["fy"] * 0.8 / 10.0
     assert u == pytest.approx((film.x + 1) / 2 * cam["width"], abs=0.01)
     assert v == pytest.approx((1 - film.y) / 2 * cam["height"], abs=0.01)
+
+
+def test_collect_with_a_policy_driving_labels_its_states_and_takes_over_off_the_lane(world, tmp_path):
+    """DAgger: the release that always steers right (+0.5) drives through the daemon while the
+    expert labels every step. The car drifts right; past the takeover offset the expert drives
+    it back to the lane's centre, then hands back. Every row's label is the expert's action at
+    that state, and what was applied is the driver's. (A constant +0.5 at speed swings the car
+    off the road within a few steps after the hand-back: the episode is kept short.)"""
+    from ppgeo_sim.collect import collect
+    d = DaemonDriver(need("PPGEO_BIN"), need("PPGEO_TEST_STEER_RIGHT_MODELS"), str(tmp_path / "daemon"), 640, 360,
+                     rate_hz=RATE_HZ)
+    world.cfg.max_steps = 36
+    try:
+        index = collect(world, [100], str(tmp_path / "data"), noise_prob=0.0, driver=d, takeover_m=0.3,
+                        log=lambda m: None)
+    finally:
+        world.cfg.max_steps = 20
+        d.close()
+    e = index["episodes"][0]
+    assert index["driver"] == {"name": d.label, "takeover_m": 0.3}
+    rows = [json.loads(line) for line in open(tmp_path / "data" / e["dir"] / "steps.jsonl")]
+    assert len(rows) == e["frames"] and e["outcome"] in ("timeout", "out_of_road")
+    drivers = [r["driver"] for r in rows]
+    assert e["policy_driven"] == drivers.count("policy")
+    takeovers = [i for i in range(1, len(rows)) if drivers[i - 1:i + 1] == ["policy", "expert"]]
+    handbacks = [i for i in range(1, len(rows)) if drivers[i - 1:i + 1] == ["expert", "policy"]]
+    assert drivers[0] == "policy" and takeovers and handbacks and handbacks[0] > takeovers[0], drivers
+    for i in takeovers:
+        assert rows[i]["lateral_m"] < -0.3 <= rows[i - 1]["lateral_m"]      # right of the centre: negative
+    for i in handbacks:
+        assert abs(rows[i]["lateral_m"]) <= 0.3 / 4 < abs(rows[i - 1]["lateral_m"])
+    for r in rows:
+        acting = 0.5 if r["driver"] == "policy" else r["expert"]["steer"]
+        assert r["applied"]["steer"] == pytest.approx(acting, abs=1e-5)
+    # The label is the expert's correction: back to the left where the policy has drifted right.
+    assert all(r["expert"]["steer"] < 0 for r in rows if r["driver"] == "policy" and r["lateral_m"] < -0.2)
 
 
 def test_an_episode_does_not_depend_on_the_episodes_before_it(tmp_path):

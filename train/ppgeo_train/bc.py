@@ -91,3 +91,21 @@ def load_encoder(path: str):
     encoder = ResnetEncoder(34)
     load_strict(encoder, sd, f"visual encoder from {path}")
     return encoder
+
+
+def load_policy(cilrs_path: str, planner_path: str | None, freeze_encoder: bool = False) -> Policy:
+    """A trained policy from its DI-drive CILRS checkpoint (and PPGeo planner checkpoint), through
+    the export's strict loaders; without a planner checkpoint the planner is a fresh one."""
+    ck = load_checkpoint(cilrs_path)
+    if "cilrs" not in ck.parts:
+        raise CheckpointError(f"{cilrs_path} ({ck.kind}) holds no CILRS head")
+    encoder = ResnetEncoder(34)
+    load_strict(encoder, ck.parts["cilrs_backbone"], f"CILRS backbone of {cilrs_path}")
+    policy = Policy(encoder, freeze_encoder)
+    load_strict(policy.cilrs, ck.parts["cilrs"], f"CILRS head of {cilrs_path}")
+    if planner_path:
+        pk = load_checkpoint(planner_path)
+        if "planner" not in pk.parts:
+            raise CheckpointError(f"{planner_path} ({pk.kind}) holds no waypoint planner")
+        load_strict(policy.planner, pk.parts["planner"], f"planner of {planner_path}")
+    return policy

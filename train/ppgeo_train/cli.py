@@ -110,6 +110,9 @@ def parser() -> argparse.ArgumentParser:
                       help="the pre-trained visual encoder: stage2.ckpt, or a released PPGeo encoder")
     init.add_argument("--random-encoder", action="store_true",
                       help="a randomly initialised encoder (the baseline pre-training is compared with)")
+    init.add_argument("--from-policy", metavar="DIR",
+                      help="continue a trained policy: a bc run's folder (cilrs.ckpt, and planner.ckpt where "
+                           "it has one), e.g. on data that adds its own states (ppgeo_sim collect --driver)")
     bc.add_argument("--freeze-encoder", action="store_true", help="train the heads only")
     fr = sub.add_parser("frames", help="decode a video to 320x180 frames for stage 1 and 2")
     fr.add_argument("--video", required=True, help="an MP4 (anything OpenCV reads)")
@@ -213,8 +216,12 @@ def _job(args):
         from .stage2 import Stage2
         meta["stage1"] = os.path.abspath(args.stage1)
         return Stage2(load_stage1(args.stage1), blur), dataset, meta
-    from .bc import Policy, load_encoder
+    from .bc import Policy, load_encoder, load_policy
     dataset = ExpertSteps(seqs, args.size, not args.no_augment, args.seed)
+    if args.from_policy:
+        cilrs, planner = (os.path.join(args.from_policy, f) for f in ("cilrs.ckpt", "planner.ckpt"))
+        policy = load_policy(cilrs, planner if os.path.isfile(planner) else None, args.freeze_encoder)
+        return policy, dataset, _meta(args, encoder=os.path.abspath(cilrs), freeze_encoder=args.freeze_encoder)
     encoder = None if args.random_encoder else load_encoder(args.encoder)
     meta = _meta(args, encoder="random" if args.random_encoder else os.path.abspath(args.encoder),
                  freeze_encoder=args.freeze_encoder)

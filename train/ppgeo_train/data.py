@@ -227,12 +227,15 @@ def ego_offset(a: dict, b: dict) -> tuple[float, float]:
 
 def ego_waypoints(steps: list[dict], t: int, step_s: float) -> torch.Tensor | None:
     """The car's positions 0.5, 1.0, ... 3.0 s after step t in its frame at t (x forward,
-    y left, metres), None where the episode ends before."""
+    y left, metres), None where the episode ends before, or where a policy drove on the way
+    (`collect --driver`): the planner learns the expert's path, not the policy's."""
     per = WAYPOINT_DT_S / step_s
     if abs(per - round(per)) > 1e-6:
         raise DataError(f"the step interval {step_s} s does not divide the waypoint interval {WAYPOINT_DT_S} s")
     per = round(per)
     if t + per * NUM_WAYPOINTS >= len(steps):
+        return None
+    if any(s.get("driver", "expert") != "expert" for s in steps[t:t + per * NUM_WAYPOINTS]):
         return None
     out = [ego_offset(steps[t], steps[t + k * per]) for k in range(1, NUM_WAYPOINTS + 1)]
     return torch.tensor(out, dtype=torch.float32)

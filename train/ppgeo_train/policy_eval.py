@@ -15,35 +15,12 @@ import json
 import numpy as np
 import torch
 
-from ppgeo_export.checkpoints import CheckpointError, load_checkpoint, load_strict
-from ppgeo_export.encoders import ResnetEncoder
-from ppgeo_export.policy import COMMANDS, WaypointPlanner
+from ppgeo_export.policy import COMMANDS
 
-from .bc import Policy
+from .bc import Policy, load_policy
 from .data import ExpertSteps, load_all
 
 CONTROLS = ("steer", "throttle", "brake")
-
-
-def load_policy(cilrs_path: str, planner_path: str | None) -> Policy:
-    """A trained policy from its DI-drive CILRS checkpoint (and PPGeo planner checkpoint), through
-    the export's strict loaders."""
-    ck = load_checkpoint(cilrs_path)
-    if "cilrs" not in ck.parts:
-        raise CheckpointError(f"{cilrs_path} ({ck.kind}) holds no CILRS head")
-    encoder = ResnetEncoder(34)
-    load_strict(encoder, ck.parts["cilrs_backbone"], f"CILRS backbone of {cilrs_path}")
-    policy = Policy(encoder)
-    load_strict(policy.cilrs, ck.parts["cilrs"], f"CILRS head of {cilrs_path}")
-    policy.planner = None
-    if planner_path:
-        pk = load_checkpoint(planner_path)
-        if "planner" not in pk.parts:
-            raise CheckpointError(f"{planner_path} ({pk.kind}) holds no waypoint planner")
-        planner = WaypointPlanner()
-        load_strict(planner, pk.parts["planner"], f"planner of {planner_path}")
-        policy.planner = planner
-    return policy.eval()
 
 
 @torch.no_grad()
@@ -125,7 +102,9 @@ def format_table(r: dict) -> str:
 def evaluate(args, log=print) -> dict:
     seqs = load_all(args.data)
     dataset = ExpertSteps(seqs, augment=False)  # raises DataError where no step is labelled
-    policy = load_policy(args.cilrs, args.planner)
+    policy = load_policy(args.cilrs, args.planner).eval()
+    if not args.planner:
+        policy.planner = None  # a fresh planner's waypoints say nothing
     if args.threads:
         torch.set_num_threads(args.threads)
     log(f"eval-policy: {len(dataset)} steps of {len(seqs)} episode(s)")

@@ -4,7 +4,7 @@ import torch
 
 from ppgeo_export.checkpoints import load_checkpoint
 from ppgeo_export.networks import build_networks
-from ppgeo_train.bc import Policy, load_encoder
+from ppgeo_train.bc import Policy, load_encoder, load_policy
 from ppgeo_train.stage1 import Stage1, load_stage1
 from ppgeo_train.stage2 import Stage2
 
@@ -65,3 +65,16 @@ def test_policy_checkpoints_are_di_drive_and_planner_layouts(tmp_path):
     _same(nets["encoder.onnx"].graph.encoder.state_dict(), policy.encoder.state_dict())
     _same(nets["cilrs.onnx"].graph.state_dict(), policy.cilrs.state_dict())
     _same(nets["planner.onnx"].graph.state_dict(), policy.planner.state_dict())
+
+
+def test_a_trained_policy_reloads_whole_for_more_training(tmp_path):
+    """`bc --from-policy DIR` continues what a bc run wrote: encoder, CILRS head and planner come
+    back exactly, frozen where asked; without planner.ckpt the planner is a fresh one."""
+    policy = _perturbed(Policy())
+    paths = _save(policy, tmp_path)
+    again = load_policy(paths["cilrs.ckpt"], paths["planner.ckpt"])
+    _same(again.state_dict(), policy.state_dict())
+    frozen = load_policy(paths["cilrs.ckpt"], None, freeze_encoder=True)
+    _same(frozen.cilrs.state_dict(), policy.cilrs.state_dict())
+    assert not any(p.requires_grad for p in frozen.encoder.parameters())
+    assert not torch.equal(frozen.planner.output.weight, policy.planner.output.weight)

@@ -75,6 +75,22 @@ def test_waypoints_and_relative_pose_follow_the_mirrored_map_frame(tmp_path):
     assert abs(R_y_angle + 0.02) < 1e-9
 
 
+def test_waypoints_leave_out_paths_a_policy_drove(tmp_path):
+    """Data a policy drove (`collect --driver`) labels its control with the expert's action, but
+    the path the car took is the policy's: no waypoints whose 3 s run through such a step."""
+    root = _episodes(tmp_path, n_steps=60, turn=0.01)
+    path = root / "episode_0" / "steps.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    for r in rows:
+        r["driver"] = "policy" if 12 <= r["step"] <= 14 else "expert"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    steps = load_sequences(str(root))[0].steps
+    has = [ego_waypoints(steps, t, 0.1) is not None for t in range(30)]
+    assert has == [False] * 15 + [True] * 15, has   # step t's window: steps t .. t + 29
+    data = ExpertSteps(load_sequences(str(root)), (64, 128), augment=False)
+    assert data[13]["control"].tolist() == pytest.approx([0.1, 0.5, 0.0]) and not bool(data[13]["has_waypoints"])
+
+
 def test_expert_steps_and_commands(tmp_path):
     seqs = load_sequences(str(_episodes(tmp_path)))
     data = ExpertSteps(seqs, (64, 128), augment=False)

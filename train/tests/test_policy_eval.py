@@ -8,9 +8,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ppgeo_train.bc import Policy
+from ppgeo_train.bc import Policy, load_policy
 from ppgeo_train.data import ExpertSteps, load_sequences
-from ppgeo_train.policy_eval import evaluate, load_policy, perturbed_flags, predict, report
+from ppgeo_train.policy_eval import evaluate, perturbed_flags, predict, report
 
 
 def _episode(root, n_steps=40, perturbed_at=10):
@@ -51,7 +51,7 @@ def test_loaded_policy_predicts_what_the_trained_one_does(tmp_path):
         for p in policy.parameters():
             p.add_(torch.randn_like(p) * 0.01)
     paths = _saved(policy, tmp_path)
-    loaded = load_policy(paths["cilrs.ckpt"], paths["planner.ckpt"])
+    loaded = load_policy(paths["cilrs.ckpt"], paths["planner.ckpt"]).eval()
     dataset = ExpertSteps(load_sequences(str(data)), augment=False)
     got = predict(loaded, dataset, batch_size=4)
     with torch.no_grad():
