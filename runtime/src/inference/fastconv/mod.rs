@@ -45,6 +45,10 @@
 //! - `pool`: [`FastMaxPool`], max pooling over the same team (tract's runs on one thread)
 //! - `normalize`: [`FastNormalize`], the input normalisation over the same team
 //! - [`team`]: the worker threads a network's convolutions are split over
+//! - `tract_op`: the tract plumbing the three ops share
+
+#[macro_use]
+mod tract_op;
 
 mod activation;
 #[cfg(target_arch = "x86_64")]

@@ -99,25 +99,7 @@ impl fmt::Debug for FastNormalize {
     }
 }
 
-impl PartialEq for FastNormalize {
-    fn eq(&self, other: &Self) -> bool {
-        Arc::ptr_eq(&self.norm, &other.norm)
-    }
-}
-
-impl Eq for FastNormalize {}
-
-impl Op for FastNormalize {
-    fn name(&self) -> StaticName {
-        "PpgeoNormalize".into()
-    }
-
-    fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("{self:?}")])
-    }
-
-    op_as_typed_op!();
-}
+ppgeo_op!(FastNormalize, "PpgeoNormalize", norm);
 
 impl EvalOp for FastNormalize {
     op_out_of_plan!();

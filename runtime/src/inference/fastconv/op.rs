@@ -65,25 +65,7 @@ impl fmt::Debug for FastConv {
     }
 }
 
-impl PartialEq for FastConv {
-    fn eq(&self, other: &Self) -> bool {
-        Arc::ptr_eq(&self.kernel, &other.kernel)
-    }
-}
-
-impl Eq for FastConv {}
-
-impl Op for FastConv {
-    fn name(&self) -> StaticName {
-        "PpgeoConv".into()
-    }
-
-    fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("{self:?}")])
-    }
-
-    op_as_typed_op!();
-}
+ppgeo_op!(FastConv, "PpgeoConv", kernel);
 
 impl EvalOp for FastConv {
     op_out_of_plan!();

@@ -172,25 +172,7 @@ impl fmt::Debug for FastMaxPool {
     }
 }
 
-impl PartialEq for FastMaxPool {
-    fn eq(&self, other: &Self) -> bool {
-        Arc::ptr_eq(&self.pool, &other.pool)
-    }
-}
-
-impl Eq for FastMaxPool {}
-
-impl Op for FastMaxPool {
-    fn name(&self) -> StaticName {
-        "PpgeoMaxPool".into()
-    }
-
-    fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("{self:?}")])
-    }
-
-    op_as_typed_op!();
-}
+ppgeo_op!(FastMaxPool, "PpgeoMaxPool", pool);
 
 impl EvalOp for FastMaxPool {
     op_out_of_plan!();
