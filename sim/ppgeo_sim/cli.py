@@ -75,6 +75,7 @@ def cmd_eval(a) -> int:
     maps, driven = {}, {}   # the pictured seeds: their lanes and route, and every driver's episode
     total = len(seeds) * len(a.driver)
     done, t_start = 0, time.monotonic()
+    failure = None   # a driver that failed ends the run; what finished before it is still written
     for name in a.driver:
         workdir = os.path.join(out, f"{name}-{a.mode}-{a.conv}" if name == "daemon" else name)
         driver = drivers.make(name, a, workdir, a.width, a.height)
@@ -110,11 +111,16 @@ def cmd_eval(a) -> int:
                 eta = (time.monotonic() - t_start) / done * (total - done)
                 log(f"{label} seed {seed}: {row['outcome']}, route {row['route_completion']:.0%}, "
                     f"{row['steps']} steps in {timing['wall_s']} s  [{done}/{total}, ETA {eta:.0f} s]")
+        except drivers.DriverError as exc:
+            failure = f"{label} on seed {seed}: {exc}"
         finally:
             driver.close()
-        summaries[label] = dict(report.summary(rows),
-                                latency_ms=report.percentiles(latencies) if name == "daemon" else None)
+        if rows:
+            summaries[label] = dict(report.summary(rows),
+                                    latency_ms=report.percentiles(latencies) if name == "daemon" else None)
         episodes_rows += rows
+        if failure:
+            break
     for seed, eps in driven.items():
         report.plot_path(os.path.join(out, f"path_seed{seed}.png"), *maps[seed], eps, f"map seed {seed}")
     report.write_jsonl(os.path.join(out, "episodes.jsonl"), episodes_rows)
@@ -124,8 +130,14 @@ def cmd_eval(a) -> int:
     lines = [report.TABLE_HEAD] + [report.table(k, v, v.get("latency_ms")) for k, v in summaries.items()]
     with open(os.path.join(out, "summary.md"), "w") as f:
         f.write(f"Seeds {seeds}, {a.width}x{a.height}, max {a.max_steps} steps, traffic {a.traffic}\n\n")
+        if failure:
+            f.write(f"**Stopped early**: {failure}\n\n")
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
+    if failure:
+        log(f"error: {failure}")
+        log(f"the {len(episodes_rows)} episode(s) finished before it are in {out}")
+        return 1
     return 0
 
 

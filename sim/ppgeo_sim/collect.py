@@ -60,6 +60,8 @@ def collect(world, seeds, out: str, noise_prob: float = 0.05, noise_steps: int =
     os.makedirs(out, exist_ok=True)
     index = {"episodes": [], "noise": {"prob": noise_prob, "steps": noise_steps, "std": noise_std}}
     if driver is not None:
+        if not takeover_m > 0:
+            raise ValueError(f"takeover offset {takeover_m} m: expected a positive distance from the lane's centre")
         index["driver"] = {"name": getattr(driver, "label", driver.name), "takeover_m": takeover_m}
     t_start, cpu_s, frames = time.monotonic(), 0.0, 0
     index_path = os.path.join(out, "index.json")

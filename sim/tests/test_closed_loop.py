@@ -219,6 +219,8 @@ def test_collect_with_a_policy_driving_labels_its_states_and_takes_over_off_the_
         assert r["applied"]["steer"] == pytest.approx(acting, abs=1e-5)
     # The label is the expert's correction: back to the left where the policy has drifted right.
     assert all(r["expert"]["steer"] < 0 for r in rows if r["driver"] == "policy" and r["lateral_m"] < -0.2)
+    with pytest.raises(ValueError, match="takeover offset 0"):
+        collect(world, [100], str(tmp_path / "none"), driver=d, takeover_m=0, log=lambda m: None)
 
 
 def test_an_episode_does_not_depend_on_the_episodes_before_it(tmp_path):
@@ -231,6 +233,39 @@ def test_an_episode_does_not_depend_on_the_episodes_before_it(tmp_path):
     assert [e["steps"] for e in episodes] == [60, 60, 60]
     assert runs[0][30]["speed_mps"] > 3.0  # the car is moving: the physics has something to repeat
     assert runs[0] == runs[1]
+
+
+FAILING_DRIVER = """
+import sys
+from ppgeo_sim import cli, drivers
+
+class GoesAway(drivers.ExpertDriver):
+    episodes = 0
+
+    def start_episode(self, world):
+        GoesAway.episodes += 1
+
+    def control(self, obs, expert):
+        if GoesAway.episodes == 2:
+            raise drivers.DriverError("the driver went away")
+        return super().control(obs, expert)
+
+drivers.make = lambda *args, **kwargs: GoesAway()
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_an_eval_whose_driver_fails_keeps_the_episodes_before_it(tmp_path):
+    """A driver that fails on the second map (as a daemon that stops answering does) ends the
+    eval with exit status 1 and says why, and the first map's episode is still written."""
+    cmd = [sys.executable, "-c", FAILING_DRIVER, "eval", "--driver", "expert", "--seeds", "1000,1003",
+           "--max-steps", "10", "--plots", "0", "--out", str(tmp_path)]
+    r = subprocess.run(cmd, env=dict(CLEAN_ENV, PYTHONPATH=SIM), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert "error: expert on seed 1003: the driver went away" in r.stderr
+    episodes = [json.loads(line) for line in open(tmp_path / "episodes.jsonl")]
+    assert [(e["seed"], e["steps"]) for e in episodes] == [(1000, 10)]
+    assert "Stopped early**: expert on seed 1003" in (tmp_path / "summary.md").read_text()
 
 
 RENDER_FIRST_FRAMES = """
