@@ -71,6 +71,14 @@ class World:
 
     def __init__(self, cfg: WorldConfig):
         _configure_panda3d()
+        # panda3d's pools keep the textures and models an earlier env of this process loaded, and
+        # MetaDrive re-applies its settings to them (sRGB, mipmapped filtering) as if they were
+        # fresh: a later env then renders the road's asphalt sharper and aliased (62 % of a
+        # frame's pixels differed, by up to 156 levels). Emptied, every env loads what the first
+        # one of a process did, so a map's frames do not depend on what ran before it.
+        from panda3d.core import ModelPool, TexturePool
+        TexturePool.release_all_textures()
+        ModelPool.release_all_models()
         from metadrive import MetaDriveEnv
         self.cfg = cfg
         self.env = MetaDriveEnv(dict(

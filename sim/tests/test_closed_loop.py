@@ -295,3 +295,32 @@ def test_rendering_neither_reads_nor_writes_a_model_cache(tmp_path):
     assert digests[0] == digests[1]
     cache = tmp_path / "panda3d"
     assert not cache.exists() or list(cache.iterdir()) == [], "panda3d wrote a model cache"
+
+
+RENDER_AFTER = """
+import sys
+import numpy as np
+from ppgeo_sim.world import World, WorldConfig
+frame = None
+for seed in [int(s) for s in sys.argv[1].split(",") if s]:
+    w = World(WorldConfig(max_steps=5))
+    frame = w.reset(seed).frame_bgr
+    w.close()
+np.save(sys.argv[2], frame)
+"""
+
+
+def test_a_maps_frames_do_not_depend_on_the_maps_rendered_before_it(tmp_path):
+    """eval builds a fresh MetaDrive per episode in one process, collect resets one: map 1006's
+    first frame is the same whether the process rendered it first, or after map 1000 in another
+    env. (panda3d's texture pool once made every env after a process's first render the road's
+    asphalt otherwise: 62 % of the pixels differed, by up to 156 levels.) A pixel or two where a
+    lane line's edge meets the road may still differ."""
+    frames = {}
+    for name, seeds in (("first", "1006"), ("after", "1000,1006")):
+        r = subprocess.run([sys.executable, "-c", RENDER_AFTER, seeds, str(tmp_path / f"{name}.npy")],
+                           env=dict(CLEAN_ENV, PYTHONPATH=SIM), capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        frames[name] = np.load(tmp_path / f"{name}.npy").astype(int)
+    differ = int((np.abs(frames["first"] - frames["after"]).max(axis=2) > 0).sum())
+    assert differ <= 4, f"{differ} of {frames['first'].shape[0] * frames['first'].shape[1]} pixels differ"
