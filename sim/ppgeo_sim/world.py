@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 PHYSICS_DT_S = 0.02
+_ENVS_STARTED = 0   # MetaDrive envs this process has built
 
 
 def _configure_panda3d():
@@ -74,11 +75,14 @@ class World:
         # panda3d's pools keep the textures and models an earlier env of this process loaded, and
         # MetaDrive re-applies its settings to them (sRGB, mipmapped filtering) as if they were
         # fresh: a later env then renders the road's asphalt sharper and aliased (62 % of a
-        # frame's pixels differed, by up to 156 levels). Emptied, every env loads what the first
-        # one of a process did, so a map's frames do not depend on what ran before it.
-        from panda3d.core import ModelPool, TexturePool
-        TexturePool.release_all_textures()
-        ModelPool.release_all_models()
+        # frame's pixels differed, by up to 156 levels). Emptied, every later env loads what the
+        # first one of a process did, so a map's frames do not depend on what ran before it.
+        global _ENVS_STARTED
+        if _ENVS_STARTED:
+            from panda3d.core import ModelPool, TexturePool
+            TexturePool.release_all_textures()
+            ModelPool.release_all_models()
+        _ENVS_STARTED += 1
         from metadrive import MetaDriveEnv
         self.cfg = cfg
         self.env = MetaDriveEnv(dict(
