@@ -7,6 +7,7 @@ from ppgeo_export.networks import build_networks
 from ppgeo_train.bc import Policy, load_encoder, load_policy
 from ppgeo_train.stage1 import Stage1, load_stage1
 from ppgeo_train.stage2 import Stage2
+from saving import save_checkpoints
 
 
 def _perturbed(module):
@@ -19,14 +20,6 @@ def _perturbed(module):
     return module
 
 
-def _save(module, tmp_path):
-    paths = {}
-    for name, obj in module.checkpoints({"test": True}).items():
-        paths[name] = str(tmp_path / name)
-        torch.save(obj, paths[name])
-    return paths
-
-
 def _same(a: dict, b: dict):
     assert a.keys() == b.keys()
     for k in a:
@@ -35,14 +28,14 @@ def _same(a: dict, b: dict):
 
 def test_stage1_and_stage2_checkpoints_are_the_lightning_layouts(tmp_path):
     stage1 = _perturbed(Stage1())
-    p1 = _save(stage1, tmp_path)["stage1.ckpt"]
+    p1 = save_checkpoints(stage1, tmp_path)["stage1.ckpt"]
     ck = load_checkpoint(p1)
     assert ck.kind == "lightning-stage1" and set(ck.parts) == {"depthnet", "posenet"}
     _same(load_stage1(p1).state_dict(), stage1.state_dict())
 
     stage2 = Stage2(stage1)
     _perturbed(stage2.motionnet)
-    p2 = _save(stage2, tmp_path)["stage2.ckpt"]
+    p2 = save_checkpoints(stage2, tmp_path)["stage2.ckpt"]
     ck2 = load_checkpoint(p2)
     assert ck2.kind == "lightning-stage2" and set(ck2.parts) == {"depthnet", "posenet", "motionnet"}
     _same(load_encoder(p2).state_dict(), stage2.motionnet.visual_encoder.state_dict())
@@ -56,7 +49,7 @@ def test_stage1_and_stage2_checkpoints_are_the_lightning_layouts(tmp_path):
 
 def test_policy_checkpoints_are_di_drive_and_planner_layouts(tmp_path):
     policy = _perturbed(Policy())
-    paths = _save(policy, tmp_path)
+    paths = save_checkpoints(policy, tmp_path)
     cks = [load_checkpoint(paths["cilrs.ckpt"]), load_checkpoint(paths["planner.ckpt"])]
     assert [c.kind for c in cks] == ["cilrs", "planner"]
     # Both heads bring the same encoder, which becomes encoder.onnx.
@@ -71,7 +64,7 @@ def test_a_trained_policy_reloads_whole_for_more_training(tmp_path):
     """`bc --from-policy DIR` continues what a bc run wrote: encoder, CILRS head and planner come
     back exactly, frozen where asked; without planner.ckpt the planner is a fresh one."""
     policy = _perturbed(Policy())
-    paths = _save(policy, tmp_path)
+    paths = save_checkpoints(policy, tmp_path)
     again = load_policy(paths["cilrs.ckpt"], paths["planner.ckpt"])
     _same(again.state_dict(), policy.state_dict())
     frozen = load_policy(paths["cilrs.ckpt"], None, freeze_encoder=True)

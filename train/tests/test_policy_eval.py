@@ -11,6 +11,7 @@ from PIL import Image
 from ppgeo_train.bc import Policy, load_policy
 from ppgeo_train.data import ExpertSteps, load_sequences
 from ppgeo_train.policy_eval import evaluate, perturbed_flags, predict, report
+from saving import save_checkpoints
 
 
 def _episode(root, n_steps=40, perturbed_at=10):
@@ -34,15 +35,6 @@ def _episode(root, n_steps=40, perturbed_at=10):
     return root
 
 
-def _saved(policy, tmp_path) -> dict[str, str]:
-    """The checkpoints behaviour cloning writes for `policy`, by file name."""
-    paths = {}
-    for name, obj in policy.checkpoints({"test": True}).items():
-        paths[name] = str(tmp_path / name)
-        torch.save(obj, paths[name])
-    return paths
-
-
 def test_loaded_policy_predicts_what_the_trained_one_does(tmp_path):
     data = _episode(tmp_path / "data", n_steps=6)
     torch.manual_seed(3)
@@ -50,7 +42,7 @@ def test_loaded_policy_predicts_what_the_trained_one_does(tmp_path):
     with torch.no_grad():  # moved off the initialisation, so a loader falling back to one would show
         for p in policy.parameters():
             p.add_(torch.randn_like(p) * 0.01)
-    paths = _saved(policy, tmp_path)
+    paths = save_checkpoints(policy, tmp_path)
     loaded = load_policy(paths["cilrs.ckpt"], paths["planner.ckpt"]).eval()
     dataset = ExpertSteps(load_sequences(str(data)), augment=False)
     got = predict(loaded, dataset, batch_size=4)
@@ -95,7 +87,7 @@ def test_report_sets_the_policy_beside_the_best_constant():
 
 def test_eval_policy_command_reports_and_writes_json(tmp_path, capsys):
     data = _episode(tmp_path / "data", n_steps=12, perturbed_at=4)
-    paths = _saved(Policy(), tmp_path)
+    paths = save_checkpoints(Policy(), tmp_path)
     args = types.SimpleNamespace(data=[str(data)], cilrs=paths["cilrs.ckpt"], planner=None, threads=1,
                                  out=str(tmp_path / "r.json"))
     r = evaluate(args, log=lambda s: None)
