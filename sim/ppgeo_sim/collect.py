@@ -97,12 +97,12 @@ def collect(world, seeds, out: str, noise_prob: float = 0.05, noise_steps: int =
             label = expert.act()
             acting = label
             if driver is not None:
-                policy = driver.control(obs, label)
                 if expert_drives and abs(obs.lateral_m) <= takeover_m / 4:
                     expert_drives = False
                 elif not expert_drives and abs(obs.lateral_m) > takeover_m:
                     expert_drives = True
-                acting = label if expert_drives else policy
+                if not expert_drives:  # the policy is asked only where its control is applied
+                    acting = driver.control(obs, label)
             if noise_left == 0 and world.steps >= NOISE_FREE_STEPS and rng.random() < noise_prob:
                 noise_left, noise = noise_steps, float(rng.normal(0.0, noise_std))
             steer = acting["steer"] + (noise if noise_left else 0.0)
