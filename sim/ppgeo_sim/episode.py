@@ -1,5 +1,6 @@
 """One closed-loop episode: observe -> driver -> apply, with the metrics a person judges a
 driving policy by, and a per-step log that identical runs reproduce bit for bit."""
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -12,6 +13,7 @@ from .drivers import Expert
 class StepLog:
     step: int
     frame_seq: int | None
+    frame_crc32: int         # of the BGR frame the driver saw: tells a renderer's difference from a driver's
     command: str
     speed_mps: float
     steer: float
@@ -69,7 +71,8 @@ def run_episode(world, driver, seed: int, strip_every: int = 0) -> Episode:
         if strip_every and step % strip_every == 0:
             ep.strip.append((step, obs.frame_bgr, float(ctl["steer"]), obs.command))
         log = StepLog(
-            step=step, frame_seq=ctl.get("frame_seq"), command=obs.command,
+            step=step, frame_seq=ctl.get("frame_seq"), frame_crc32=zlib.crc32(np.ascontiguousarray(obs.frame_bgr)),
+            command=obs.command,
             speed_mps=obs.speed_mps, steer=float(ctl["steer"]), throttle=float(ctl["throttle"]),
             brake=float(ctl["brake"]), failsafe=bool(ctl.get("failsafe", False)), action=None,
             expert_steer=float(expert_ctl["steer"]), x=obs.position[0], y=obs.position[1],
