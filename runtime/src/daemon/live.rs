@@ -34,8 +34,13 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<(), DaemonError> {
     super::install_reload_handler();
     let mut notifier = Notifier::from_env();
     let models = load_models(config)?;
-    if models.untrained {
-        log::warn!("models in {} are UNTRAINED (seeded random weights): outputs are meaningless", models.dir.display());
+    if !models.untrained_files.is_empty() {
+        log::warn!(
+            "models in {}: {} UNTRAINED (seeded random weights): what {} computes is meaningless, and its messages say `untrained: true`",
+            models.dir.display(),
+            models.untrained_files.join(", "),
+            if models.untrained_files.len() == 1 { "it" } else { "each" }
+        );
     }
     if let Err(e) = &models.warm_up {
         log::warn!("warm-up run: {e}: every tick will publish the failsafe");

@@ -25,7 +25,8 @@ pub struct Models {
     /// The release folder the models link resolved to when loading began.
     pub dir: PathBuf,
     pub id: String,
-    pub untrained: bool,
+    /// The release's networks with untrained weights (file names).
+    pub untrained_files: Vec<String>,
     pub compute: Compute,
     pub known_k: Option<Intrinsics>,
     pub loaded: Loaded,
@@ -48,7 +49,7 @@ pub fn load_models(config: &Config) -> Result<Models, DaemonError> {
     Ok(Models {
         dir,
         id: manifest.release_id().to_string(),
-        untrained: manifest.untrained,
+        untrained_files: manifest.untrained_files().into_iter().map(String::from).collect(),
         compute,
         known_k,
         loaded,

@@ -132,7 +132,43 @@ pub struct Weights {
     pub checkpoint_sha256: Option<String>,
 }
 
+/// Which outputs come from untrained (seeded random) weights, each judged by the networks it is
+/// computed from: a trained policy exported beside an untrained PoseNet publishes trained
+/// controls and an untrained lane.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Untrained {
+    /// The visual encoder or the CILRS head.
+    pub control: bool,
+    /// The visual encoder or the waypoint planner.
+    pub trajectory: bool,
+    /// The visual encoder or the stage-2 motion head (ego motion every tick).
+    pub motion_head: bool,
+    /// PoseNet or DepthNet (the lane's ego motion, intrinsics and depth).
+    pub lane: bool,
+    /// Any network of the release.
+    pub release: bool,
+}
+
 impl Manifest {
+    /// What [`Untrained`] says of this release. A network the manifest does not list counts as
+    /// untrained when anything in the release is.
+    pub fn untrained_outputs(&self) -> Untrained {
+        let any =
+            |files: &[&str]| files.iter().any(|f| self.files.get(*f).map_or(self.untrained, |e| !e.weights.trained));
+        Untrained {
+            control: any(&["encoder.onnx", "cilrs.onnx"]),
+            trajectory: any(&["encoder.onnx", "planner.onnx"]),
+            motion_head: any(&["encoder.onnx", "motion.onnx"]),
+            lane: any(&["pose.onnx", "depth.onnx"]),
+            release: self.untrained,
+        }
+    }
+
+    /// The networks with untrained weights, by file name.
+    pub fn untrained_files(&self) -> Vec<&str> {
+        self.files.iter().filter(|(_, e)| !e.weights.trained).map(|(f, _)| f.as_str()).collect()
+    }
+
     /// Whether the int8 path may be chosen by "auto": every convolution network has a
     /// calibration and the export found its int8 copies within the accuracy bound.
     pub fn int8_within_bound(&self) -> bool {
@@ -269,6 +305,57 @@ mod tests {
     fn unknown_schema_is_rejected() {
         let bad = MINIMAL.replace(r#""schema":1"#, r#""schema":7"#);
         assert!(Manifest::parse(&bad).unwrap_err().contains("schema 7"));
+    }
+
+    /// A release of `files` (name, trained), as the export writes its entries.
+    fn release(files: &[(&str, bool)]) -> Manifest {
+        let entries: Vec<String> = files
+            .iter()
+            .map(|(f, trained)| {
+                format!(
+                    r#""{f}":{{"sha256":"{}","inputs":[],"outputs":[],"weights":{{"trained":{trained}}}}}"#,
+                    "0".repeat(64)
+                )
+            })
+            .collect();
+        let any_untrained = files.iter().any(|(_, t)| !t);
+        let text = MINIMAL
+            .replace(r#""untrained":true"#, &format!(r#""untrained":{any_untrained}"#))
+            .replace(r#""files":{}"#, &format!(r#""files":{{{}}}"#, entries.join(",")));
+        Manifest::parse(&text).unwrap()
+    }
+
+    #[test]
+    fn each_output_is_untrained_only_through_its_own_networks() {
+        // A trained policy exported without stage-1 weights: the lane and the motion head are
+        // seeded random, the controls and waypoints are not.
+        let policy_only = release(&[
+            ("encoder.onnx", true),
+            ("cilrs.onnx", true),
+            ("planner.onnx", true),
+            ("motion.onnx", false),
+            ("depth.onnx", false),
+            ("pose.onnx", false),
+        ]);
+        let u = policy_only.untrained_outputs();
+        assert_eq!(u, Untrained { control: false, trajectory: false, motion_head: true, lane: true, release: true });
+        assert_eq!(policy_only.untrained_files(), ["depth.onnx", "motion.onnx", "pose.onnx"]);
+        // An untrained encoder spoils everything computed from it.
+        let random_encoder =
+            release(&[("encoder.onnx", false), ("cilrs.onnx", true), ("depth.onnx", true), ("pose.onnx", true)]);
+        let u = random_encoder.untrained_outputs();
+        assert!(u.control && u.trajectory && u.motion_head && u.release && !u.lane);
+        // Every network trained: nothing is marked.
+        let trained = release(&[
+            ("encoder.onnx", true),
+            ("cilrs.onnx", true),
+            ("planner.onnx", true),
+            ("motion.onnx", true),
+            ("depth.onnx", true),
+            ("pose.onnx", true),
+        ]);
+        assert_eq!(trained.untrained_outputs(), Untrained::default());
+        assert!(trained.untrained_files().is_empty());
     }
 
     #[test]

@@ -4,9 +4,9 @@
 
 use crate::camera::HeaderError;
 use crate::config::{Config, FailsafeConfig};
-use crate::manifest::Manifest;
+use crate::manifest::{Manifest, Untrained};
 use crate::messages::*;
-use crate::outputs::{Command, EgoMotion, WAYPOINT_DT_S};
+use crate::outputs::{Command, EgoMotion, MotionSource, WAYPOINT_DT_S};
 use crate::photometric::PhotometricReport;
 use crate::pipeline::{LaneOutput, Policy};
 use crate::preprocess::{FrameView, Preprocessor};
@@ -54,7 +54,8 @@ pub struct Engine {
     failsafe: FailsafeConfig,
     max_frame_age_ns: u64,
     max_state_age_ns: u64,
-    untrained: bool,
+    /// Which outputs come from untrained weights (each message says so for its own networks).
+    untrained: Untrained,
     /// The release these networks come from, named in every health message.
     models: ReleaseId,
     max_photometric_error: f32,
@@ -68,7 +69,7 @@ impl Engine {
         Engine {
             preprocessor: Preprocessor::new(&manifest.preprocessing),
             policy,
-            untrained: manifest.untrained,
+            untrained: manifest.untrained_outputs(),
             models: manifest.release_id().try_into().unwrap_or_default(),
             failsafe: config.failsafe,
             max_frame_age_ns: config.camera.max_frame_age_ms * 1_000_000,
@@ -91,7 +92,7 @@ impl Engine {
             command,
             failsafe: true,
             reason,
-            untrained: self.untrained,
+            untrained: self.untrained.control,
         }
     }
 
@@ -170,7 +171,7 @@ impl Engine {
                                     stamp,
                                     dt_s: WAYPOINT_DT_S,
                                     waypoints: t.waypoints,
-                                    untrained: self.untrained,
+                                    untrained: self.untrained.trajectory,
                                 })
                             }
                             Err(e) => {
@@ -199,7 +200,7 @@ impl Engine {
                                 command: c.command,
                                 failsafe: false,
                                 reason: Reason::None,
-                                untrained: self.untrained,
+                                untrained: self.untrained.control,
                             },
                             Err(e) => {
                                 state = HealthState::Failsafe;
@@ -292,7 +293,7 @@ impl Engine {
             latency: None,
             photometric: None,
             models: self.models.clone(),
-            untrained: self.untrained,
+            untrained: self.untrained.release,
         }
     }
 
@@ -307,7 +308,10 @@ impl Engine {
             matrix: m.matrix,
             intrinsics: lane.and_then(|l| l.intrinsics.ok()),
             depth: lane.and_then(|l| l.depth.ok()),
-            untrained: self.untrained,
+            untrained: match m.source {
+                MotionSource::MotionHead => self.untrained.motion_head,
+                MotionSource::PoseNet => self.untrained.lane,
+            },
         }
     }
 
