@@ -44,7 +44,7 @@ class DaemonDriver:
 
     def __init__(self, ppgeo: str, models: str, workdir: str, width: int, height: int, mode: str = "lockstep",
                  rate_hz: float = 10.0, conv: str = "auto", threads: int = 1, lane_every: int = 0,
-                 period_s: float = 0.1, step_timeout_s: float = 10.0):
+                 period_s: float = 0.1, step_timeout_s: float = 60.0):
         """period_s: realtime only, the wall time of one sim step (the simulated time it spans)."""
         if mode not in ("lockstep", "realtime"):
             raise DriverError(f"mode {mode!r}: expected lockstep or realtime")
@@ -53,7 +53,7 @@ class DaemonDriver:
                               "or give --ppgeo")
         if not os.path.isfile(os.path.join(models, "manifest.json")):
             raise DriverError(f"no models at {models} (manifest.json missing): export them with python -m ppgeo_export")
-        self.mode, self.period_s, self.step_timeout_s = mode, period_s, step_timeout_s
+        self.mode, self.period_s, self.step_timeout_s, self.rate_hz = mode, period_s, step_timeout_s, rate_hz
         tag = f"ppgeo_sim_{os.getpid()}"
         port = _free_port()
         os.makedirs(workdir, exist_ok=True)
@@ -120,11 +120,17 @@ class DaemonDriver:
         time.sleep(0.02)
         self.captures[seq] = self.camera.publish(obs.frame_bgr, seq)
         if self.mode == "lockstep":
+            # Lockstep's results do not depend on the machine's speed, so a loaded machine only
+            # makes a step wait longer; the timeout catches a daemon that stopped answering.
             timeout = self.step_timeout_s
+            health_from = len(self.bus.health)
             got = self.bus.control_for(seq, timeout, state_after_ns=state_ns)
             if got is None:
                 self._check_alive()
-                raise DriverError(f"no control named frame {seq} within {timeout:.0f} s: see {self.log_path}")
+                overran = sum(h.get("reason") == "deadline_overrun" for h in self.bus.health[health_from:])
+                hint = (f" {overran} ticks overran their {1000 / self.rate_hz:.0f} ms period meanwhile: the machine is too"
+                        " busy for this rate (stop other work, or lower --rate-hz / raise --threads)." if overran else "")
+                raise DriverError(f"no on-time control named frame {seq} within {timeout:.0f} s.{hint} See {self.log_path}")
             return dict(got[0])
         now = time.monotonic()
         if self._deadline is None:
