@@ -218,7 +218,10 @@ fn check(config: &Config) -> Result<(), String> {
         m.release_id(),
         m.files.len(),
         std::fs::canonicalize(dir).unwrap_or(dir.to_path_buf()).display(),
-        if m.untrained { ", UNTRAINED weights" } else { "" }
+        match m.untrained_files() {
+            files if files.is_empty() => String::new(),
+            files => format!(", UNTRAINED weights in {}", files.join(", ")),
+        }
     );
     println!(
         "compute: {} thread(s), convolutions {:?} (models.conv = {:?}{})",

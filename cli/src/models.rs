@@ -60,10 +60,10 @@ pub fn run(config: &Config, cmd: Cmd) -> Result<(), String> {
                 } else {
                     "        "
                 };
-                let weights = match r.untrained {
-                    Some(true) => "UNTRAINED weights",
-                    Some(false) => "trained weights",
-                    None => "unreadable manifest",
+                let weights = match &r.untrained {
+                    Some(files) if files.is_empty() => "trained weights".to_string(),
+                    Some(files) => format!("UNTRAINED weights in {}", files.join(", ")),
+                    None => "unreadable manifest".to_string(),
                 };
                 println!("{mark} {} {weights} {}", r.id, r.path.display());
             }

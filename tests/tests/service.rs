@@ -245,6 +245,11 @@ fn sighup_swaps_models_at_one_tick_boundary_and_refuses_a_corrupted_release() {
     let list = models_cmd(&env, &["list"]).unwrap();
     assert!(list.lines().any(|l| l.starts_with("current ") && l.contains(&id_a)), "{list}");
     assert!(list.lines().any(|l| l.starts_with("previous") && l.contains(&id_b)), "{list}");
+    // Both releases are seeded random: each line names its untrained networks, not their copies.
+    assert!(
+        list.lines().all(|l| l.contains("UNTRAINED weights in ") && l.contains("encoder.onnx") && !l.contains("int8")),
+        "{list}"
+    );
     assert_health_contract(&listener, 1000.0, 500.0);
     daemon.signal(libc::SIGTERM);
     assert!(wait_exit(&mut daemon, 10 * SEC).expect("exits").success(), "{}", daemon.log_text());

@@ -66,7 +66,8 @@ pub struct ReleaseInfo {
     pub path: PathBuf,
     pub current: bool,
     pub previous: bool,
-    pub untrained: Option<bool>,
+    /// The networks with untrained weights (none: all trained); None where the manifest is unreadable.
+    pub untrained: Option<Vec<String>>,
 }
 
 impl Store {
@@ -146,7 +147,9 @@ impl Store {
             let is = |t: &Option<PathBuf>| t.as_ref().and_then(|t| t.file_name()).map(PathBuf::from) == name;
             out.push(ReleaseInfo {
                 id: path.file_name().unwrap_or_default().to_string_lossy().into_owned(),
-                untrained: Manifest::load(&path).ok().map(|m| m.untrained),
+                untrained: Manifest::load(&path)
+                    .ok()
+                    .map(|m| m.untrained_files().into_iter().map(String::from).collect()),
                 current: is(&current),
                 previous: is(&previous),
                 path,
