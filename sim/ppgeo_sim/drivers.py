@@ -57,10 +57,14 @@ class DaemonDriver:
         tag = f"ppgeo_sim_{os.getpid()}"
         port = _free_port()
         os.makedirs(workdir, exist_ok=True)
-        # In lockstep, simulated time stands still while the sim renders and steps: the frame and
-        # the state it published must not age out meanwhile (a step can take a second on 2
-        # cores). In real time the daemon's own limits hold.
-        ages = {"max_frame_age_ms": "5000", "max_state_age_ms": "5000"} if mode == "lockstep" else {}
+        # In lockstep, simulated time stands still while the sim renders and steps, and while it
+        # waits for an on-time tick: the frame and the state it published must not age out
+        # before the step's timeout (the daemon's limit, a minute, bounds it). In real time the
+        # daemon's own limits hold.
+        if mode == "lockstep" and not 0 < step_timeout_s <= 60:
+            raise DriverError(f"step timeout {step_timeout_s} s: lockstep takes 0 < timeout <= 60")
+        age_ms = str(round(step_timeout_s * 1000))
+        ages = {"max_frame_age_ms": age_ms, "max_state_age_ms": age_ms} if mode == "lockstep" else {}
         cfg = daemon_config.write(os.path.join(workdir, "daemon.toml"), {
             "dir": json.dumps(os.path.abspath(models)), "threads": str(threads), "conv": json.dumps(conv),
             "service": json.dumps(f"{tag}/camera"), "prefix": json.dumps(tag),
