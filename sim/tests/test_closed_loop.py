@@ -252,14 +252,21 @@ def test_collect_with_a_policy_driving_labels_its_states_and_takes_over_off_the_
 
 def test_an_episode_does_not_depend_on_the_episodes_before_it(tmp_path):
     """The expert drives map 1000, then 1003, then 1000 again in one eval: the two episodes on
-    map 1000 are identical step for step (a MetaDrive reset alone keeps physics state from the
-    episode before: they would part after about 20 steps)."""
+    map 1000 are identical step for step in everything the physics decides (a MetaDrive reset
+    alone keeps physics state from the episode before: they would part after about 20 steps).
+    The expert reads no pixels; the frames themselves may differ on a revisited map (the
+    renderer's caveat in docs/closed_loop.md), and how many did is shown."""
     steps, episodes = run_cli(tmp_path, "--driver", "expert", "--seeds", "1000,1003,1000", "--max-steps", "60",
                               "--plots", "0")
     runs = [[s for s in steps if s["seed"] == 1000][i * 60:(i + 1) * 60] for i in range(2)]
     assert [e["steps"] for e in episodes] == [60, 60, 60]
     assert runs[0][30]["speed_mps"] > 3.0  # the car is moving: the physics has something to repeat
-    assert runs[0] == runs[1]
+    physics = [[{k: v for k, v in s.items() if k != "frame_crc32"} for s in run] for run in runs]
+    assert physics[0] == physics[1]
+    other_frames = sum(a["frame_crc32"] != b["frame_crc32"] for a, b in zip(*runs))
+    if other_frames:
+        warnings.warn(f"map 1000 driven again in the same process: {other_frames} of 60 frames rendered "
+                      "otherwise (the same physics)")
 
 
 FAILING_DRIVER = """
