@@ -387,3 +387,56 @@ pub(super) unsafe fn winograd_output<const SECOND: bool, const RELU: bool>(
     }
     x
 }
+
+/// The direct fp32 convolution's tile (`narrow`): CO output channels x PV vectors of 8
+/// consecutive output pixels. Per tap k, the pixels' inputs at `src + offsets[k]` (PV loads)
+/// times the CO weights of `weights[k CO..]` (broadcast), fused into one accumulator each, from
+/// zero; then + bias, ReLU if asked. Stores `stored` = (channels, pixels) at `dst` (channel
+/// stride `ld`); a partial vector goes through the stack.
+///
+/// # Safety
+/// Every tap of the tile's 8 PV pixels is readable from `src`; `dst` has the stored values;
+/// `weights` holds offsets.len() x CO values and `bias` the stored channels'; the CPU has AVX2
+/// and FMA.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn narrow_tile<const CO: usize, const PV: usize>(
+    src: *const f32,
+    offsets: &[usize],
+    weights: &[f32],
+    bias: &[f32],
+    relu: bool,
+    dst: *mut f32,
+    ld: usize,
+    (channels, pixels): (usize, usize),
+) {
+    debug_assert!(weights.len() == offsets.len() * CO && channels <= CO && bias.len() == channels);
+    let mut acc = [[_mm256_setzero_ps(); PV]; CO];
+    let w = weights.as_ptr();
+    for (k, &off) in offsets.iter().enumerate() {
+        let x: [__m256; PV] = std::array::from_fn(|v| _mm256_loadu_ps(src.add(off + 8 * v)));
+        for (c, acc) in acc.iter_mut().enumerate() {
+            let wk = _mm256_broadcast_ss(&*w.add(k * CO + c));
+            for (acc, &x) in acc.iter_mut().zip(&x) {
+                *acc = _mm256_fmadd_ps(wk, x, *acc);
+            }
+        }
+    }
+    for (c, (acc, &b)) in acc.iter().zip(bias).enumerate() {
+        let b = _mm256_set1_ps(b);
+        for (v, acc) in acc.iter().enumerate() {
+            let mut y = _mm256_add_ps(*acc, b);
+            if relu {
+                y = _mm256_max_ps(y, _mm256_setzero_ps());
+            }
+            let (at, n) = (dst.add(c * ld + 8 * v), pixels.saturating_sub(8 * v).min(8));
+            if n == 8 {
+                _mm256_storeu_ps(at, y);
+            } else if n > 0 {
+                let mut lanes = [0f32; 8];
+                _mm256_storeu_ps(lanes.as_mut_ptr(), y);
+                std::ptr::copy_nonoverlapping(lanes.as_ptr(), at, n);
+            }
+        }
+    }
+}

@@ -39,6 +39,8 @@
 //! - `kernel`: one convolution's packed weights and its run, split over the team
 //! - `winograd`: the fp32 path's 3x3 stride-1 convolutions as Winograd F(2x2, 3x3), where the
 //!   kernel table asks for it
+//! - `narrow`: the fp32 path's stride-1 convolutions with few output channels, computed directly
+//!   (on FMA, where the kernel table asks for it)
 //! - `activation`: the ELU pass over a written block (ReLU is fused in the kernels)
 //! - `quant`: int8 quantisation (weights per channel, activations per tensor) and requantisation
 //! - `op`: [`FastConv`], the tract op standing in for a lowered convolution
@@ -59,6 +61,7 @@ mod direct;
 mod kernel;
 #[cfg(target_arch = "x86_64")]
 mod maddubs;
+mod narrow;
 mod normalize;
 mod op;
 mod packing;

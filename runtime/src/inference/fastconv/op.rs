@@ -5,6 +5,7 @@ use std::fmt;
 use std::sync::Arc;
 
 use super::kernel::ConvKernel;
+use super::narrow::Narrow;
 use super::winograd::Winograd;
 
 use tract_onnx::prelude::*;
@@ -16,6 +17,9 @@ pub(super) enum Lowered {
     Im2col(Box<ConvKernel>),
     /// Winograd F(2x2, 3x3) (fp32, 3x3 stride 1, where the kernel table says so).
     Winograd(Box<Winograd>),
+    /// Direct, pixels on the lanes (fp32, stride 1, few output channels, where the kernel table
+    /// says so).
+    Narrow(Box<Narrow>),
 }
 
 impl Lowered {
@@ -26,6 +30,10 @@ impl Lowered {
                 ensure!(residual.is_none(), "Winograd convolutions take no residual");
                 k.run(input)
             }
+            Lowered::Narrow(k) => {
+                ensure!(residual.is_none(), "direct fp32 convolutions take no residual");
+                k.run(input)
+            }
         }
     }
 
@@ -33,6 +41,7 @@ impl Lowered {
         match self {
             Lowered::Im2col(k) => k.g.out_shape(k.cout),
             Lowered::Winograd(k) => k.g.out_shape(k.cout),
+            Lowered::Narrow(k) => k.g.out_shape(k.cout),
         }
     }
 }
@@ -50,6 +59,7 @@ impl fmt::Debug for FastConv {
         let (arithmetic, cin, cout, g, activation) = match &*self.kernel {
             Lowered::Im2col(k) => (format!("{:?}", k.precision), k.cin, k.cout, k.g, k.activation),
             Lowered::Winograd(k) => ("Float(Fp32) Winograd F(2x2,3x3)".to_string(), k.cin, k.cout, k.g, k.activation),
+            Lowered::Narrow(k) => ("Float(Fp32) direct".to_string(), k.cin, k.cout, k.g, k.activation),
         };
         write!(
             f,

@@ -325,6 +325,7 @@ mod tests {
             k_tile: 1,
             winograd: false,
             direct: false,
+            narrow: false,
         };
         let mut seed = 3u32;
         for (cin, h, w, kh, stride, pad) in [

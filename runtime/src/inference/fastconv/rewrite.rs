@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use super::kernel::{ConvKernel, Precision};
+use super::narrow::{self, Narrow};
 use super::normalize::{FastNormalize, Normalize};
 use super::op::{FastConv, Lowered};
 use super::pool::{FastMaxPool, MaxPool2d};
@@ -108,7 +109,10 @@ fn lower(
         .ok_or_else(|| TractError::msg(format!("no {} kernel on this CPU", precision.path().name())))?;
     let w = weights.try_as_plain_ram()?.as_slice::<f32>()?;
     let (act, team) = (activation.map_or(Activation::Identity, |(a, _)| a), team.clone());
-    let kernel = if precision == Precision::Float(ConvPath::Fp32) && choice.winograd && winograd::pays(&geometry) {
+    let fp32 = precision == Precision::Float(ConvPath::Fp32);
+    let kernel = if fp32 && choice.narrow && narrow::pays(&geometry, cout) {
+        Lowered::Narrow(Box::new(Narrow::new(w, &bias, cin, cout, geometry, act, team)?))
+    } else if fp32 && choice.winograd && winograd::pays(&geometry) {
         Lowered::Winograd(Box::new(Winograd::new(choice, w, &bias, cin, cout, geometry, act, team)?))
     } else {
         Lowered::Im2col(Box::new(ConvKernel::new(choice, w, &bias, cin, cout, geometry, act, precision, team)?))

@@ -60,10 +60,23 @@ pub(super) struct KernelChoice {
     pub winograd: bool,
     /// int8: convolutions read the quantised input itself where it pays, no im2col (`direct`).
     pub direct: bool,
+    /// fp32: stride-1 convolutions with few output channels run directly, without this kernel
+    /// (`narrow`): where its 16-row tile would compute mostly padding.
+    pub narrow: bool,
 }
 
 const fn entry(name: &'static str, packing: usize, b: BLayout, simd: Simd, k_tile: usize) -> KernelChoice {
-    KernelChoice { name, engine: Engine::Tract, packing, b, simd, k_tile, winograd: false, direct: false }
+    KernelChoice {
+        name,
+        engine: Engine::Tract,
+        packing,
+        b,
+        simd,
+        k_tile,
+        winograd: false,
+        direct: false,
+        narrow: false,
+    }
 }
 
 impl KernelChoice {
@@ -73,6 +86,10 @@ impl KernelChoice {
 
     const fn with_direct(self) -> Self {
         KernelChoice { direct: true, ..self }
+    }
+
+    const fn with_narrow(self) -> Self {
+        KernelChoice { narrow: true, ..self }
     }
 }
 
@@ -88,6 +105,7 @@ const fn maddubs(name: &'static str, width: Width, simd: Simd) -> KernelChoice {
         k_tile: 1,
         winograd: false,
         direct: false,
+        narrow: false,
     }
 }
 
@@ -103,7 +121,7 @@ fn candidates(path: ConvPath) -> Vec<(fn() -> bool, KernelChoice)> {
         ConvPath::Tract => vec![],
         ConvPath::Fp32 => vec![
             (isa::avx512, entry("avx512_mmm_f32_16x12", 0, F32, Avx512, 1)),
-            (isa::avx2, entry("fma_mmm_f32_16x6", 0, F32, Avx2, 1).with_winograd()),
+            (isa::avx2, entry("fma_mmm_f32_16x6", 0, F32, Avx2, 1).with_winograd().with_narrow()),
         ],
         ConvPath::Bf16 => vec![(isa::amx_bf16, entry("avx512amx_mmm_f32_16x16", 1, Bf16K2, Avx512, 32))],
         ConvPath::Int8 => vec![
