@@ -18,7 +18,7 @@
 //!
 //! Precision (the kernel per CPU tier is `table`'s): `Fp32` runs tract's f32 kernels (AVX-512 or
 //! FMA, the same arithmetic as tract's; on FMA the 3x3 stride-1 convolutions as Winograd, see
-//! `winograd`); `Bf16` rounds weights and im2col values to bf16 (round to
+//! `winograd`, and those with few output channels directly, see `narrow`); `Bf16` rounds weights and im2col values to bf16 (round to
 //! nearest even) and accumulates in f32 on AMX; `Int8` quantises weights per output channel and
 //! the input with the export's calibrated per-tensor scale (symmetric, [-127, 127]), accumulates
 //! exact i32 sums (AMX, AVX-512 VNNI (ours), AVX-VNNI, or our VPMADDUBSW kernel at 512 or 256 bits: the

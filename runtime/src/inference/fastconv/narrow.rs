@@ -22,7 +22,9 @@ use super::{Activation, Geometry};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
-/// Most output channels for which the direct computation is taken.
+/// Most output channels for which the direct computation is taken. At 32 it lost: DepthNet's
+/// 96 -> 32 at 80x160 ran about a quarter slower than as Winograd on the Zen 3 EPYC, and its
+/// 64 -> 32 tied.
 const MAX_COUT: usize = 16;
 
 /// Output channels x vectors of 8 pixels per tile: 8 accumulators either way. One channel takes
