@@ -264,12 +264,7 @@ impl ConvKernel {
     /// only): added to the output before the activation (a ResNet block's skip connection).
     pub(super) fn run(&self, input: &[f32], residual: Option<&[f32]>) -> TractResult<Tensor> {
         let g = self.g;
-        ensure!(
-            input.len() == self.cin * g.h * g.w,
-            "conv input has {} values, expected {}",
-            input.len(),
-            self.cin * g.h * g.w
-        );
+        g.check_input(input, self.cin)?;
         let (ho, wo) = g.out_hw();
         let n = ho * wo;
         if let Some(r) = residual {

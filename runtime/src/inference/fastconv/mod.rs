@@ -84,6 +84,7 @@ pub use pool::FastMaxPool;
 pub use rewrite::lower_convolutions;
 
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::ensure;
 
 /// Which arithmetic the lowered convolutions use.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -208,6 +209,13 @@ struct Geometry {
 impl Geometry {
     fn out_hw(&self) -> (usize, usize) {
         ((self.h + 2 * self.pad - self.kh) / self.stride + 1, (self.w + 2 * self.pad - self.kw) / self.stride + 1)
+    }
+
+    /// A lowered convolution's input, [1, cin, h, w], has the values its kernels will read.
+    fn check_input(&self, input: &[f32], cin: usize) -> TractResult<()> {
+        let expected = cin * self.h * self.w;
+        ensure!(input.len() == expected, "conv input has {} values, expected {expected}", input.len());
+        Ok(())
     }
 
     fn out_shape(&self, cout: usize) -> TVec<usize> {

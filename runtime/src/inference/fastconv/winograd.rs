@@ -215,12 +215,7 @@ impl Winograd {
     /// `input`: [1, cin, h, w]. Returns [1, cout, ho, wo].
     pub(super) fn run(&self, input: &[f32]) -> TractResult<Tensor> {
         let g = self.g;
-        ensure!(
-            input.len() == self.cin * g.h * g.w,
-            "conv input has {} values, expected {}",
-            input.len(),
-            self.cin * g.h * g.w
-        );
+        g.check_input(input, self.cin)?;
         let (ho, wo) = g.out_hw();
         let mut padded = self.padded.lock().unwrap_or_else(|p| p.into_inner());
         let (_, wq) = padded_dims(self.tiles);
