@@ -32,6 +32,10 @@ const MAX_COUT: usize = 16;
 const WIDE: (usize, usize) = (4, 2);
 const SINGLE: (usize, usize) = (1, 8);
 
+/// A tile of one shape (`avx2::narrow_tile`): (src, tap offsets, weights, bias, relu, dst,
+/// channel stride, (channels, pixels) stored).
+type Tile = unsafe fn(*const f32, &[usize], &[f32], &[f32], bool, *mut f32, usize, (usize, usize));
+
 /// Whether a convolution of this shape is computed so (on a kernel table entry that asks for it).
 pub(super) fn pays(g: &Geometry, cout: usize) -> bool {
     g.stride == 1 && cout <= MAX_COUT
@@ -44,8 +48,9 @@ pub(super) struct Narrow {
     pub(super) g: Geometry,
     pub(super) activation: Activation,
     elu: Option<Elu>,
-    /// Channels per tile and vectors of pixels per tile.
+    /// Channels per tile and vectors of pixels per tile, and the tile of that shape.
     shape: (usize, usize),
+    tile: Tile,
     /// Per block of `shape.0` channels, per tap k = (ci, ky, kx), the block's weights (a missing
     /// channel's zero).
     weights: Vec<f32>,
@@ -71,7 +76,16 @@ impl Narrow {
         ensure!(pays(&g, cout), "the direct fp32 convolution takes stride 1 and at most {MAX_COUT} channels");
         let taps = cin * g.kh * g.kw;
         ensure!(w.len() == cout * taps, "conv weights: {} values for {cout}x{taps}", w.len());
-        let shape = if cout == 1 { SINGLE } else { WIDE };
+        // The tiles' ISA: checked once here, so that every run may call them.
+        ensure!(crate::inference::isa::avx2(), "the direct fp32 convolution needs AVX2 + FMA");
+        #[cfg(target_arch = "x86_64")]
+        let (shape, tile): (_, Tile) = if cout == 1 {
+            (SINGLE, super::avx2::narrow_tile::<{ SINGLE.0 }, { SINGLE.1 }>)
+        } else {
+            (WIDE, super::avx2::narrow_tile::<{ WIDE.0 }, { WIDE.1 }>)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let (shape, tile): ((usize, usize), Tile) = bail!("no direct fp32 convolution on this architecture");
         let blocks = cout.div_ceil(shape.0);
         let mut weights = vec![0f32; blocks * taps * shape.0];
         for (o, row) in w.chunks_exact(taps).enumerate() {
@@ -92,6 +106,7 @@ impl Narrow {
             activation,
             elu: Elu::for_activation(activation)?,
             shape,
+            tile,
             weights,
             bias: bias.to_vec(),
             offsets,
@@ -115,7 +130,7 @@ impl Narrow {
         let work = |ti: usize| -> TractResult<()> {
             for y in ho * ti / parts..ho * (ti + 1) / parts {
                 // SAFETY: each part writes its own output rows; the padded input has the slack a
-                // tile reads past its end.
+                // tile reads past its end; `new` checked the tiles' ISA.
                 unsafe { self.row(padded, wp, y, out_base as *mut f32)? };
             }
             Ok(())
@@ -142,7 +157,7 @@ impl Narrow {
             while x < wo {
                 let pixels = (wo - x).min(8 * pv);
                 let src = padded.as_ptr().add(y * wp + x);
-                tile(self.shape, src, &self.offsets, weights, bias, relu, dst.add(x), ho * wo, (channels, pixels));
+                (self.tile)(src, &self.offsets, weights, bias, relu, dst.add(x), ho * wo, (channels, pixels));
                 x += pixels;
             }
             if let Some(elu) = &self.elu {
@@ -155,45 +170,11 @@ impl Narrow {
     }
 }
 
-/// One tile of `shape` at `src` (output pixel 0's place in the padded input), its `channels` x
-/// `pixels` stored at `dst` (channel stride `ld`).
-///
-/// # Safety
-/// As [`Narrow::row`]: every tap of the tile's 8 x shape.1 pixels lies inside the padded input.
-#[allow(clippy::too_many_arguments)]
-unsafe fn tile(
-    shape: (usize, usize),
-    src: *const f32,
-    offsets: &[usize],
-    weights: &[f32],
-    bias: &[f32],
-    relu: bool,
-    dst: *mut f32,
-    ld: usize,
-    stored: (usize, usize),
-) {
-    #[cfg(target_arch = "x86_64")]
-    match shape {
-        WIDE => super::avx2::narrow_tile::<{ WIDE.0 }, { WIDE.1 }>(src, offsets, weights, bias, relu, dst, ld, stored),
-        SINGLE => {
-            super::avx2::narrow_tile::<{ SINGLE.0 }, { SINGLE.1 }>(src, offsets, weights, bias, relu, dst, ld, stored)
-        }
-        _ => unreachable!("no tile of shape {shape:?}"),
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!(
-        "no kernels of ours on this architecture: {shape:?} {src:?} {} {} {} {relu} {dst:?} {ld} {stored:?}",
-        offsets.len(),
-        weights.len(),
-        bias.len()
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::fastconv::reference::{case, f32s, reference};
-    use crate::fastconv::{ConvPath, Geometry};
+    use crate::fastconv::Geometry;
 
     /// Against the naive convolution with the same arithmetic (a fused multiply-add chain from
     /// zero, then the bias), bit for bit, for one channel, a partial block, zero and reflect
@@ -201,7 +182,7 @@ mod tests {
     /// and the same bits on 1 and 2 threads.
     #[test]
     fn matches_the_reference_and_any_split() {
-        if !ConvPath::Fp32.available() || !crate::inference::isa::avx2() {
+        if !crate::inference::isa::avx2() {
             eprintln!("SKIPPED: the direct fp32 convolution: this CPU (within PPGEO_ISA) lacks AVX2 + FMA");
             return;
         }
