@@ -147,9 +147,7 @@ impl Store {
             let is = |t: &Option<PathBuf>| t.as_ref().and_then(|t| t.file_name()).map(PathBuf::from) == name;
             out.push(ReleaseInfo {
                 id: path.file_name().unwrap_or_default().to_string_lossy().into_owned(),
-                untrained: Manifest::load(&path)
-                    .ok()
-                    .map(|m| m.untrained_files().into_iter().map(String::from).collect()),
+                untrained: Manifest::load(&path).ok().map(|m| m.untrained_files()),
                 current: is(&current),
                 previous: is(&previous),
                 path,

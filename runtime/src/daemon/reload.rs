@@ -49,7 +49,7 @@ pub fn load_models(config: &Config) -> Result<Models, DaemonError> {
     Ok(Models {
         dir,
         id: manifest.release_id().to_string(),
-        untrained_files: manifest.untrained_files().into_iter().map(String::from).collect(),
+        untrained_files: manifest.untrained_files(),
         compute,
         known_k,
         loaded,

@@ -166,12 +166,8 @@ impl Manifest {
 
     /// The networks with untrained weights, by file name (onnxruntime's quantised copies of them
     /// left out).
-    pub fn untrained_files(&self) -> Vec<&str> {
-        self.files
-            .iter()
-            .filter(|(_, e)| !e.weights.trained && e.precision == "fp32")
-            .map(|(f, _)| f.as_str())
-            .collect()
+    pub fn untrained_files(&self) -> Vec<String> {
+        self.files.iter().filter(|(_, e)| !e.weights.trained && e.precision == "fp32").map(|(f, _)| f.clone()).collect()
     }
 
     /// Whether the int8 path may be chosen by "auto": every convolution network has a
