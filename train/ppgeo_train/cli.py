@@ -21,6 +21,13 @@ Exit status: 0 on success, 1 when training fails (bad data, a diverging loss), 2
 """
 
 
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, not {text}")
+    return value
+
 def _size(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
@@ -124,6 +131,9 @@ def parser() -> argparse.ArgumentParser:
     dr.add_argument("--sequences", type=int, default=32, metavar="N", help="drives (default 32)")
     dr.add_argument("--frames", type=int, default=24, metavar="N", help="frames per drive (default 24)")
     dr.add_argument("--seed", type=int, default=0, help="trajectories and textures (default 0)")
+    dr.add_argument("--turn", type=_positive_float, default=1.0, metavar="SCALE",
+                    help="scale of the heading's, pitch's and roll's rates (default 1: up to about 7 degrees "
+                         "of heading a frame)")
     ev = sub.add_parser("eval-geometry", help="stage 1's intrinsics, depth and ego-motion against ground truth")
     ev.add_argument("--stage1", metavar="CKPT", help="stage 1's checkpoint (default: untrained networks)")
     ev.add_argument("--data", required=True, metavar="DIR",
@@ -167,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "drives":
             from .drives import write_drives
-            write_drives(args.out, args.sequences, args.frames, args.seed, log=_log)
+            write_drives(args.out, args.sequences, args.frames, args.seed, args.turn, log=_log)
             return 0
         if args.command == "eval-geometry":
             from .geometry import evaluate

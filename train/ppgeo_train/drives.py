@@ -9,7 +9,7 @@ occlusion, texture at every pixel), so whether stage 1 *can* learn K is measured
 whether a given video lets it.
 
 Each sequence: a camera moving forward 0.5-0.9 m a frame, its heading and pitch swinging
-sinusoidally (up to about 7 and 3.5 degrees a frame), a little roll and bounce, a texture of its
+sinusoidally (up to about 7 and 3.5 degrees a frame; `--turn` scales the rates), a little roll and bounce, a texture of its
 own painted on the box's walls (`WallTexture`: the synthetic sequence's texture is projected from
 a point near the camera, so it barely changes as the camera moves and would say little about
 depth). Frames are camera frames of 320x180, each pixel the mean of 2x2 rays (against aliasing
@@ -18,7 +18,7 @@ the runtime's preprocessing (and the training data's) gives exactly the 320x160 
 `drive.json` holds K and every frame's camera-to-world pose; the depth of a frame is ray-cast
 again from its pose when evaluated (`depth`).
 
-    python -m ppgeo_train drives --out data/drives [--sequences 32] [--frames 24] [--seed 0]
+    python -m ppgeo_train drives --out data/drives [--sequences 32] [--frames 24] [--seed 0] [--turn 1]
 """
 from __future__ import annotations
 
@@ -48,12 +48,14 @@ def _rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return ry @ rx @ rz
 
 
-def trajectory(rng: np.random.Generator, frames: int) -> list[np.ndarray]:
-    """Camera-to-world poses (4x4) of one drive inside the box."""
-    def swing(amplitude, rate):
+def trajectory(rng: np.random.Generator, frames: int, turn: float = 1.0) -> list[np.ndarray]:
+    """Camera-to-world poses (4x4) of one drive inside the box; `turn` scales the heading's,
+    pitch's and roll's rates (the same swings, slower)."""
+    def swing(amplitude, rate, scale=1.0):
         a, w, phase = rng.uniform(*amplitude), rng.uniform(*rate), rng.uniform(0, 2 * math.pi)
-        return lambda t: a * math.sin(w * t + phase)
-    yaw, pitch, roll = swing((0.1, 0.3), (0.2, 0.4)), swing((0.02, 0.06), (0.5, 1.0)), swing((0.0, 0.02), (0.3, 0.8))
+        return lambda t: a * math.sin(scale * w * t + phase)
+    yaw, pitch, roll = (swing((0.1, 0.3), (0.2, 0.4), turn), swing((0.02, 0.06), (0.5, 1.0), turn),
+                        swing((0.0, 0.02), (0.3, 0.8), turn))
     bounce = swing((0.0, 0.1), (0.5, 1.5))
     speed = rng.uniform(0.5, 0.9)
     position = np.array([rng.uniform(-1.0, 1.0), rng.uniform(-0.4, 0.4), rng.uniform(0.0, 2.0)])
@@ -130,15 +132,16 @@ def depth(pose: np.ndarray) -> np.ndarray:
     return z.astype(np.float32)
 
 
-def write_drives(out: str, sequences: int = 32, frames: int = 24, seed: int = 0, log=print) -> dict:
+def write_drives(out: str, sequences: int = 32, frames: int = 24, seed: int = 0, turn: float = 1.0,
+                 log=print) -> dict:
     """Renders the drives into `out` (resumable: a sequence whose frames exist is kept)."""
     rng = np.random.default_rng(seed)
     os.makedirs(out, exist_ok=True)
-    index = {"generator": "ppgeo_train.drives", "seed": seed, "K": box.K.tolist(),
+    index = {"generator": "ppgeo_train.drives", "seed": seed, "turn": turn, "K": box.K.tolist(),
              "K_camera_320x180": camera_intrinsics().tolist(), "sequences": []}
     for s in range(sequences):
         name, texture_seed = f"drive_{s:03d}", int(rng.integers(1 << 31))
-        poses = trajectory(rng, frames)
+        poses = trajectory(rng, frames, turn)
         folder = os.path.join(out, name)
         os.makedirs(folder, exist_ok=True)
         texture = WallTexture(texture_seed)

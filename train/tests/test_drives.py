@@ -150,3 +150,18 @@ def test_once_its_blur_has_faded_the_loss_is_ppgeos(folder):
         blurred.set_step(10)
         late, metrics = blurred(batch)
     assert metrics["blur_px"] == 0.0 and torch.equal(late, expected)
+
+
+def test_turn_scales_the_rotation_a_frame_and_nothing_else():
+    """`--turn` slows the swings: the same drive (same seed) turns about that much less a frame,
+    and moves forward as far."""
+    def per_frame(turn):
+        poses = drives.trajectory(np.random.default_rng(5), 24, turn)
+        rel = [drives.relative_pose(poses, t, 1) for t in range(len(poses) - 1)]
+        angles = [np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))) for T in rel]
+        return np.array(angles), np.array([-T[2, 3] for T in rel])
+    (full, forward_full), (slow, forward_slow) = per_frame(1.0), per_frame(0.3)
+    assert full.max() > 1.5
+    assert 0.2 < slow.mean() / full.mean() < 0.4
+    assert np.all((0.45 < forward_slow) & (forward_slow < 0.95))
+    assert abs(forward_slow.mean() - forward_full.mean()) < 0.05
