@@ -7,6 +7,7 @@ on N processes (gloo on CPU, nccl on GPU). Running a command again resumes it.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -21,12 +22,15 @@ Exit status: 0 on success, 1 when training fails (bad data, a diverging loss), 2
 """
 
 
-
 def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, not {text}")
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, not {text!r}") from None
+    if not 0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"{text}: must be positive and finite")
     return value
+
 
 def _size(text: str) -> tuple[int, int]:
     try:

@@ -158,8 +158,7 @@ def test_turn_scales_the_rotation_a_frame_and_nothing_else():
     def per_frame(turn):
         poses = drives.trajectory(np.random.default_rng(5), 24, turn)
         rel = [drives.relative_pose(poses, t, 1) for t in range(len(poses) - 1)]
-        angles = [np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))) for T in rel]
-        return np.array(angles), np.array([-T[2, 3] for T in rel])
+        return np.array([_angle_deg(T[:3, :3]) for T in rel]), np.array([-T[2, 3] for T in rel])
     (full, forward_full), (slow, forward_slow) = per_frame(1.0), per_frame(0.3)
     assert full.max() > 1.5
     assert 0.2 < slow.mean() / full.mean() < 0.4
