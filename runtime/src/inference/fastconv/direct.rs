@@ -16,9 +16,10 @@
 //! pixel's own.
 //!
 //! Two ways to put that on the vector lanes ([`Lanes`]):
-//! - **Channel lanes** (AVX-512 VNNI): 32 output channels' weights on the lanes, one output
-//!   pixel's 4 bytes broadcast per register, 8 pixels a tile. Only the output pixels are
-//!   computed, at any stride.
+//! - **Channel lanes**: output channels' weights on the lanes, one output pixel's 4 bytes
+//!   broadcast per register: on VNNI 32 channels x 8 pixels a tile, on AVX2 16 x 4 (the shape
+//!   onnxruntime's AVX2 u8s8 convolution takes too). Only the output pixels are computed, at any
+//!   stride.
 //! - **Pixel lanes** (stride 1; VNNI and AVX2): 16 (8 on AVX2) consecutive output pixels are one
 //!   64-byte (32-byte) load per block of 4 k. Output pixels are numbered over the pitch, so a
 //!   tile runs on across the end of a row; the pitch - wo columns past each row's end are
@@ -42,10 +43,10 @@ const SLACK: usize = 64;
 /// ms and PoseNet's 1.38 -> 1.10 (the fastest of 40 interleaved runs each).
 const STRIDED_PACK_MACS: usize = 32;
 
-/// Output channels per tile on channel lanes (two zmm of i32 lanes), and so the height of its
-/// weights' panels and the block a team part takes.
+/// Output channels per weight panel on channel lanes (a VNNI tile's two zmm of i32 lanes, two
+/// AVX2 tiles), and so the block a team part takes.
 pub(super) const CHANNEL_LANES: usize = 32;
-/// Output pixels per tile on channel lanes, each one broadcast register.
+/// Output pixels per tile on VNNI's channel lanes, each one broadcast register.
 pub(super) const CHANNEL_TILE_PIXELS: usize = 8;
 
 /// What a direct tile's vector lanes hold.
@@ -53,7 +54,7 @@ pub(super) const CHANNEL_TILE_PIXELS: usize = 8;
 pub(super) enum Lanes {
     /// Consecutive output pixels (over the row pitch), one output channel per register.
     Pixels,
-    /// 32 output channels, one output pixel per register (AVX-512 VNNI only).
+    /// Output channels (32 on VNNI, 16 on AVX2), one output pixel per register.
     Channels,
 }
 
@@ -77,25 +78,28 @@ impl Direct {
     /// Whether a convolution of this geometry reads its input directly, and with which lanes:
     /// where the multiply-adds its tiles compute cost at most what im2col's panels of `nr`
     /// pixels would (plus 3 % for pixel lanes: the packing, about 5 % of a convolution's time on
-    /// Zen 5). Channel lanes (`channel_lanes`: the kernel has them) round the pixels up to 8 and
-    /// the channels to 32, at any stride (a strided im2col's gathers counted too,
+    /// Zen 5). Channel lanes (`channel_tile`: the kernel has them, in tiles of that many output
+    /// channels and pixels: 32 x 8 on VNNI, 16 x 4 on AVX2) round both up to the tile's, at any
+    /// stride (a strided im2col's gathers counted too,
     /// [`STRIDED_PACK_MACS`]): every ResNet convolution but the strided 1x1 downsamples takes
     /// them, and DepthNet's decoder down to 32 channels. Pixel lanes (stride 1 only) compute
     /// the columns past each row's end and round up to `nr` pixels: the decoder's 16- and
     /// 1-channel convolutions at full resolution take them, and without channel lanes ResNet's
     /// first stage (1.5 % more than im2col; its last stage would cost 28 % more).
-    pub(super) fn lanes(g: &Geometry, cin: usize, cout: usize, nr: usize, channel_lanes: bool) -> Option<Lanes> {
+    pub(super) fn lanes(
+        g: &Geometry,
+        cin: usize,
+        cout: usize,
+        nr: usize,
+        channel_tile: Option<(usize, usize)>,
+    ) -> Option<Lanes> {
         let (ho, wo) = g.out_hw();
         let taps = g.kh * g.kw;
         // Multiply-adds, K as each computes it: im2col pads it to 4, the direct path each
         // channel group.
         let (k_im2col, k_direct) = ((cin * taps).div_ceil(4) * 4, cin.div_ceil(4) * 4 * taps);
         let im2col = cout.div_ceil(8) * 8 * (ho * wo).div_ceil(nr) * nr * k_im2col;
-        let channels = cout.div_ceil(CHANNEL_LANES)
-            * CHANNEL_LANES
-            * (ho * wo).div_ceil(CHANNEL_TILE_PIXELS)
-            * CHANNEL_TILE_PIXELS
-            * k_direct;
+        let channels = channel_tile.map(|(tc, tp)| cout.div_ceil(tc) * tc * (ho * wo).div_ceil(tp) * tp * k_direct);
         let pixels = cout.div_ceil(8) * 8 * ((ho - 1) * Self::pitch(g) + wo).div_ceil(nr) * nr * k_direct;
         let stride1 = g.stride == 1;
         // A strided im2col gathers its panels: worth about STRIDED_PACK_MACS multiply-adds a
@@ -104,7 +108,8 @@ impl Direct {
         // A strided 1x1 convolution reads a quarter of its input's pixels, and interleaving all
         // of them costs more than its small im2col (ResNet's downsamples: +25 to +70 %).
         let reads_all = stride1 || taps > 1;
-        if channel_lanes && reads_all && channels <= im2col + strided_packing && (!stride1 || channels <= pixels) {
+        let channels_pay = channels.is_some_and(|c| c <= im2col + strided_packing && (!stride1 || c <= pixels));
+        if reads_all && channels_pay {
             Some(Lanes::Channels)
         } else {
             (stride1 && 100 * pixels <= 103 * im2col).then_some(Lanes::Pixels)
@@ -302,9 +307,9 @@ mod tests {
             (geometry(6, 47, 3, 3, 1, false), 31, 21, Activation::Relu, true, [Some(Pixels); 2]),
             (geometry(4, 300, 3, 3, 1, true), 16, 1, Activation::Elu, false, [Some(Pixels); 2]),
             (geometry(5, 33, 1, 1, 1, false), 12, 18, Activation::Identity, false, [Some(Pixels); 2]),
-            (geometry(7, 20, 1, 1, 0, false), 64, 32, Activation::Relu, true, [Some(Channels), Some(Pixels)]),
+            (geometry(7, 20, 1, 1, 0, false), 64, 32, Activation::Relu, true, [Some(Channels); 2]),
             // ResNet's last stage in small: 50 pixels, a partial group, a last tile of 2 pixels.
-            (geometry(5, 10, 3, 3, 1, false), 15, 64, Activation::Relu, true, [Some(Channels), None]),
+            (geometry(5, 10, 3, 3, 1, false), 15, 64, Activation::Relu, true, [Some(Channels); 2]),
             // A partial block of 32 channels, a reflected border.
             (geometry(3, 7, 3, 3, 1, true), 11, 56, Activation::Elu, false, [Some(Channels), None]),
             // Stride 2 (channel lanes only): a 3x3 convolution whose right taps reach the next
@@ -316,7 +321,7 @@ mod tests {
                 64,
                 Activation::Relu,
                 false,
-                [Some(Channels), None],
+                [Some(Channels); 2],
             ),
             (
                 Geometry { stride: 2, ..geometry(20, 30, 7, 7, 3, false) },
@@ -324,7 +329,17 @@ mod tests {
                 64,
                 Activation::Relu,
                 false,
-                [Some(Channels), None],
+                [Some(Channels); 2],
+            ),
+            // 40 channels: on AVX2 a panel's second half of 16 has 8 (35 pixels: a last tile
+            // of 3); again without negative inputs below.
+            (
+                Geometry { stride: 2, ..geometry(9, 13, 3, 3, 1, false) },
+                8,
+                40,
+                Activation::Relu,
+                true,
+                [Some(Channels); 2],
             ),
             (
                 Geometry { stride: 2, ..geometry(9, 14, 1, 1, 0, false) },
@@ -334,18 +349,26 @@ mod tests {
                 false,
                 [None, None],
             ),
+            (
+                Geometry { stride: 2, ..geometry(9, 13, 3, 3, 1, false) },
+                8,
+                40,
+                Activation::Relu,
+                true,
+                [Some(Channels); 2],
+            ),
         ];
         let vnni = width == maddubs::Width::Vnni512;
         for (i, &(g, cin, cout, activation, with_residual, lanes)) in cases.iter().enumerate() {
             let lanes = lanes[usize::from(!vnni)];
-            assert_eq!(Direct::lanes(&g, cin, cout, width.nr(), vnni), lanes, "case {i}'s lanes");
+            assert_eq!(Direct::lanes(&g, cin, cout, width.nr(), width.channel_tile()), lanes, "case {i}'s lanes");
             if lanes.is_none() {
                 continue;
             }
             let (ho, wo) = g.out_hw();
             let seed = 10 * i as u64;
             let mut x = values(cin * g.h * g.w, seed, 2.0);
-            if i == 3 {
+            if i == 3 || i == 10 {
                 // A ReLU's output: no negative value.
                 x.iter_mut().for_each(|v| *v = v.abs());
             }

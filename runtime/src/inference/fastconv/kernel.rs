@@ -182,7 +182,8 @@ impl ConvKernel {
             #[cfg(target_arch = "x86_64")]
             Engine::Maddubs(width) if choice.direct && matches!(precision, Precision::Int8 { .. }) => {
                 let vnni = width == maddubs::Width::Vnni512;
-                Direct::lanes(&g, cin, cout, width.nr(), vnni).map(|lanes| Direct::new(cin, &g, vnni, lanes))
+                Direct::lanes(&g, cin, cout, width.nr(), width.channel_tile())
+                    .map(|lanes| Direct::new(cin, &g, vnni, lanes))
             }
             _ => None,
         };
@@ -455,13 +456,15 @@ impl ConvKernel {
                 unsafe {
                     #[cfg(target_arch = "x86_64")]
                     match &self.matmul {
-                        Matmul::Maddubs { a, .. } if direct.lanes == Lanes::Channels => {
+                        Matmul::Maddubs { width, a } if direct.lanes == Lanes::Channels => {
                             maddubs::matmul_direct_channels(
+                                *width,
                                 a,
                                 m0,
                                 m1,
                                 x as *const u8,
                                 &direct.k_offsets,
+                                signed,
                                 (ya * wo, yb * wo),
                                 (pitch, wo, g.stride),
                                 (out_base as *mut i32).add(m0 * n),

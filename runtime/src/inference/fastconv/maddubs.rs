@@ -85,6 +85,16 @@ pub(super) enum Width {
 }
 
 impl Width {
+    /// (output channels, output pixels) per tile on the direct path's channel lanes, where the
+    /// width has them.
+    pub(super) fn channel_tile(self) -> Option<(usize, usize)> {
+        match self {
+            Width::Avx2 => Some((AVX2_CHANNELS, AVX2_CHANNEL_TILE_PIXELS)),
+            Width::Vnni512 => Some((CHANNEL_LANES, CHANNEL_TILE_PIXELS)),
+            Width::Avx512 => None,
+        }
+    }
+
     pub(super) fn nr(self) -> usize {
         match self {
             Width::Avx2 => 8,
@@ -365,52 +375,83 @@ fn pixel_segments(start: usize, end: usize, (wp, wo): (usize, usize), out: &mut 
     count
 }
 
-/// The direct path with the output channels on the vector lanes (VNNI): tiles of [`CHANNEL_TILE_PIXELS`]
-/// output pixels x [`CHANNEL_LANES`] channels, each pixel's 4 bytes per block of 4 k broadcast against
-/// 32 channels' weights. No pixel is computed and thrown away (the pixel lanes compute the
-/// columns past each row's end and round the pixels up to 16), and a pixel's bytes can be
-/// anywhere: any stride. Rows [m0, m1) (m0 a multiple of 32) of `a` (panels of [`CHANNEL_LANES`]
-/// rows) times the interleaved input `x` (offset by 128, as [`matmul_direct`] reads it), for
-/// output pixels [n0, n1) (pixel n = y * wo + x at x + 4 stride (y * wp + x)); the i32 sums
-/// stored into `c` ([cout, ho * wo], row stride `ldc`, row 0 at `c`). Channels outermost: a
-/// panel of weights (up to 147 KB) is read from memory once, then from L2 for each tile of pixels.
+/// The direct path with the output channels on the vector lanes: tiles of
+/// [`Width::channel_tile`]'s output pixels x [`CHANNEL_LANES`] channels, each pixel's 4 bytes
+/// per block of 4 k broadcast against the channels' weights (on VNNI 32 channels a tile, in two
+/// zmm; on AVX2 16 at a time, in two ymm, the panel's two halves in turn). No pixel is computed
+/// and thrown away (the pixel lanes compute the columns past each row's end and round the pixels
+/// up to a panel), and a pixel's bytes can be anywhere: any stride. Rows [m0, m1) (m0 a multiple
+/// of 32) of `a` (panels of [`CHANNEL_LANES`] rows) times the interleaved input `x` (as
+/// [`matmul_direct`] reads it: offset by 128 on VNNI, `signed` saying on AVX2 whether any byte
+/// is negative), for output pixels [n0, n1) (pixel n = y * wo + x at x + 4 stride (y * wp + x));
+/// the i32 sums stored into `c` ([cout, ho * wo], row stride `ldc`, row 0 at `c`). Channels
+/// outermost: a panel of weights (up to 147 KB) is read from memory once, then from L2 for each
+/// tile of pixels.
 ///
 /// # Safety
 /// `x` holds every byte the offsets reach from those pixels, `c` has the rows and pixels
-/// written, and the CPU has AVX-512 VNNI.
+/// written, and the CPU has the width's ISA.
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn matmul_direct_channels(
+    width: Width,
     a: &PackedA,
     m0: usize,
     m1: usize,
     x: *const u8,
     k_offsets: &[u32],
+    signed: bool,
     (n0, n1): (usize, usize),
     (wp, wo, stride): (usize, usize, usize),
     c: *mut i32,
     ldc: usize,
 ) {
     debug_assert!(m0.is_multiple_of(CHANNEL_LANES) && a.height == CHANNEL_LANES && 4 * k_offsets.len() == a.kp);
+    let (_, tile_pixels) = width.channel_tile().expect("matmul_direct_channels on a width without channel lanes");
+    // Pixel r of the tile at t (a partial tile repeats its last pixel: read, never stored).
+    fn pixels<const P: usize>(
+        x: *const u8,
+        t: usize,
+        pixels: usize,
+        (wp, wo, stride): (usize, usize, usize),
+    ) -> [*const u8; P] {
+        std::array::from_fn(|r| {
+            let n = t + r.min(pixels - 1);
+            x.wrapping_add(4 * stride * (n / wo * wp + n % wo))
+        })
+    }
+    let geometry = (wp, wo, stride);
     for p in m0 / CHANNEL_LANES..m1.div_ceil(CHANNEL_LANES) {
         let rows = (m1 - p * CHANNEL_LANES).min(CHANNEL_LANES);
         let c = c.add((p * CHANNEL_LANES - m0) * ldc);
-        for t in (n0..n1).step_by(CHANNEL_TILE_PIXELS) {
-            let pixels = (n1 - t).min(CHANNEL_TILE_PIXELS);
-            // A partial tile repeats its last pixel (read, never stored).
-            let px = std::array::from_fn(|r| {
-                let n = t + r.min(pixels - 1);
-                x.add(4 * stride * (n / wo * wp + n % wo))
-            });
-            tile_vnni512_channels(
-                a.panel(p),
-                &a.offsets[p * CHANNEL_LANES..][..CHANNEL_LANES],
-                px,
-                k_offsets,
-                a.kp,
-                c.add(t),
-                ldc,
-                (rows, pixels),
-            );
+        for t in (n0..n1).step_by(tile_pixels) {
+            let count = (n1 - t).min(tile_pixels);
+            match width {
+                Width::Vnni512 => tile_vnni512_channels(
+                    a.panel(p),
+                    &a.offsets[p * CHANNEL_LANES..][..CHANNEL_LANES],
+                    pixels(x, t, count, geometry),
+                    k_offsets,
+                    a.kp,
+                    c.add(t),
+                    ldc,
+                    (rows, count),
+                ),
+                Width::Avx2 => {
+                    let px = pixels(x, t, count, geometry);
+                    for half in 0..rows.div_ceil(AVX2_CHANNELS) {
+                        // The half's 16 channels: 64 bytes into each block of 4 k's 128.
+                        let a = (a.panel(p) as *const u8).add(4 * AVX2_CHANNELS * half);
+                        let c = c.add(AVX2_CHANNELS * half * ldc + t);
+                        let tile = ((rows - AVX2_CHANNELS * half).min(AVX2_CHANNELS), count);
+                        if signed {
+                            tile_avx2_channels::<true>(a, px, k_offsets, c, ldc, tile)
+                        } else {
+                            tile_avx2_channels::<false>(a, px, k_offsets, c, ldc, tile)
+                        }
+                    }
+                }
+                Width::Avx512 => unreachable!("no channel lanes at {width:?}"),
+            }
         }
     }
 }
@@ -446,6 +487,71 @@ unsafe fn tile_vnni512_channels(
         let sums: [__m512i; CHANNEL_TILE_PIXELS] = std::array::from_fn(|r| _mm512_sub_epi32(acc[r][v], offset));
         let rows = rows.saturating_sub(16 * v).min(16);
         store_transposed(&sums, c.add(16 * v * ldc), ldc, (rows, pixels));
+    }
+}
+
+/// Channels a tile of AVX2's channel lanes computes: two ymm of i32 lanes, half a panel.
+const AVX2_CHANNELS: usize = 16;
+/// Output pixels per tile of AVX2's channel lanes: 4 x 2 accumulators, with the two weight
+/// registers, the ones and the broadcast about all that 16 ymm registers hold.
+const AVX2_CHANNEL_TILE_PIXELS: usize = 4;
+
+/// One tile of [`matmul_direct_channels`] on AVX2: pixel r's block kb at px[r] + k_offsets[kb],
+/// 16 channels' weights at `a` + 128 kb (half a panel of [`CHANNEL_LANES`]); stores `rows`
+/// channels x `pixels` pixels of it into `c` (channel row stride `ldc`), transposed. `SIGNED`:
+/// some activation bytes are negative, and their sign moves onto the weights (as
+/// [`tile_avx2`]'s).
+#[target_feature(enable = "avx2")]
+unsafe fn tile_avx2_channels<const SIGNED: bool>(
+    a: *const u8,
+    px: [*const u8; AVX2_CHANNEL_TILE_PIXELS],
+    k_offsets: &[u32],
+    c: *mut i32,
+    ldc: usize,
+    (rows, pixels): (usize, usize),
+) {
+    let ones = _mm256_set1_epi16(1);
+    let mut acc = [[_mm256_setzero_si256(); 2]; AVX2_CHANNEL_TILE_PIXELS];
+    for (kb, &at) in k_offsets.iter().enumerate() {
+        let w = [_mm256_loadu_si256(a.add(128 * kb) as *const _), _mm256_loadu_si256(a.add(128 * kb + 32) as *const _)];
+        for (acc, px) in acc.iter_mut().zip(px) {
+            let b = _mm256_set1_epi32((px.add(at as usize) as *const i32).read_unaligned());
+            let ub = if SIGNED { _mm256_abs_epi8(b) } else { b };
+            for (acc, &w) in acc.iter_mut().zip(&w) {
+                let sw = if SIGNED { _mm256_sign_epi8(w, b) } else { w };
+                *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(_mm256_maddubs_epi16(ub, sw), ones));
+            }
+        }
+    }
+    if rows < AVX2_CHANNELS || pixels < AVX2_CHANNEL_TILE_PIXELS {
+        let mut lanes = [[0i32; AVX2_CHANNELS]; AVX2_CHANNEL_TILE_PIXELS];
+        for (l, s) in lanes.iter_mut().zip(&acc) {
+            _mm256_storeu_si256(l.as_mut_ptr() as *mut _, s[0]);
+            _mm256_storeu_si256(l.as_mut_ptr().add(8) as *mut _, s[1]);
+        }
+        for o in 0..rows {
+            for (r, l) in lanes.iter().enumerate().take(pixels) {
+                *c.add(o * ldc + r) = l[o];
+            }
+        }
+        return;
+    }
+    // Per ymm v (channels 8v..8v+8) and 128-bit lane L: t interleaves the pixel pairs, u then
+    // holds channel 8v + j's pixels 0-3 in lane 0 and 8v + 4 + j's in lane 1.
+    for v in 0..2 {
+        let (t0, t1) = (_mm256_unpacklo_epi32(acc[0][v], acc[1][v]), _mm256_unpackhi_epi32(acc[0][v], acc[1][v]));
+        let (t2, t3) = (_mm256_unpacklo_epi32(acc[2][v], acc[3][v]), _mm256_unpackhi_epi32(acc[2][v], acc[3][v]));
+        let u = [
+            _mm256_unpacklo_epi64(t0, t2),
+            _mm256_unpackhi_epi64(t0, t2),
+            _mm256_unpacklo_epi64(t1, t3),
+            _mm256_unpackhi_epi64(t1, t3),
+        ];
+        for (j, u) in u.into_iter().enumerate() {
+            let o = 8 * v + j;
+            _mm_storeu_si128(c.add(o * ldc) as *mut __m128i, _mm256_castsi256_si128(u));
+            _mm_storeu_si128(c.add((o + 4) * ldc) as *mut __m128i, _mm256_extracti128_si256::<1>(u));
+        }
     }
 }
 
