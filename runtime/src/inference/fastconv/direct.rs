@@ -69,6 +69,8 @@ pub(super) struct Direct {
     pub(super) pitch: usize,
     /// Bytes of a group's plane: hp rows, then the last row's right border.
     plane: usize,
+    /// Pixels of an input channel (h x w).
+    pixels: usize,
     /// Per block of 4 k, the byte offset of its first pixel from output pixel 0's.
     pub(super) k_offsets: Vec<u32>,
     pub(super) lanes: Lanes,
@@ -140,7 +142,7 @@ impl Direct {
                 }
             }
         }
-        Direct { groups, offset, cin, pitch, plane, k_offsets, lanes }
+        Direct { groups, offset, cin, pitch, plane, pixels: g.h * g.w, k_offsets, lanes }
     }
 
     /// K as the kernel sees it: every group's 4 channels at each kernel position.
@@ -164,10 +166,26 @@ impl Direct {
         out
     }
 
-    /// The quantised input's buffer, every byte a zero activation: the zero padding, which
-    /// [`quantize`](Self::quantize) never writes.
+    /// The quantised input's buffer: the interleaved planes, every byte a zero activation (the
+    /// zero padding, which [`quantize`](Self::quantize) never writes), then the whole input as
+    /// int8 channel planes (ceil(cin / 4) x 4 channels, the missing ones zero), from which
+    /// `quantize` interleaves. Quantising the input in one pass and not a row of each channel at
+    /// a time: ResNet's later stages have rows of 10-20 pixels, and per row the calls cost more
+    /// than the rows (about 60 us a convolution, whatever its size, on Zen 3).
     pub(super) fn buffer(&self) -> Vec<u8> {
-        vec![self.flip(); self.groups * self.plane + SLACK]
+        let mut buf = vec![self.flip(); self.scratch_offset()];
+        buf.resize(self.scratch_offset() + 4 * self.groups * self.pixels, 0);
+        buf
+    }
+
+    /// Where the int8 channel planes start in the [`buffer`](Self::buffer).
+    pub(super) fn scratch_offset(&self) -> usize {
+        self.groups * self.plane + SLACK
+    }
+
+    /// Bytes of one channel group's int8 channel planes in the buffer (4 x h x w).
+    pub(super) fn scratch_group_bytes(&self) -> usize {
+        4 * self.pixels
     }
 
     /// What each int8 byte is XORed with in the buffer: 0x80 adds 128.
@@ -192,33 +210,33 @@ impl Direct {
     /// The channel groups [first, first + planes.len() / plane) of `input` ([cin, h, w] f32)
     /// padded, quantised (round_half_even(x * inv_scale) clamped to [-127, 127], as the packed
     /// path) and interleaved into `planes`, those groups' part of the buffer from
-    /// [`buffer`](Self::buffer). A reflected border is rewritten from the interior, a zero one is
-    /// never touched. Parts of a team each take their own groups.
-    pub(super) fn quantize(&self, input: &[f32], planes: &mut [u8], first: usize, g: &Geometry, inv_scale: f32) {
-        let (w, p, pitch) = (g.w, g.pad, self.pitch);
-        debug_assert!(planes.len().is_multiple_of(self.plane) && first + planes.len() / self.plane <= self.groups);
-        // Four channels' runs of up to SEGMENT pixels, quantised (on the stack: no allocation
-        // per run).
-        let mut rows = [0u8; 4 * SEGMENT];
-        for (i, plane) in planes.chunks_exact_mut(self.plane).enumerate() {
-            let group = first + i;
+    /// [`buffer`](Self::buffer), through `scratch`, those groups' int8 channel planes there. A
+    /// reflected border is rewritten from the interior, a zero one is never touched. Parts of a
+    /// team each take their own groups.
+    pub(super) fn quantize(
+        &self,
+        input: &[f32],
+        planes: &mut [u8],
+        scratch: &mut [u8],
+        first: usize,
+        g: &Geometry,
+        inv_scale: f32,
+    ) {
+        let (w, p, pitch, hw) = (g.w, g.pad, self.pitch, self.pixels);
+        let groups = planes.len() / self.plane;
+        debug_assert!(planes.len().is_multiple_of(self.plane) && first + groups <= self.groups);
+        debug_assert_eq!(scratch.len(), 4 * groups * hw);
+        // The groups' channels in one pass; a missing channel's plane stays zero.
+        let (c0, c1) = (4 * first, (4 * (first + groups)).min(self.cin));
+        if c1 > c0 {
+            quantize_row(&input[c0 * hw..c1 * hw], inv_scale, &mut scratch[..(c1 - c0) * hw]);
+        }
+        for (plane, channels) in planes.chunks_exact_mut(self.plane).zip(scratch.chunks_exact(4 * hw)) {
             for y in 0..g.h {
                 // The row from its left border on (the right one is the next row's left one, or
                 // its own where reflected).
                 let line = &mut plane[4 * (y + p) * pitch..][..4 * (w + 2 * p)];
-                for x0 in (0..w).step_by(SEGMENT) {
-                    let n = (w - x0).min(SEGMENT);
-                    for (i, row) in rows.chunks_exact_mut(SEGMENT).enumerate() {
-                        let c = 4 * group + i;
-                        if c < self.cin {
-                            quantize_row(&input[(c * g.h + y) * w + x0..][..n], inv_scale, &mut row[..n]);
-                        } else {
-                            // An int8 zero.
-                            row[..n].fill(0);
-                        }
-                    }
-                    interleave(&rows, SEGMENT, n, self.flip(), &mut line[4 * (p + x0)..4 * (p + x0 + n)]);
-                }
+                interleave(&channels[y * w..], hw, w, self.flip(), &mut line[4 * p..4 * (p + w)]);
                 if g.reflect {
                     mirror_columns(line, p, w, 4);
                 }
@@ -230,10 +248,7 @@ impl Direct {
     }
 }
 
-/// Pixels of an input row quantised at a time (a multiple of 16, the interleave's step).
-const SEGMENT: usize = 256;
-
-/// One row quantised to int8 bytes (the packed path's arithmetic: one code for both).
+/// Values quantised to int8 bytes (the packed path's arithmetic: one code for both).
 fn quantize_row(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the direct path runs on the VNNI kernel only, whose CPUs have AVX2 and FMA.
@@ -403,7 +418,8 @@ mod tests {
             let d = Direct::new(cin, &g, offset, Lanes::Pixels);
             let mut buf = d.buffer();
             let groups = d.groups();
-            d.quantize(&input, &mut buf[..groups * d.plane_bytes()], 0, &g, 1.0);
+            let (planes, scratch) = buf.split_at_mut(d.scratch_offset());
+            d.quantize(&input, &mut planes[..groups * d.plane_bytes()], scratch, 0, &g, 1.0);
             let (hp, wp) = (g.h + 2, g.w + 2);
             let pitch = if reflect { wp } else { g.w + 1 };
             let source = |i: usize, n: usize| {

@@ -421,9 +421,16 @@ impl ConvKernel {
         let planes = quantized.as_mut_ptr() as usize;
         run_parts(self.team.as_deref(), tq, &|ti: usize| -> TractResult<()> {
             let (g0, g1) = (groups * ti / tq, groups * (ti + 1) / tq);
-            // SAFETY: the parts' group ranges are disjoint, inside the buffer's `groups` planes.
-            let mine = unsafe { std::slice::from_raw_parts_mut((planes + g0 * plane) as *mut u8, (g1 - g0) * plane) };
-            direct.quantize(input, mine, g0, &g, 1.0 / act_scale);
+            let (scratch, group_bytes) = (planes + direct.scratch_offset(), direct.scratch_group_bytes());
+            // SAFETY: the parts' group ranges are disjoint, inside the buffer's `groups` planes
+            // and its int8 channel planes.
+            let (mine, my_scratch) = unsafe {
+                (
+                    std::slice::from_raw_parts_mut((planes + g0 * plane) as *mut u8, (g1 - g0) * plane),
+                    std::slice::from_raw_parts_mut((scratch + g0 * group_bytes) as *mut u8, (g1 - g0) * group_bytes),
+                )
+            };
+            direct.quantize(input, mine, my_scratch, g0, &g, 1.0 / act_scale);
             Ok(())
         })?;
         // VPMADDUBSW's operands need the activations' sign (VNNI's offset bytes do not).
