@@ -19,7 +19,7 @@
 //! [`MR`] rows (per block of 4 k, each row's 4 bytes, broadcast one row at a time). A tile's row
 //! of accumulators is then a run of consecutive columns of one output channel, stored as is. The
 //! direct path's channel lanes ([`matmul_direct_channels`]) swap the roles: 32 channels' weights
-//! on the lanes, one output pixel's input bytes broadcast.
+//! on the lanes (16 at a time on AVX2), one output pixel's input bytes broadcast.
 //!
 //! Why 8 x 32 on VNNI: each broadcast row feeds two VPDPBUSD, 10 loads for 16 of them where a
 //! 16 x 16 tile needs 17; in isolation on Zen 5 (data in L1) that shape ran at 430-450 GMAC/s

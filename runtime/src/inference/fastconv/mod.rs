@@ -33,8 +33,9 @@
 //! - `table`: the kernels per path and ISA tier, best first (tract-linalg's, and ours)
 //! - `maddubs`: our int8 kernels: VPMADDUBSW for x86 CPUs without an 8-bit dot product, and
 //!   VPDPBUSD on AVX-512 VNNI
-//! - `direct`: int8 stride-1 convolutions on our VNNI and AVX2 kernels read the quantised input
-//!   itself, four channels interleaved per pixel, instead of im2col panels
+//! - `direct`: int8 convolutions on our VNNI and AVX2 kernels read the quantised input itself,
+//!   four channels interleaved per pixel, instead of im2col panels (at any stride on channel
+//!   lanes, at stride 1 on pixel lanes)
 //! - `avx512`, `avx2`: the SIMD of packing and requantisation at each vector width
 //! - `kernel`: one convolution's packed weights and its run, split over the team
 //! - `winograd`: the fp32 path's 3x3 stride-1 convolutions as Winograd F(2x2, 3x3), where the
