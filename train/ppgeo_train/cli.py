@@ -32,6 +32,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: must be positive")
+    return value
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
@@ -110,6 +120,10 @@ def parser() -> argparse.ArgumentParser:
     s1.add_argument("--intrinsics", type=_intrinsics, metavar="FX,FY,CX,CY",
                     help="a known camera's K in pixels at 320x160, used instead of learning it (the "
                          "intrinsics heads are then not trained: `ppgeo calib estimate` needs them)")
+    s1.add_argument("--intrinsics-prior-steps", type=_positive_int, metavar="N",
+                    help="with --intrinsics: hold K at them for the first N steps only, training the "
+                         "heads towards them, then learn K (a nominal K refined by self-calibration; "
+                         "the heads then give `ppgeo calib estimate` its K)")
     s2 = sub.add_parser("stage2", help="the visual encoder's ego-motion, through the frozen stage 1")
     _common(s2, epochs=10, batch=8)
     _triplet_args(s2)
@@ -167,7 +181,10 @@ def _meta(args, **extra) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    p = parser()
+    args = p.parse_args(argv)
+    if getattr(args, "intrinsics_prior_steps", None) is not None and args.intrinsics is None:
+        p.error("--intrinsics-prior-steps needs --intrinsics (the K it holds at first)")
     import torch
     from ppgeo_export.checkpoints import CheckpointError
 
@@ -224,8 +241,13 @@ def _job(args):
             meta["coarse_to_fine"] = list(args.coarse_to_fine)
         if args.command == "stage1":
             from .stage1 import Stage1
-            meta["intrinsics"] = list(args.intrinsics) if args.intrinsics else None
-            return Stage1(args.intrinsics, blur), dataset, meta
+            prior_steps = args.intrinsics_prior_steps
+            # A K held only as a prior is not the result's: the heads' K is.
+            held = args.intrinsics if prior_steps is None else None
+            meta["intrinsics"] = list(held) if held else None
+            if prior_steps is not None:
+                meta["intrinsics_prior"], meta["intrinsics_prior_steps"] = list(args.intrinsics), prior_steps
+            return Stage1(args.intrinsics, blur, prior_steps), dataset, meta
         from .stage1 import load_stage1
         from .stage2 import Stage2
         meta["stage1"] = os.path.abspath(args.stage1)

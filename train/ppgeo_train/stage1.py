@@ -31,12 +31,18 @@ class Stage1(nn.Module):
     """`intrinsics`: a known camera's (fx, fy, cx, cy) in pixels at 320x160, used in place of the
     heads' K (which then get no gradient): for a calibrated camera, and to check whether depth
     and motion converge when K is right. None (PPGeo's recipe): the heads learn K.
-    `blur`: the coarse-to-fine schedule of the compared frames (None: PPGeo's loss throughout)."""
+    `blur`: the coarse-to-fine schedule of the compared frames (None: PPGeo's loss throughout).
+    `prior_steps`: with `intrinsics`, hold K at them for that many steps only, while the heads
+    learn to predict them (the squared difference of their fractions, added to the loss); from
+    then on the heads' K and PPGeo's loss alone: a nominal K (a datasheet's, or a similar
+    camera's) refined by self-calibration once depth and motion have a start."""
 
     def __init__(self, intrinsics: tuple[float, float, float, float] | None = None,
-                 blur: warp.Blur | None = None):
+                 blur: warp.Blur | None = None, prior_steps: int | None = None):
         super().__init__()
-        self.blur, self.step = blur, 0
+        if prior_steps is not None and intrinsics is None:
+            raise ValueError("prior_steps needs the intrinsics it holds K at")
+        self.blur, self.step, self.prior_steps = blur, 0, prior_steps
         depth, pose = DepthNet(), PoseNet()
         self.depth_encoder, self.depth_decoder = depth.depth_encoder, depth.depth_decoder
         self.pose_encoder, self.pose_decoder = pose.pose_encoder, pose.pose_decoder
@@ -52,7 +58,7 @@ class Stage1(nn.Module):
         """The stage-1 loss of a batch of triplets, and what to log."""
         size = batch["cur"].shape[2:]
         disps = self.depth_decoder(self.depth_encoder(batch["cur_aug"]))
-        K, T = self.intrinsics_and_motion(batch["prev_aug"], batch["cur_aug"], batch["next_aug"])
+        K, T, prior = self.intrinsics_motion_and_prior(batch["prev_aug"], batch["cur_aug"], batch["next_aug"])
         sigma = blur_sigma(self.blur, self.step, size)
         compared = compared_frames(batch, sigma)
         identity = identity_losses(compared)
@@ -63,8 +69,11 @@ class Stage1(nn.Module):
             total = total + error.mean() + SMOOTHNESS * warp.smoothness(disps[s], colour) / 2 ** s
             if s == 0:
                 photometric, kept = error.mean(), frac
-        return total / len(SCALES), {"photometric": photometric.detach(), "automask_kept": kept,
-                                     "blur_px": sigma, **intrinsics_fractions(K.detach(), size)}
+        logged = {"photometric": photometric.detach(), "automask_kept": kept, "blur_px": sigma,
+                  **intrinsics_fractions(K.detach(), size)}
+        if self.prior_steps is not None:
+            logged["intrinsics_prior"] = prior.detach()
+        return total / len(SCALES) + prior, logged
 
     def set_step(self, step: int) -> None:
         """The training step about to run (the blur's schedule)."""
@@ -85,17 +94,32 @@ class Stage1(nn.Module):
         pooled = bottleneck.mean((2, 3))
         return axisangle[:, 0], translation[:, 0], self.fl(pooled), self.offset(pooled)
 
+    def holds_known(self) -> bool:
+        """Whether this step warps with the known K rather than the heads'."""
+        return self.known is not None and (self.prior_steps is None or self.step < self.prior_steps)
+
     def intrinsics_and_motion(self, prev, cur, nxt):
         """K (B, 3, 3) averaged over both pairs, and T for frames -1 and +1 (target to source)."""
+        K, T, _ = self.intrinsics_motion_and_prior(prev, cur, nxt)
+        return K, T
+
+    def intrinsics_motion_and_prior(self, prev, cur, nxt):
+        """`intrinsics_and_motion`, and the prior's loss: while K is held at a prior, the heads'
+        squared distance to it (fractions of the image, summed over fx, fy, cx, cy, averaged over
+        the two pairs); zero otherwise."""
         h, w = cur.shape[2:]
         aa1, t1, f1, o1 = self.pose(prev, cur)
         aa2, t2, f2, o2 = self.pose(cur, nxt)
-        if self.known is not None:
+        prior = cur.new_zeros(())
+        if self.holds_known():
             f, o = (v.to(cur).expand(len(cur), 2) for v in self.known)
+            if self.prior_steps is not None:
+                pairs = ((f1, f), (o1, o), (f2, f), (o2, o))
+                prior = sum(((head - held) ** 2).sum(1).mean() for head, held in pairs) / 2
             f1, o1, f2, o2 = f, o, f, o
         K = (warp.intrinsics(f1, o1, h, w) + warp.intrinsics(f2, o2, h, w)) / 2
         return K, {-1: warp.transformation_from_parameters(aa1, t1, invert=True),
-                   1: warp.transformation_from_parameters(aa2, t2)}
+                   1: warp.transformation_from_parameters(aa2, t2)}, prior
 
 
 def blur_sigma(blur: warp.Blur | None, step: int, size) -> float:
@@ -131,7 +155,8 @@ def intrinsics_fractions(K: torch.Tensor, size) -> dict:
 
 def load_stage1(path: str):
     """A stage-1 module from any checkpoint holding DepthNet and PoseNet (through the export's
-    loaders), with the known K it was trained with, if any (our own checkpoints record it)."""
+    loaders), with the known K it was trained with, if any (our own checkpoints record it; a K
+    held only as a prior for the first steps is not one: the heads' K is the result)."""
     ck = load_checkpoint(path)
     if not {"depthnet", "posenet"} <= ck.parts.keys():
         raise CheckpointError(f"{path} ({ck.kind}) does not hold both DepthNet and PoseNet")

@@ -86,6 +86,46 @@ def test_known_intrinsics_replace_the_heads_and_reach_stage2(folder, tmp_path):
     torch.testing.assert_close(K2, K)
 
 
+def test_a_prior_k_is_held_while_the_heads_learn_it_then_released(folder, tmp_path):
+    """With `prior_steps`, stage 1 warps with the given K for those steps only, and meanwhile the
+    heads get a gradient towards it (the prior's loss, part of the loss); from then on it warps
+    with the heads' K and the prior adds nothing. The checkpoint records the prior, not a known K,
+    so the stage-1 module loaded from it takes the heads' K."""
+    from ppgeo_train.engine import TrainConfig, init_world, train
+    from ppgeo_train.stage1 import Stage1, load_stage1
+    known = (192.0, 186.0, 161.0, 78.5)
+    data = Triplets(load_sequences(folder), size=(64, 128), augment=False)
+    batch = {k: v[None] for k, v in data[0].items()}
+    held = torch.tensor([[192 * 0.4, 0, 161 * 0.4], [0, 186 * 0.4, 78.5 * 0.4], [0, 0, 1]])
+    job = Stage1(known, prior_steps=2)
+    job.set_step(1)
+    K, _, prior = job.intrinsics_motion_and_prior(batch["prev"], batch["cur"], batch["next"])
+    torch.testing.assert_close(K[0], held)
+    # The untrained heads are far from this K (fy about 107 against 186).
+    assert prior > 0.05
+    loss, logged = job(batch)
+    assert logged["intrinsics_prior"] > 0.05
+    loss.backward()
+    heads = [*job.fl.parameters(), *job.offset.parameters()]
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in heads)
+    job.set_step(2)
+    K, _, prior = job.intrinsics_motion_and_prior(batch["prev"], batch["cur"], batch["next"])
+    assert prior == 0 and (K[0] - held).abs().max() > 1
+    with pytest.raises(ValueError, match="prior_steps needs"):
+        Stage1(prior_steps=2)
+    from ppgeo_train import cli
+    with pytest.raises(SystemExit) as refused:
+        cli.main(["stage1", "--data", folder, "--out", str(tmp_path / "no"), "--intrinsics-prior-steps", "5"])
+    assert refused.value.code == 2
+    cfg = TrainConfig(stage="stage1", epochs=1, max_steps=1, batch_size=1, lr=1e-4, lr_cycle_steps=10, seed=0,
+                      workers=0, save_every=1, batchnorm_batches=0, log_every_s=60)
+    meta = {"intrinsics": None, "intrinsics_prior": list(known), "intrinsics_prior_steps": 2}
+    train(Stage1(known, prior_steps=2), data, cfg, str(tmp_path), init_world("cpu"), meta, log=lambda *_: None)
+    loaded = load_stage1(str(tmp_path / "stage1.ckpt"))
+    K2, _ = loaded.intrinsics_and_motion(batch["prev"], batch["cur"], batch["next"])
+    assert loaded.known is None and (K2[0] - held).abs().max() > 1
+
+
 def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
