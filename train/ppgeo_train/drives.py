@@ -10,9 +10,9 @@ whether a given video lets it.
 
 Each sequence: a camera moving forward 0.5-0.9 m a frame, its heading and pitch swinging
 sinusoidally (up to about 7 and 3.5 degrees a frame; `--turn` scales the rates), a little roll
-and bounce, a texture of its own painted on the box's walls (`WallTexture`: the synthetic sequence's texture is projected from
-a point near the camera, so it barely changes as the camera moves and would say little about
-depth). Frames are camera frames of 320x180, each pixel the mean of 2x2 rays (against aliasing
+and bounce, a texture of its own painted on the box's walls (`WallTexture`: the synthetic
+sequence's texture is projected from a point near the camera, so it barely changes as the camera
+moves and would say little about depth). Frames are camera frames of 320x180, each pixel the mean of 2x2 rays (against aliasing
 of the far walls' texture), rendered with K at 320x160 shifted down by the crop (rows 10..170):
 the runtime's preprocessing (and the training data's) gives exactly the 320x160 images of K.
 `drive.json` holds K and every frame's camera-to-world pose; the depth of a frame is ray-cast

@@ -76,7 +76,7 @@ class Stage1(nn.Module):
         return total / len(SCALES) + prior, logged
 
     def set_step(self, step: int) -> None:
-        """The training step about to run (the blur's schedule)."""
+        """The training step about to run (the blur's schedule, and when a prior K is released)."""
         self.step = step
 
     def trainable(self) -> nn.Module:

@@ -31,6 +31,7 @@
 //! both).
 
 use super::packing::{mirror_columns, mirror_rows};
+use super::quant::quantize_activations;
 use super::Geometry;
 
 /// Bytes the kernel may read past the last group's plane: a tile's 16 pixels start at most 15
@@ -229,7 +230,7 @@ impl Direct {
         // The groups' channels in one pass; a missing channel's plane stays zero.
         let (c0, c1) = (4 * first, (4 * (first + groups)).min(self.cin));
         if c1 > c0 {
-            quantize_row(&input[c0 * hw..c1 * hw], inv_scale, &mut scratch[..(c1 - c0) * hw]);
+            quantize_activations(&input[c0 * hw..c1 * hw], inv_scale, &mut scratch[..(c1 - c0) * hw]);
         }
         for (plane, channels) in planes.chunks_exact_mut(self.plane).zip(scratch.chunks_exact(4 * hw)) {
             for y in 0..g.h {
@@ -246,17 +247,6 @@ impl Direct {
             }
         }
     }
-}
-
-/// Values quantised to int8 bytes (the packed path's arithmetic: one code for both).
-fn quantize_row(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: the direct path runs on the VNNI kernel only, whose CPUs have AVX2 and FMA.
-    unsafe {
-        super::avx2::quantize(src, inv_scale, dst)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("no kernels of ours on this architecture: {} {inv_scale} {}", src.len(), dst.len())
 }
 
 /// Four rows of `w` int8 bytes (`stride` apart in `rows`) into `dst` (4 w bytes): pixel x's four

@@ -411,11 +411,11 @@ pub(super) unsafe fn matmul_direct_channels(
     fn pixels<const P: usize>(
         x: *const u8,
         t: usize,
-        pixels: usize,
+        count: usize,
         (wp, wo, stride): (usize, usize, usize),
     ) -> [*const u8; P] {
         std::array::from_fn(|r| {
-            let n = t + r.min(pixels - 1);
+            let n = t + r.min(count - 1);
             x.wrapping_add(4 * stride * (n / wo * wp + n % wo))
         })
     }

@@ -2,6 +2,7 @@
 //! padded once per run (zeros, or its own mirror), and im2col written straight into the kernel's
 //! B panel layout, one panel of nr output columns at a time.
 
+use super::quant::quantize_activations;
 use super::table::{BLayout, KernelChoice, Simd};
 use super::Geometry;
 
@@ -83,11 +84,7 @@ pub(super) fn pad_input(input: &[f32], padded: &mut [f32], cin: usize, g: &Geome
 pub(super) fn pad_quantized(input: &[f32], padded: &mut [u8], cin: usize, g: &Geometry, inv_scale: f32) {
     let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
     assert!(padded.len() >= cin * hp * wp + QUANTIZED_SLACK, "quantised input buffer too short");
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: the int8 kernels of the table all need AVX2 and FMA.
-    let quantize = |src: &[f32], dst: &mut [u8]| unsafe { super::avx2::quantize(src, inv_scale, dst) };
-    #[cfg(not(target_arch = "x86_64"))]
-    let quantize = |_: &[f32], _: &mut [u8]| unreachable!("no kernels of ours on this architecture: {inv_scale}");
+    let quantize = |src: &[f32], dst: &mut [u8]| quantize_activations(src, inv_scale, dst);
     if g.pad == 0 {
         // Unpadded, the planes are the input's own rows end to end: one pass over all of it.
         quantize(&input[..cin * g.h * g.w], &mut padded[..cin * hp * wp]);

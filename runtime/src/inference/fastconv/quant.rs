@@ -30,6 +30,19 @@ pub(super) unsafe fn dequantize_row(
     unreachable!("no kernels of ours on this architecture: {simd:?} {p:?} {len} {scale} {bias} {residual:?} {relu}")
 }
 
+/// Activations as int8 bytes with the tensor's scale: round_half_even(x * inv_scale) clamped to
+/// [-127, 127] (`avx2::quantize`), for the packed path's padded planes and the direct path's
+/// channel planes alike.
+pub(super) fn quantize_activations(src: &[f32], inv_scale: f32, dst: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: every int8 kernel of the table needs AVX2 and FMA.
+    unsafe {
+        super::avx2::quantize(src, inv_scale, dst)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no kernels of ours on this architecture: {} {inv_scale} {}", src.len(), dst.len())
+}
+
 /// Symmetric per-output-channel int8 weights: scale = max|w| / 127 (1 for an all-zero channel).
 pub(super) fn quantize_weights(w: &[f32], cout: usize, k: usize) -> (Vec<i8>, Vec<f32>) {
     let mut q = Vec::with_capacity(w.len());
